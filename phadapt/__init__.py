@@ -1,0 +1,38 @@
+"""phadapt: differentiable simulation and gain tuning of adaptive tracking controllers
+for fully actuated port-Hamiltonian mechanical systems (Dirksz & Scherpen, CCA 2010)."""
+
+import jax
+
+# Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
+jax.config.update("jax_enable_x64", True)
+
+from ._closed_loop import (
+    ClosedLoopSolution as ClosedLoopSolution,
+    Status as Status,
+    initial_state as initial_state,
+    lyapunov as lyapunov,
+    simulate as simulate,
+    solve as solve,
+    vector_field as vector_field,
+)
+from ._controller import (
+    AbstractController as AbstractController,
+    AdaptivePH as AdaptivePH,
+    NominalTracking as NominalTracking,
+    regressor as regressor,
+    tracking_input as tracking_input,
+)
+from ._gains import Gains as Gains
+from ._models import (
+    paper_gains as paper_gains,
+    paper_trajectory as paper_trajectory,
+    planar_2r as planar_2r,
+)
+from ._system import MechanicalSystem as MechanicalSystem, check_affine as check_affine
+from ._trajectory import (
+    AbstractTrajectory as AbstractTrajectory,
+    FunctionTrajectory as FunctionTrajectory,
+    Sinusoid as Sinusoid,
+)
+
+__version__ = "0.1.0"

@@ -1,0 +1,72 @@
+"""Hand-derived formulas for the paper's 2R arm (METHOD.md eq. (41), (30), (31)).
+
+Everything here is written out by hand with numpy and no autodiff, as an independent
+reference for phadapt's autodiff-based terms. Link constants are all one.
+"""
+
+import numpy as np
+
+
+def mass_2r(q, m1, m2):
+    c = np.cos(q[1])
+    a1 = m1 + m2 + 1.0
+    a2 = m2 + 1.0
+    b = m2
+    return np.array([[a1 + a2 + 2 * b * c, a2 + b * c], [a2 + b * c, a2]])
+
+
+def dmass_dq2_2r(q, m2):
+    s = np.sin(q[1])
+    return np.array([[-2 * m2 * s, -m2 * s], [-m2 * s, 0.0]])
+
+
+def regressor_2r(q, y, w, a):
+    """Delta of eq. (31), columns (m1, m2, d1, d2); w = qd', a = qd''."""
+    s, c = np.sin(q[1]), np.cos(q[1])
+    h_m1 = np.array([a[0], 0.0])
+    h_m2 = np.array(
+        [
+            (2 + 2 * c) * a[0]
+            + (1 + c) * a[1]
+            - s * w[1] * (w[0] + w[1] / 2)
+            - s * w[1] * (y[0] + y[1] / 2),
+            (1 + c) * a[0]
+            + a[1]
+            + s * w[0] * (w[0] + w[1])
+            - 0.5 * s * w[0] * w[1]
+            - 0.5 * s * w[1] * y[0],
+        ]
+    )
+    h_d1 = np.array([w[0], 0.0])
+    h_d2 = np.array([0.0, w[1]])
+    return np.stack([h_m1, h_m2, h_d1, h_d2], axis=1)
+
+
+def regressor_free_input_2r(q, y, w, a, qd, kp, kd):
+    """The parameter-free part u(theta = 0) of (30): at m1 = m2 = 0 (unit inertias)
+    M = [[2, 1], [1, 1]] is constant, so only M0 qd'' and the PD terms remain."""
+    m0 = np.array([[2.0, 1.0], [1.0, 1.0]])
+    return m0 @ a - kp @ (q - qd) - kd @ (y - w)
+
+
+def input_2r(theta, q, y, t, kp, kd):
+    """The tracking input (30) for the paper's sinusoid, by hand."""
+    qd, w, a = np.sin([t, t]), np.cos([t, t]), -np.sin([t, t])
+    return regressor_free_input_2r(q, y, w, a, qd, kp, kd) + regressor_2r(q, y, w, a) @ theta
+
+
+def closed_loop_rhs_2r(t, x, theta_nominal, theta_real, kp, kd, ka, adaptive=True):
+    """Hand-written right-hand side of plant (12)-(13) + laws (33)-(34) for the 2R arm."""
+    q, p, zhat = x[:2], x[2:4], x[4:8]
+    m1, m2, d1, d2 = theta_real
+    mass = mass_2r(q, m1, m2)
+    qdot = np.linalg.solve(mass, p)
+    dhdq = np.array([0.0, -0.5 * qdot @ dmass_dq2_2r(q, m2) @ qdot])
+    w, a = np.cos([t, t]), -np.sin([t, t])
+    delta = regressor_2r(q, qdot, w, a)
+    if not adaptive:
+        zhat = np.zeros(4)
+    u = input_2r(theta_nominal + zhat, q, qdot, t, kp, kd)
+    pdot = -dhdq - np.diag([d1, d2]) @ qdot + u
+    zdot = -ka @ delta.T @ (qdot - w) if adaptive else np.zeros(4)
+    return np.concatenate([qdot, pdot, zdot])

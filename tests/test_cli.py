@@ -1,0 +1,38 @@
+"""`phadapt reproduce` end to end, and its handling of bad arguments."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from phadapt._cli import main
+
+
+def test_reproduce_writes_figures_and_summary(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--t1", "40"]) == 0
+    for name in ("fig2.png", "fig3.png", "fig4.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    adaptive, nominal = summary["adaptive"], summary["nominal"]
+    assert np.max(np.abs(adaptive["qbar_final"])) < 1e-3
+    assert np.max(np.abs(nominal["qbar_final"])) > 1e-2
+    for name, real in {"m1": 1.0, "m2": 1.0, "d1": 1.0, "d2": 1.0}.items():
+        assert abs(adaptive["estimates_final"][name] - real) < 0.02
+    assert adaptive["energy_balance_residual"] < 1e-8
+    assert adaptive["ybar_l2_squared"] <= adaptive["l2_bound"]
+    assert adaptive["lyapunov_final"] < 1e-3 * adaptive["lyapunov_initial"]
+    assert "estimates_final" in capsys.readouterr().out
+
+
+def test_bad_arguments_give_one_line(tmp_path):
+    for args in (["--kp", "-1", "2"], ["--q0", "nan", "0"], ["--t1", "zero"]):
+        proc = subprocess.run(
+            [sys.executable, "-m", "phadapt", "reproduce", "--out", str(tmp_path), *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode != 0
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("phadapt: error:"), proc.stderr

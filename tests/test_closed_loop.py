@@ -1,0 +1,134 @@
+"""The closed loop against scipy, the energy balance (38), and the exact-model case."""
+
+import numpy as np
+import pytest
+from helpers import closed_loop_rhs_2r
+from scipy.integrate import solve_ivp
+
+import phadapt
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_matches_scipy_hand_written_rhs(paper, adaptive):
+    system, gains, trajectory = paper
+    law = phadapt.AdaptivePH if adaptive else phadapt.NominalTracking
+    controller = law(system, trajectory, gains)
+    q0, p0 = np.array([0.2, -0.3]), np.array([0.1, 0.4])
+    ts = np.linspace(0.0, 10.0, 51)
+    sol = phadapt.simulate(system, controller, q0=q0, p0=p0, ts=ts, rtol=1e-11, atol=1e-13)
+    args = tuple(
+        np.asarray(a) for a in (system.nominal, system.real, gains.kp, gains.kd, gains.ka)
+    )
+    ref = solve_ivp(
+        closed_loop_rhs_2r,
+        (0.0, 10.0),
+        np.concatenate([q0, p0, np.zeros(4)]),
+        method="DOP853",
+        t_eval=ts,
+        rtol=1e-12,
+        atol=1e-13,
+        args=(*args, adaptive),
+    )
+    assert ref.success
+    np.testing.assert_allclose(sol.q, ref.y[:2].T, atol=1e-8)
+    np.testing.assert_allclose(sol.p, ref.y[2:4].T, atol=1e-8)
+    np.testing.assert_allclose(sol.zhat, ref.y[4:8].T, atol=1e-8)
+
+
+def test_energy_balance_eq38(paper):
+    """dH/dt = -ybar^T (D + Kd) ybar pointwise, and H(0) - H(T) = int of the dissipation."""
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    sol = phadapt.simulate(system, controller, q0=[0.4, -0.2], p0=[0.3, 0.0], t1=20.0)
+    scale = float(np.max(sol.dissipation))
+    assert scale > 1.0
+    assert np.max(np.abs(sol.energy_residual)) <= 1e-8 * scale
+    # D + Kd = 11 I for the paper's case, so the dissipated energy is 11 * int ||ybar||^2.
+    dissipated = 11.0 * float(sol.ybar_l2_squared[-1])
+    assert float(sol.lyapunov[0] - sol.lyapunov[-1]) == pytest.approx(dissipated, rel=1e-6)
+    assert np.all(np.diff(np.asarray(sol.lyapunov)) <= 1e-12)
+
+
+def test_energy_balance_with_gravity():
+    """A pendulum of unknown mass and friction: rho = dV/dq enters (30) and (31)."""
+    system = pendulum()
+    gains = phadapt.Gains.diagonal([5.0], [2.0], [1.0, 1.0])
+    controller = phadapt.AdaptivePH(system, phadapt.Sinusoid([0.5], [1.3]), gains)
+    sol = phadapt.simulate(system, controller, q0=[0.5], t1=15.0)
+    assert np.max(np.abs(sol.energy_residual)) <= 1e-8 * float(np.max(sol.dissipation))
+
+
+def pendulum():
+    import jax.numpy as jnp
+
+    return phadapt.MechanicalSystem(
+        mass_matrix=lambda q, th: jnp.reshape(th["m"] * th["l"] ** 2, (1, 1)),
+        potential=lambda q, th: th["m"] * 9.81 * th["l"] * (1 - jnp.cos(q[0])),
+        damping=lambda q, qdot, th: jnp.reshape(th["c"], (1, 1)),
+        dof=1,
+        uncertain={"m": (0.8, 1.0), "c": (0.0, 0.3)},
+        constants={"l": 0.5},
+    )
+
+
+def test_exact_parameters_on_trajectory_stay_put(paper):
+    """With nominal = real and a start on q_d, qbar and zhat stay zero."""
+    system, gains, trajectory = paper
+    exact = system.with_nominal(system.real)
+    controller = phadapt.AdaptivePH(exact, trajectory, gains)
+    p0 = exact.mass(trajectory(0.0), exact.real) @ trajectory.derivatives(0.0)[1]
+    sol = phadapt.simulate(exact, controller, p0=p0, t1=20.0)
+    assert np.max(np.abs(sol.qbar)) < 1e-9
+    assert np.max(np.abs(sol.zhat)) < 1e-9
+
+
+def test_exact_parameters_error_goes_to_zero(paper):
+    system, gains, trajectory = paper
+    exact = system.with_nominal(system.real)
+    sol = phadapt.simulate(
+        exact, phadapt.NominalTracking(exact, trajectory, gains), q0=[0.5, -0.5], t1=20.0
+    )
+    assert np.max(np.abs(sol.qbar[-1])) < 1e-6
+    assert np.max(np.abs(sol.energy_residual)) <= 1e-8 * float(np.max(sol.dissipation))
+
+
+def test_paper_reproduction(paper):
+    """Sec. IV: bounded, non-vanishing errors without adaptation (Fig. 2); with
+    adaptation the error and estimation error vanish (Fig. 3-4)."""
+    system, gains, trajectory = paper
+    nominal = phadapt.simulate(system, phadapt.NominalTracking(system, trajectory, gains))
+    qbar = np.abs(np.asarray(nominal.qbar))
+    late = np.asarray(nominal.ts) > 30.0
+    assert qbar.max() < 1.0
+    assert qbar[late].max() > 0.05
+    adaptive = phadapt.simulate(system, phadapt.AdaptivePH(system, trajectory, gains))
+    assert np.max(np.abs(adaptive.qbar[-1])) < 1e-3
+    np.testing.assert_allclose(adaptive.estimates[-1], system.real, atol=0.02)
+    assert float(adaptive.ybar_l2_squared[-1]) <= float(adaptive.l2_bound)
+
+
+def test_new_gains_and_states_do_not_retrace(paper):
+    import equinox as eqx
+
+    from phadapt._closed_loop import _traced_solve
+
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    phadapt.simulate(system, controller, t1=5.0, num_save=11)
+    before = eqx.debug.get_num_traces(_traced_solve)
+    other = phadapt.AdaptivePH(
+        system, trajectory, phadapt.Gains.diagonal([30.0, 15.0], [8.0, 12.0], [1.0, 2.0, 3, 4])
+    )
+    phadapt.simulate(
+        system.with_real([1.1, 0.9, 0.5, 2.0]), other, q0=[0.1, 0.2], t1=7.0, num_save=11
+    )
+    assert eqx.debug.get_num_traces(_traced_solve) == before
+
+
+def test_failed_solve_reports_status(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    sol = phadapt.simulate(system, controller, max_steps=5, throw=False)
+    assert int(sol.status) == phadapt.Status.MAX_STEPS_REACHED
+    with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED"):
+        phadapt.simulate(system, controller, max_steps=5)

@@ -1,0 +1,82 @@
+"""Bad input gets a clear error that says what to change."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phadapt
+from phadapt._models import PAPER_CONSTANTS, planar_2r_damping, planar_2r_mass_matrix
+
+
+def test_non_affine_parameter_is_named(paper):
+    _, gains, trajectory = paper
+    constants = {k: v for k, v in PAPER_CONSTANTS.items() if k != "l1"}
+    system = phadapt.MechanicalSystem(
+        mass_matrix=planar_2r_mass_matrix,
+        damping=planar_2r_damping,
+        dof=2,
+        uncertain={
+            "m1": (1.2, 1.0),
+            "m2": (1.2, 1.0),
+            "d1": (0, 1),
+            "d2": (0, 1),
+            "l1": (1.1, 1.0),
+        },
+        constants=constants,
+    )
+    ka = phadapt.Gains.diagonal([20.0, 20.0], [10.0, 10.0], [1.0] * 5)
+    with pytest.raises(ValueError, match=r"A\.4.*mass_matrix.*'l1'"):
+        phadapt.AdaptivePH(system, trajectory, ka)
+    del gains
+
+
+def test_product_of_parameters_is_not_affine():
+    with pytest.raises(ValueError, match=r"A\.4.*\['a', 'b'\]"):
+        system = phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.reshape(1.0 + th["a"] * th["b"], (1, 1)),
+            dof=1,
+            uncertain={"a": (1.0, 1.0), "b": (1.0, 2.0)},
+        )
+        phadapt.AdaptivePH(
+            system, phadapt.Sinusoid([1.0]), phadapt.Gains.diagonal([1.0], [1.0], [1.0, 1.0])
+        )
+
+
+def test_mass_matrix_not_positive_definite():
+    with pytest.raises(ValueError, match="not positive definite"):
+        phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.array([[1.0, 2.0], [2.0, 1.0]]) * th["m"],
+            dof=2,
+            uncertain={"m": (1.0, 1.0)},
+        )
+
+
+def test_mass_matrix_wrong_shape():
+    with pytest.raises(ValueError, match=r"must return a \(2, 2\) array"):
+        phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.eye(3) * th["m"], dof=2, uncertain={"m": (1.0, 1.0)}
+        )
+
+
+def test_wrong_shapes_of_state_and_gains(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    with pytest.raises(ValueError, match=r"`q0` must have shape \(2,\)"):
+        phadapt.simulate(system, controller, q0=[0.0, 0.0, 0.0])
+    bad = phadapt.Gains.diagonal([1.0, 1.0], [1.0, 1.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match=r"`ka` must be \(4, 4\)"):
+        phadapt.AdaptivePH(system, trajectory, bad)
+    with pytest.raises(ValueError, match="trajectory returns shape"):
+        phadapt.AdaptivePH(system, phadapt.Sinusoid([1.0, 1.0, 1.0]), gains)
+
+
+def test_nan_initial_state(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    with pytest.raises(ValueError, match="`p0` contains NaN"):
+        phadapt.simulate(system, controller, p0=[np.nan, 0.0])
+
+
+def test_gains_must_be_positive_definite():
+    with pytest.raises(ValueError, match="`kd` must be positive definite"):
+        phadapt.Gains.diagonal([1.0, 1.0], [-1.0, 1.0], [1.0])
