@@ -83,21 +83,9 @@ def vector_field(t, x, args):
 
 
 def lyapunov(t, x, system: MechanicalSystem, controller: AbstractController):
-    """The Lyapunov function H of eq. (36), with the plant's real parameters::
-
-    H = 1/2 pbar^T M^{-1} pbar + 1/2 qbar^T Kp qbar + 1/2 zbar^T Ka^{-1} zbar.
-    """
-    layout = _layout(system, controller)
-    q, p, zhat, _ = layout.split(x)
-    qd, qd1, _ = controller.trajectory.derivatives(t)
-    mass = system.mass(q, system.real)
-    pbar = p - mass @ qd1
-    qbar = q - qd
-    return (
-        0.5 * pbar @ jnp.linalg.solve(mass, pbar)
-        + 0.5 * qbar @ controller.gains.kp @ qbar
-        + controller.adaptation_energy(system, _zhat_or_zeros(system, zhat))
-    )
+    """The controller's Lyapunov function (eq. (36) for the PH laws) at state ``x``."""
+    q, p, zhat, _ = _layout(system, controller).split(x)
+    return controller.lyapunov(system, t, q, p, _zhat_or_zeros(system, zhat))
 
 
 class Observation(eqx.Module):

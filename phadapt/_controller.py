@@ -89,6 +89,25 @@ class AbstractController(eqx.Module):
     def adaptation_energy(self, system: MechanicalSystem, zhat: ParamVector) -> Scalar:
         """The estimation term of the Lyapunov function (36), zero if non-adaptive."""
 
+    def lyapunov(
+        self, system: MechanicalSystem, t: ScalarLike, q: Vector, p: Vector, zhat: ParamVector
+    ) -> Scalar:
+        """The Lyapunov function H of eq. (36), with the plant's real parameters::
+
+            H = 1/2 pbar^T M^{-1} pbar + 1/2 qbar^T Kp qbar + 1/2 zbar^T Ka^{-1} zbar,
+
+        ``pbar = p - M(q) qd'``. Controllers with another certificate override this.
+        """
+        qd, qd1, _ = self.trajectory.derivatives(t)
+        mass = system.mass(q, system.real)
+        pbar = p - mass @ qd1
+        qbar = q - qd
+        return (
+            0.5 * pbar @ jnp.linalg.solve(mass, pbar)
+            + 0.5 * qbar @ self.gains.kp @ qbar
+            + self.adaptation_energy(system, zhat)
+        )
+
     def estimates(self, system: MechanicalSystem, zhat: ParamVector) -> ParamVector:
         """Physical parameter estimates ``nominal + zhat``."""
         return system.nominal + zhat
@@ -134,7 +153,7 @@ class NominalTracking(AbstractController):
         return u, zhat
 
     def adaptation_energy(self, system, zhat):
-        return jnp.zeros((), q_dtype(system))
+        return jnp.zeros((), zhat.dtype)
 
     def estimates(self, system, zhat):
         return system.nominal
@@ -176,7 +195,3 @@ class AdaptivePH(AbstractController):
     def adaptation_energy(self, system, zhat):
         zbar = zhat - system.parameter_error
         return 0.5 * zbar @ jnp.linalg.solve(self.gains.ka, zbar)
-
-
-def q_dtype(system: MechanicalSystem):
-    return system.nominal.dtype

@@ -1,6 +1,7 @@
 """`phadapt reproduce` end to end, and its handling of bad arguments."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -35,4 +36,4 @@ def test_bad_arguments_give_one_line(tmp_path):
         )
         assert proc.returncode != 0
         lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("phadapt: error:"), proc.stderr
+        assert len(lines) == 1 and re.match(r"phadapt( \w+)?: error: ", lines[0]), proc.stderr
