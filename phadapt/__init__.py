@@ -28,6 +28,21 @@ from ._models import (
     paper_trajectory as paper_trajectory,
     planar_2r as planar_2r,
 )
+from ._montecarlo import (
+    MonteCarloResult as MonteCarloResult,
+    Sample as Sample,
+    SolverOptions as SolverOptions,
+    UniformSampler as UniformSampler,
+    monte_carlo as monte_carlo,
+    settling_time as settling_time,
+    solver_options as solver_options,
+)
+from ._sensitivity import (
+    RadialSampler as RadialSampler,
+    SweepResult as SweepResult,
+    initial_error_sweep as initial_error_sweep,
+    sec5_finding as sec5_finding,
+)
 from ._system import MechanicalSystem as MechanicalSystem, check_affine as check_affine
 from ._trajectory import (
     AbstractTrajectory as AbstractTrajectory,

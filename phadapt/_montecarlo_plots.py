@@ -1,0 +1,104 @@
+"""Monte Carlo figures: |qbar|(t) envelopes, settling times, final estimates, Sec. V sweep."""
+
+import numpy as np
+
+from ._montecarlo import MonteCarloResult, envelope
+from ._plotting import plt, save as save  # noqa: F401  (headless backend set there)
+from ._sensitivity import SweepResult
+
+
+def plot_envelope(results: dict[str, MonteCarloResult], ax=None):
+    """Median and 5-95 % band of ``||qbar||(t)`` over the successful members, per run
+    (e.g. ``{"adaptive": ..., "nominal": ...}``), on a log scale."""
+    fig, ax = _axes(ax)
+    for label, res in results.items():
+        low, mid, high = envelope(res)
+        (line,) = ax.semilogy(
+            res.ts, mid, label=f"{label} median (n={int(res.succeeded.sum())})"
+        )
+        ax.fill_between(res.ts, low, high, color=line.get_color(), alpha=0.25, lw=0)
+    tol = next(iter(results.values())).settle_tol
+    ax.axhline(tol, color="0.4", ls=":", lw=1, label=f"settling tolerance {tol:g} rad")
+    ax.set(
+        xlabel="time [s]",
+        ylabel=r"$\|\bar q\|$ [rad]",
+        title=r"Tracking-error envelope: median and 5-95 % band",
+    )
+    ax.legend()
+    ax.grid(alpha=0.3, which="both")
+    return fig
+
+
+def plot_settling_histogram(result: MonteCarloResult, ax=None):
+    """Histogram of the settling times of the successful members."""
+    fig, ax = _axes(ax)
+    times = result.settling_time[result.succeeded]
+    settled = times[np.isfinite(times)]
+    if settled.size:
+        ax.hist(settled, bins=min(60, max(10, settled.size // 20)), color="C0", alpha=0.8)
+    ax.set(
+        xlabel=f"settling time [s] (||qbar|| stays <= {result.settle_tol:g} rad)",
+        ylabel="members",
+        title=(
+            f"Settling times: {settled.size} settled, {times.size - settled.size} not "
+            f"settled by t = {result.ts[-1]:g} s, {result.n - times.size} failed"
+        ),
+    )
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def plot_estimates(result: MonteCarloResult, nominal=None, max_points: int = 5000):
+    """Final estimate against each member's real value, one panel per parameter."""
+    names = result.parameter_names
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(3.2 * len(names), 3.4), constrained_layout=True, squeeze=False
+    )
+    ok = np.flatnonzero(result.succeeded)[:max_points]
+    for j, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+        real, est = result.params_real[ok, j], result.estimates_final[ok, j]
+        ax.scatter(real, est, s=4, alpha=0.4, lw=0)
+        lo = min(real.min(), est.min()) if ok.size else 0.0
+        hi = max(real.max(), est.max()) if ok.size else 1.0
+        ax.plot([lo, hi], [lo, hi], color="0.3", lw=0.8, label="estimate = real")
+        if nominal is not None:
+            ax.axhline(float(nominal[j]), color="C3", ls="--", lw=0.8, label="nominal")
+        ax.set(xlabel=f"real {name}", ylabel=f"final estimate of {name}")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"Final parameter estimates at t = {result.ts[-1]:g} s ({ok.size} members)")
+    return fig
+
+
+def plot_sweep(sweeps: dict[str, SweepResult]):
+    """Sec. V: settling time and ``int ||qbar||^2`` against ``||qbar(0)||`` (median and
+    5-95 % over the directions), one line per sweep."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+    for label, sweep in sweeps.items():
+        for ax, name in zip(axes, ("settling_time", "ise"), strict=True):
+            low, mid, high = sweep.stats[name].T
+            (line,) = ax.plot(sweep.radii, mid, "o-", label=label)
+            ax.fill_between(sweep.radii, low, high, color=line.get_color(), alpha=0.2, lw=0)
+    tol = next(iter(sweeps.values())).result.settle_tol
+    axes[0].set(
+        xlabel=r"$\|\bar q(0)\|$ [rad]",
+        ylabel="settling time [s]",
+        title=f"Settling time (tol {tol:g} rad)",
+    )
+    axes[1].set(
+        xlabel=r"$\|\bar q(0)\|$ [rad]",
+        ylabel=r"$\int \|\bar q\|^2 dt$",
+        title="Integral squared error",
+        yscale="log",
+    )
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    return fig
+
+
+def _axes(ax):
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(7, 3.8), constrained_layout=True)
+        return fig, ax
+    return ax.figure, ax

@@ -1,0 +1,277 @@
+"""Monte Carlo: batch = loop of single simulations, chunk/device invariance, the L2 bound
+(45) member by member, failures flagged and excluded, the CLI and the Sec. V sweep."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import mass_2r
+
+import phadapt
+from phadapt._montecarlo import _traced_chunk, percentiles
+
+N, T1, NUM_SAVE = 8, 3.0, 31
+SPREADS = dict(q0_spread=0.6, param_spread=0.4, velocity_spread=0.5)
+
+
+def run(controller, n=N, **kwargs):
+    system = phadapt.planar_2r()
+    kwargs.setdefault("sampler", phadapt.UniformSampler(**SPREADS, velocity="ybar"))
+    return phadapt.monte_carlo(
+        system, controller, n, seed=7, t1=T1, num_save=NUM_SAVE, progress=False, **kwargs
+    )
+
+
+@pytest.fixture(scope="module")
+def adaptive(paper):
+    system, gains, trajectory = paper
+    return phadapt.AdaptivePH(system, trajectory, gains)
+
+
+@pytest.fixture(scope="module")
+def batch(adaptive):
+    """One unchunked batch, with full trajectories for two members."""
+    return run(adaptive, chunk=N, trajectories=[1, 6])
+
+
+def reference_settling_time(ts, err, tol):
+    """Loop over the samples backwards; linear interpolation at the last up-crossing."""
+    if err[-1] > tol:
+        return np.inf
+    for i in range(len(ts) - 2, -1, -1):
+        if err[i] > tol:
+            return ts[i] + (ts[i + 1] - ts[i]) * (err[i] - tol) / (err[i] - err[i + 1])
+    return ts[0]
+
+
+def test_settling_time_by_hand():
+    ts = jnp.asarray([0.0, 1.0, 2.0, 3.0, 4.0])
+    cases = {
+        (1.0, 0.5, 0.005, 0.001, 0.0): 1.0 + 0.49 / 0.495,
+        (0.001, 0.02, 0.001, 0.002, 0.0): 1.0 + 0.01 / 0.019,
+        (0.001, 0.002, 0.0, 0.0, 0.0): 0.0,
+        (0.0, 0.0, 0.0, 0.0, 0.5): np.inf,
+    }
+    for err, expected in cases.items():
+        got = float(phadapt.settling_time(ts, jnp.asarray(err), 0.01))
+        assert got == pytest.approx(expected, rel=1e-12)
+        assert reference_settling_time(np.asarray(ts), np.asarray(err), 0.01) == pytest.approx(
+            expected, rel=1e-12
+        )
+
+
+def test_samples_follow_the_distribution(batch):
+    system = phadapt.planar_2r()
+    qbar0 = batch.q0  # q_d(0) = 0 for the paper's sinusoid
+    assert np.all(np.abs(qbar0) <= SPREADS["q0_spread"]) and np.ptp(qbar0) > 0.1
+    rel = batch.params_real / np.asarray(system.real) - 1.0
+    assert np.all(np.abs(rel) <= SPREADS["param_spread"]) and np.ptp(rel) > 0.05
+    # velocity="ybar": p0 = M_theta(q0) (qd'(0) + ybar(0)), qd'(0) = (1, 1).
+    for q0, p0, th in zip(batch.q0, batch.p0, batch.params_real, strict=True):
+        ybar0 = np.linalg.solve(mass_2r(q0, th[0], th[1]), p0) - 1.0
+        assert np.all(np.abs(ybar0) <= SPREADS["velocity_spread"] + 1e-12)
+
+
+def test_batch_equals_loop_of_simulations(batch, adaptive):
+    """Every member against its own `phadapt.simulate` with the same solver settings."""
+    system = phadapt.planar_2r()
+    assert np.all(batch.succeeded)
+    for i in range(N):
+        sol = phadapt.simulate(
+            system.with_real(batch.params_real[i]),
+            adaptive,
+            q0=batch.q0[i],
+            p0=batch.p0[i],
+            t1=T1,
+            num_save=NUM_SAVE,
+            rtol=1e-6,
+            atol=1e-8,
+            dt0=0.01,
+            max_steps=16_384,
+        )
+        norm = np.linalg.norm(np.asarray(sol.qbar), axis=1)
+        close = dict(rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(batch.qbar_final[i], sol.qbar[-1], **close)
+        np.testing.assert_allclose(batch.qbar_max[i], norm.max(), **close)
+        np.testing.assert_allclose(batch.ise[i], sol.ise[-1], **close)
+        np.testing.assert_allclose(batch.ybar_l2_squared[i], sol.ybar_l2_squared[-1], **close)
+        np.testing.assert_allclose(batch.estimates_final[i], sol.estimates[-1], **close)
+        np.testing.assert_allclose(batch.l2_bound[i], sol.l2_bound, **close)
+        np.testing.assert_allclose(
+            batch.settling_time[i],
+            reference_settling_time(np.asarray(sol.ts), norm, batch.settle_tol),
+            **close,
+        )
+        assert int(batch.num_steps[i]) == int(sol.num_steps)
+        if i in (1, 6):
+            j = list(batch.trajectory_indices).index(i)
+            np.testing.assert_allclose(batch.trajectories.q[j], sol.q, **close)
+
+
+def test_l2_bound_45_holds_for_every_member(batch):
+    """int ||ybar||^2 <= H(0) / lambda_min(D + Kd), with H(0) of eq. (36) by hand."""
+    system = phadapt.planar_2r()
+    kp, ka = np.diag([20.0, 20.0]), np.diag([3.0, 3.0, 10.0, 10.0])
+    for i in range(N):
+        th = batch.params_real[i]
+        mass = mass_2r(batch.q0[i], th[0], th[1])
+        pbar = batch.p0[i] - mass @ np.ones(2)  # qd'(0) = (1, 1)
+        zbar = 0.0 - (th - np.asarray(system.nominal))
+        h0 = 0.5 * pbar @ np.linalg.solve(mass, pbar) + 0.5 * batch.q0[i] @ kp @ batch.q0[i]
+        h0 += 0.5 * zbar @ np.linalg.solve(ka, zbar)
+        bound = h0 / (10.0 + min(th[2], th[3]))  # D + Kd = diag(d1 + 10, d2 + 10)
+        np.testing.assert_allclose(batch.l2_bound[i], bound, rtol=1e-10)
+        assert batch.ybar_l2_squared[i] <= bound
+        assert batch.ybar_l2_squared[i] > 0.1 * bound  # not vacuous
+    assert batch.summary()["l2_bound_violations"] == 0
+    assert np.max(batch.energy_residual) < 1e-5 * np.max(batch.lyapunov_initial)
+
+
+def test_chunked_equals_unchunked_and_compiles_once(batch, adaptive):
+    before = eqx.debug.get_num_traces(_traced_chunk)
+    chunked = run(adaptive, chunk=3)  # 3 + 3 + 2 (padded to 3)
+    assert eqx.debug.get_num_traces(_traced_chunk) == before + 1
+    for name in ("q0", "p0", "params_real", "status", "num_steps", "ise", "settling_time"):
+        np.testing.assert_allclose(getattr(chunked, name), getattr(batch, name), rtol=1e-12)
+    np.testing.assert_allclose(chunked.estimates_final, batch.estimates_final, rtol=1e-11)
+    # A longer run with the same chunk shape reuses the compiled code; its first 8
+    # members are the same draws.
+    longer = run(adaptive, n=11, chunk=3)
+    assert eqx.debug.get_num_traces(_traced_chunk) == before + 1
+    np.testing.assert_allclose(longer.ise[:N], batch.ise, rtol=1e-12)
+
+
+def test_four_devices_equal_one(batch, tmp_path):
+    script = textwrap.dedent(
+        f"""
+        import jax, numpy as np, phadapt
+        assert len(jax.devices()) == 4, jax.devices()
+        system = phadapt.planar_2r()
+        ctrl = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+        res = phadapt.monte_carlo(
+            system, ctrl, {N}, seed=7, t1={T1}, num_save={NUM_SAVE}, progress=False,
+            sampler=phadapt.UniformSampler(**{SPREADS!r}, velocity="ybar"), chunk=6,
+        )
+        assert res.info["devices"] == 4 and res.info["chunk"] == 8, res.info
+        np.savez({str(tmp_path / "four.npz")!r}, ise=res.ise, q0=res.q0,
+                 settling_time=res.settling_time, estimates_final=res.estimates_final,
+                 num_steps=res.num_steps)
+        """
+    )
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    proc = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    four = np.load(tmp_path / "four.npz")
+    for name in ("q0", "num_steps", "ise", "settling_time", "estimates_final"):
+        np.testing.assert_allclose(four[name], getattr(batch, name), rtol=1e-11)
+
+
+def test_failed_members_flagged_and_excluded(batch, adaptive):
+    """Member 2 gets a NaN input; member 5 a 200x larger momentum, so that it needs ~10x
+    more steps than the step budget (twice what any member of `batch` needed) allows."""
+    inner = phadapt.UniformSampler(**SPREADS, velocity="ybar")
+
+    def sampler(key, index, system, controller):
+        sample = inner(key, index, system, controller)
+        sample = eqx.tree_at(
+            lambda s: s.p0, sample, jnp.where(index == 5, 200.0, 1.0) * sample.p0
+        )
+        return eqx.tree_at(lambda s: s.q0, sample, jnp.where(index == 2, jnp.nan, sample.q0))
+
+    options = phadapt.solver_options(max_steps=2 * int(np.max(batch.num_steps)))
+    res = run(adaptive, chunk=N, sampler=sampler, options=options)
+    assert res.status[2] == phadapt.Status.NON_FINITE and np.isnan(res.q0[2]).all()
+    assert res.status[5] == phadapt.Status.MAX_STEPS_REACHED
+    np.testing.assert_allclose(res.p0[5], 200.0 * batch.p0[5], rtol=1e-12)
+    ok = res.succeeded
+    assert np.flatnonzero(~ok).tolist() == [2, 5]
+    # The other members are unchanged by their failing neighbours.
+    np.testing.assert_allclose(res.ise[ok], batch.ise[ok], rtol=1e-12)
+
+    summary = res.summary()
+    assert summary["n_failed"] == 2
+    assert summary["failures_by_status"] == {
+        "MAX_STEPS_REACHED": 1,
+        "SOLVER_FAILURE": 0,
+        "NON_FINITE": 1,
+    }
+    listed = {m["index"]: m for m in summary["failed_members"]}
+    assert sorted(listed) == [2, 5] and listed[2]["status"] == "NON_FINITE"
+    np.testing.assert_allclose(listed[5]["p0"], res.p0[5])
+    assert listed[5]["params_real"]["d1"] == res.params_real[5, 2]
+    # Statistics only over the successful members.
+    for name in ("ise", "settling_time", "qbar_max"):
+        assert summary["percentiles"][name] == percentiles(getattr(res, name)[ok])
+    assert summary["percentiles"]["ise"]["max"] == pytest.approx(np.max(batch.ise[ok]))
+    assert json.loads(json.dumps(summary, allow_nan=False)) == summary
+
+
+def test_cli_writes_results(tmp_path, batch):
+    """`phadapt montecarlo` with the fixture's distribution: same draws, same numbers."""
+    from phadapt._cli import main
+
+    args = ["montecarlo", "--out", str(tmp_path), "--n", str(N), "--seed", "7"]
+    args += ["--t1", str(T1), "--num-save", str(NUM_SAVE), "--chunk", str(N)]
+    args += ["--q0-spread", "0.6", "--param-spread", "0.4", "--ybar0-spread", "0.5"]
+    args += ["--compare-n", "3", "--no-progress"]
+    assert main(args) == 0
+    data = np.load(tmp_path / "results.npz")
+    expected = {"q0", "p0", "params_real", "qbar_final", "estimates_final", "ise"}
+    expected |= {"settling_time", "ybar_l2_squared", "l2_bound", "status"}
+    assert expected <= set(data.files)
+    assert list(data["parameter_names"]) == ["m1", "m2", "d1", "d2"]
+    for name in expected:
+        np.testing.assert_allclose(data[name], getattr(batch, name), rtol=1e-12)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n"] == N and summary["n_failed"] == 0
+    assert summary["percentiles"]["ise"] == percentiles(batch.ise)
+    assert summary["comparison"]["n"] == 3
+    assert summary["comparison"]["controller_law"] == "nominal"
+    assert summary["trajectories_per_second"] > 0
+    for name in ("envelope.png", "settling_time.png", "estimates.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_sec5_sweep_inputs_and_members(adaptive):
+    radii = (0.0, 0.4)
+    sweep = phadapt.initial_error_sweep(
+        phadapt.planar_2r(), adaptive, radii, num_directions=3, t1=T1, num_save=NUM_SAVE
+    )
+    res = sweep.result
+    np.testing.assert_allclose(np.linalg.norm(res.q0, axis=1), np.repeat(radii, 3), atol=1e-15)
+    assert np.all(res.p0 == 0.0) and np.all(res.params_real == np.asarray([1.0, 1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(sweep.stats["ise"][1, 1], np.median(res.ise[3:]), rtol=1e-12)
+    sol = phadapt.simulate(
+        phadapt.planar_2r(),
+        adaptive,
+        q0=res.q0[4],
+        t1=T1,
+        num_save=NUM_SAVE,
+        rtol=1e-6,
+        atol=1e-8,
+        dt0=0.01,
+    )
+    np.testing.assert_allclose(res.ise[4], sol.ise[-1], rtol=1e-9)
+    finding = phadapt.sec5_finding(sweep)
+    assert finding["verdict"] in ("confirmed", "refuted", "mixed")
+    assert finding["ise_median"][1] == pytest.approx(sweep.stats["ise"][1, 1])
+
+
+def test_bad_input_is_refused(adaptive):
+    system = phadapt.planar_2r()
+    with pytest.raises(ValueError, match="param_spread"):
+        phadapt.UniformSampler(param_spread=1.5)
+    with pytest.raises(ValueError, match="`n`"):
+        phadapt.monte_carlo(system, adaptive, 0)
+    with pytest.raises(ValueError, match="controller"):
+        phadapt.monte_carlo(system, "adaptive", 4)
+    with pytest.raises(ValueError, match="`ts`"):
+        phadapt.monte_carlo(system, adaptive, 4, ts=[1.0, 2.0])
