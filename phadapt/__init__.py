@@ -15,6 +15,10 @@ from ._closed_loop import (
     solve as solve,
     vector_field as vector_field,
 )
+from ._computed_torque import (
+    ComputedTorque as ComputedTorque,
+    PDPlusFeedforward as PDPlusFeedforward,
+)
 from ._controller import (
     AbstractController as AbstractController,
     AdaptivePH as AdaptivePH,
@@ -23,10 +27,14 @@ from ._controller import (
     tracking_input as tracking_input,
 )
 from ._gains import Gains as Gains
+from ._gradient_free import nelder_mead_tune as nelder_mead_tune
 from ._models import (
     paper_gains as paper_gains,
     paper_trajectory as paper_trajectory,
+    pendulum as pendulum,
     planar_2r as planar_2r,
+    planar_chain as planar_chain,
+    vertical_2r as vertical_2r,
 )
 from ._montecarlo import (
     MonteCarloResult as MonteCarloResult,
@@ -37,11 +45,22 @@ from ._montecarlo import (
     settling_time as settling_time,
     solver_options as solver_options,
 )
+from ._plotting import (
+    plot_energy as plot_energy,
+    plot_estimates as plot_estimates,
+    plot_tracking_errors as plot_tracking_errors,
+)
 from ._sensitivity import (
     RadialSampler as RadialSampler,
     SweepResult as SweepResult,
     initial_error_sweep as initial_error_sweep,
     sec5_finding as sec5_finding,
+)
+from ._slotine_li import (
+    SlotineLi as SlotineLi,
+    coriolis as coriolis,
+    reference_torque as reference_torque,
+    slotine_li_regressor as slotine_li_regressor,
 )
 from ._system import MechanicalSystem as MechanicalSystem, check_affine as check_affine
 from ._trajectory import (
@@ -49,5 +68,14 @@ from ._trajectory import (
     FunctionTrajectory as FunctionTrajectory,
     Sinusoid as Sinusoid,
 )
+from ._tuning import (
+    PositiveGains as PositiveGains,
+    TuningCost as TuningCost,
+    TuningResult as TuningResult,
+    batch_cost as batch_cost,
+    sample_initial_states as sample_initial_states,
+    tune as tune,
+)
+from ._tuning_report import error_envelope as error_envelope
 
 __version__ = "0.1.0"

@@ -1,0 +1,301 @@
+"""The added models (vertical 2R, k-link chain, pendulum) against hand formulas and
+finite differences, and the energy balance (38) with gravity."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import mass_2r, regressor_2r
+
+import phadapt
+
+G = 9.81
+rng = np.random.default_rng(7)
+
+MODELS = {
+    "planar_2r": phadapt.planar_2r,
+    "vertical_2r": phadapt.vertical_2r,
+    "chain_1": lambda: phadapt.planar_chain(1, gravity=G),
+    "chain_3": lambda: phadapt.planar_chain(3, gravity=G),
+    "chain_5": lambda: phadapt.planar_chain(5),
+    "pendulum": phadapt.pendulum,
+}
+
+
+# -- finite-difference references (numpy, no autodiff) ---------------------------------
+
+
+# Compiled once per model: eager evaluation of the chain's autodiff-built M is slow.
+_regressor = eqx.filter_jit(phadapt.regressor)
+_sl_regressor = eqx.filter_jit(phadapt.slotine_li_regressor)
+
+
+class Reference:
+    """Eq. (30) and the Slotine-Li torque with every derivative by central differences
+    of the user's M and V (jitted evaluation only, no autodiff)."""
+
+    def __init__(self, system, h=1e-6):
+        self.k, self.h = system.dof, h
+        self._mass = jax.jit(lambda q, th: system.mass(q, th))
+        self._damping = jax.jit(lambda q, y, th: system.damping_matrix(q, y, th))
+        self._potential = jax.jit(lambda q, th: system.potential(q, system.params(th)))
+
+    def mass(self, q, th):
+        return np.asarray(self._mass(jnp.asarray(q), jnp.asarray(th)))
+
+    def damping(self, q, y, th):
+        return np.asarray(self._damping(jnp.asarray(q), jnp.asarray(y), jnp.asarray(th)))
+
+    def _shifts(self):
+        return np.eye(self.k) * self.h
+
+    def dmass(self, q, th):
+        """``dm[:, :, n] = dM/dq_n``."""
+        return np.stack(
+            [
+                (self.mass(q + e, th) - self.mass(q - e, th)) / (2 * self.h)
+                for e in self._shifts()
+            ],
+            axis=2,
+        )
+
+    def rho(self, q, th):
+        pot = self._potential
+        return np.array(
+            [
+                float(
+                    pot(jnp.asarray(q + e), jnp.asarray(th))
+                    - pot(jnp.asarray(q - e), jnp.asarray(th))
+                )
+                / (2 * self.h)
+                for e in self._shifts()
+            ]
+        )
+
+    def input_30(self, th, q, y, w, a):
+        """Eq. (30) without the PD terms; ``J(M v)[:, j] = dM/dq_j v``."""
+        dm = self.dmass(q, th)
+        jw, jy = np.einsum("ijn,j->in", dm, w), np.einsum("ijn,j->in", dm, y)
+        return (
+            self.mass(q, th) @ a
+            - (0.5 * jw.T - 0.5 * jw - 0.5 * jy - self.damping(q, y, th)) @ w
+            + self.rho(q, th)
+        )
+
+    def slotine_li_torque(self, th, q, y, qr1, qr2):
+        """M q_r'' + C q_r' + D q_r' + rho with Christoffel symbols
+        Gamma_ijn = 1/2 (dM_ij/dq_n + dM_in/dq_j - dM_jn/dq_i)."""
+        dm = self.dmass(q, th)
+        gamma = 0.5 * (dm + dm.transpose(0, 2, 1) - dm.transpose(2, 1, 0))
+        return (
+            self.mass(q, th) @ qr2
+            + np.einsum("ijn,n,j->i", gamma, y, qr1)
+            + self.damping(q, y, th) @ qr1
+            + self.rho(q, th)
+        )
+
+
+def _fd_parameter_jacobian(fn, theta, h=0.5):
+    # The inputs are affine in theta, so a central difference of any size is exact.
+    cols = []
+    for i in range(theta.size):
+        e = np.zeros(theta.size)
+        e[i] = h
+        cols.append((fn(theta + e) - fn(theta - e)) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+def _point(k):
+    q, y = rng.uniform(-np.pi, np.pi, k), rng.normal(size=k)
+    return q, y, float(rng.uniform(0.0, 40.0))
+
+
+def _trajectory(k):
+    return phadapt.Sinusoid(np.linspace(1.0, 0.5, k), np.linspace(1.0, 1.7, k))
+
+
+def _gains(system):
+    k, m = system.dof, system.num_parameters
+    return phadapt.Gains.diagonal(np.full(k, 20.0), np.full(k, 10.0), np.full(m, 3.0))
+
+
+# -- M(q) symmetric positive definite; regressors by finite differences -----------------
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_mass_matrix_symmetric_positive_definite(name):
+    system = MODELS[name]()
+    k = system.dof
+    mass_of = Reference(system).mass
+    for _ in range(10):
+        q = rng.uniform(-np.pi, np.pi, k)
+        # Any positive parameter values, not only the nominal and real ones.
+        theta = rng.uniform(0.2, 3.0, system.num_parameters)
+        for th in (system.nominal, system.real, theta):
+            mass = mass_of(q, th)
+            np.testing.assert_allclose(mass, mass.T, rtol=0, atol=1e-13)
+            assert np.linalg.eigvalsh(mass)[0] > 1e-6
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_regressor_31_matches_finite_differences(name):
+    system = MODELS[name]()
+    k = system.dof
+    trajectory, gains = _trajectory(k), _gains(system)
+    fd = Reference(system)
+    for _ in range(3):
+        q, y, t = _point(k)
+        _, w, a = (np.asarray(v) for v in trajectory.derivatives(t))
+        delta = _regressor(system, trajectory, gains, t, jnp.asarray(q), jnp.asarray(y))
+        ref = _fd_parameter_jacobian(
+            lambda th, q=q, y=y, w=w, a=a: fd.input_30(th, q, y, w, a),
+            np.asarray(system.nominal),
+        )
+        np.testing.assert_allclose(delta, ref, rtol=1e-6, atol=1e-6 * (1 + np.abs(ref).max()))
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_slotine_li_regressor_matches_finite_differences(name):
+    system = MODELS[name]()
+    k = system.dof
+    trajectory, gains = _trajectory(k), _gains(system)
+    lam = np.linalg.solve(np.asarray(gains.kd), np.asarray(gains.kp))
+    fd = Reference(system)
+    for _ in range(3):
+        q, y, t = _point(k)
+        qd, w, a = (np.asarray(v) for v in trajectory.derivatives(t))
+        qr1, qr2 = w - lam @ (q - qd), a - lam @ (y - w)
+
+        def torque(th, q=q, y=y, qr1=qr1, qr2=qr2):
+            return fd.slotine_li_torque(th, q, y, qr1, qr2)
+
+        big_y = _sl_regressor(system, trajectory, gains, t, jnp.asarray(q), jnp.asarray(y))
+        ref = _fd_parameter_jacobian(torque, np.asarray(system.nominal))
+        np.testing.assert_allclose(big_y, ref, rtol=1e-6, atol=1e-6 * (1 + np.abs(ref).max()))
+
+
+# -- hand formulas ---------------------------------------------------------------------
+
+
+def _gravity_columns_2r(q):
+    """d rho / d(m1, m2) for V = g [m1 sin q1 + m2 (sin q1 + sin(q1 + q2))], links of 1."""
+    c1, c12 = np.cos(q[0]), np.cos(q[0] + q[1])
+    return G * np.array([[c1, c1 + c12], [0.0, c12]])
+
+
+def test_vertical_2r_regressor_is_planar_plus_gravity():
+    system = phadapt.vertical_2r()
+    trajectory, gains = phadapt.paper_trajectory(), phadapt.paper_gains()
+    for _ in range(5):
+        q, y, t = _point(2)
+        delta = _regressor(system, trajectory, gains, t, jnp.asarray(q), jnp.asarray(y))
+        ref = regressor_2r(q, y, np.cos([t, t]), -np.sin([t, t]))
+        ref[:, :2] += _gravity_columns_2r(q)
+        np.testing.assert_allclose(delta, ref, rtol=1e-12, atol=1e-12)
+
+
+def _chain_mass_by_hand(q, m, inertia, lengths, radii):
+    """M = sum_i m_i J_i^T J_i + I_i w_i w_i^T with J_i written out in trig sums."""
+    k = q.size
+    phi = np.cumsum(q)
+    de = np.stack([-np.sin(phi), np.cos(phi)], axis=1)  # d e(phi_j) / d phi_j
+    mass = np.zeros((k, k))
+    for i in range(k):
+        jac = np.zeros((2, k))
+        for n in range(i + 1):  # q_n moves every phi_j with j >= n
+            jac[:, n] = sum(lengths[j] * de[j] for j in range(n, i)) + radii[i] * de[i]
+        w = (np.arange(k) <= i).astype(float)
+        mass += m[i] * jac.T @ jac + inertia[i] * np.outer(w, w)
+    return mass
+
+
+@pytest.mark.parametrize("k", [1, 3, 4])
+def test_chain_mass_matrix_matches_hand_jacobians(k):
+    lengths, radii = rng.uniform(0.5, 1.5, k), rng.uniform(0.2, 0.8, k)
+    inertia = rng.uniform(0.1, 0.5, k)
+    constants = {f"l{i + 1}": lengths[i] for i in range(k - 1)}
+    constants |= {f"r{i + 1}": radii[i] for i in range(k)}
+    constants |= {f"I{i + 1}": inertia[i] for i in range(k)}
+    system = phadapt.planar_chain(k, constants=constants)
+    for _ in range(5):
+        q = rng.uniform(-np.pi, np.pi, k)
+        theta = rng.uniform(0.5, 2.0, 2 * k)
+        mass = system.mass(jnp.asarray(q), jnp.asarray(theta))
+        ref = _chain_mass_by_hand(q, theta[:k], inertia, lengths, radii)
+        np.testing.assert_allclose(mass, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_chain_with_two_links_is_the_paper_arm():
+    chain, arm = phadapt.planar_chain(2), phadapt.planar_2r()
+    assert chain.parameter_names == arm.parameter_names
+    np.testing.assert_array_equal(chain.nominal, arm.nominal)
+    np.testing.assert_array_equal(chain.real, arm.real)
+    vertical, chain_g = phadapt.vertical_2r(), phadapt.planar_chain(2, gravity=G)
+    for _ in range(5):
+        q, y, t = _point(2)
+        q_, y_ = jnp.asarray(q), jnp.asarray(y)
+        for th in (arm.nominal, arm.real):
+            np.testing.assert_allclose(
+                chain.mass(q_, th), mass_2r(q, th[0], th[1]), rtol=1e-14, atol=1e-14
+            )
+            np.testing.assert_allclose(
+                chain_g.rho(q_, th), vertical.rho(q_, th), rtol=1e-13, atol=1e-13
+            )
+            np.testing.assert_allclose(
+                chain.damping_matrix(q_, y_, th), arm.damping_matrix(q_, y_, th), rtol=0
+            )
+        # Hence the same regressor (31) and the same closed loop.
+        trajectory, gains = phadapt.paper_trajectory(), phadapt.paper_gains()
+        np.testing.assert_allclose(
+            _regressor(chain, trajectory, gains, t, q_, y_),
+            _regressor(arm, trajectory, gains, t, q_, y_),
+            rtol=1e-13,
+            atol=1e-13,
+        )
+
+
+def test_chain_satisfies_a4_and_refuses_an_uncertain_length():
+    phadapt.check_affine(phadapt.planar_chain(2, gravity=G))
+    uncertain = {"m1": (1.2, 1.0), "m2": (1.2, 1.0), "r2": (0.9, 1.0)}
+    bad = phadapt.planar_chain(2, uncertain=uncertain, constants={"d1": 1.0, "d2": 1.0})
+    with pytest.raises(ValueError, match=r"not affine .*'r2'"):
+        phadapt.check_affine(bad)
+
+
+def test_pendulum_by_hand():
+    system = phadapt.pendulum()
+    trajectory = phadapt.Sinusoid([0.5], [1.3])
+    gains = phadapt.Gains.diagonal([5.0], [2.0], [1.0, 1.0])
+    length = 0.5
+    for _ in range(5):
+        q, y, t = _point(1)
+        _, w, a = (np.asarray(v) for v in trajectory.derivatives(t))
+        delta = _regressor(system, trajectory, gains, t, jnp.asarray(q), jnp.asarray(y))
+        ref = np.array([[length**2 * a[0] + G * length * np.sin(q[0]), w[0]]])
+        np.testing.assert_allclose(delta, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_chain_rejects_bad_k():
+    with pytest.raises(ValueError, match="positive int"):
+        phadapt.planar_chain(0)
+    with pytest.raises(ValueError, match="needs values"):
+        phadapt.planar_chain(2, uncertain={"m1": (1.0, 1.0)})
+
+
+# -- energy balance (38) with gravity --------------------------------------------------
+
+
+def test_vertical_arm_energy_balance_eq38():
+    system = phadapt.vertical_2r()
+    gains = phadapt.paper_gains()
+    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), gains)
+    sol = phadapt.simulate(system, controller, q0=[0.4, -0.3], p0=[0.2, 0.1], t1=20.0)
+    scale = float(np.max(sol.dissipation))
+    assert scale > 1.0
+    # Gravity is in the loop: rho(q) is a large part of the input.
+    rho = np.stack([np.asarray(system.rho(q, system.real)) for q in sol.q[::40]])
+    assert np.max(np.abs(rho)) > 10.0
+    assert np.max(np.abs(sol.energy_residual)) <= 1e-8 * scale
+    assert np.all(np.diff(np.asarray(sol.lyapunov)) <= 1e-10)
+    assert float(sol.lyapunov[-1]) < 0.5 * float(sol.lyapunov[0])
