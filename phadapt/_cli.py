@@ -9,7 +9,11 @@ import importlib
 import sys
 
 #: Modules that register a subcommand, in the order shown by ``phadapt --help``.
-COMMANDS = ("phadapt._reproduce_cli", "phadapt._montecarlo_cli")
+COMMANDS = (
+    "phadapt._reproduce_cli",
+    "phadapt._tuning_report",
+    "phadapt._montecarlo_cli",
+)
 
 
 class Parser(argparse.ArgumentParser):

@@ -1,12 +1,9 @@
 """Figures (matplotlib, headless-safe)."""
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg") if matplotlib.get_backend().lower() in ("", "agg") else None
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ._closed_loop import ClosedLoopSolution  # noqa: E402
+from ._closed_loop import ClosedLoopSolution
 
 
 def plot_tracking_errors(sol: ClosedLoopSolution, title: str, ax=None):

@@ -1,0 +1,42 @@
+"""Every notebook runs top to bottom (small sizes via PHADAPT_NOTEBOOK_SMALL=1)."""
+
+import pathlib
+import time
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = sorted((pathlib.Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
+
+
+def test_all_five_notebooks_exist():
+    names = [p.stem for p in NOTEBOOKS]
+    assert names == [
+        "01_quickstart",
+        "02_reproduce_paper",
+        "03_monte_carlo",
+        "04_gain_tuning",
+        "05_your_own_robot",
+    ]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(path, monkeypatch, tmp_path):
+    monkeypatch.setenv("PHADAPT_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "agg")
+    notebook = nbformat.read(path, as_version=4)
+    assert notebook.cells[0].cell_type == "markdown"
+    assert notebook.cells[0].source.startswith("# ")
+    assert all(not c.get("outputs") for c in notebook.cells if c.cell_type == "code"), (
+        "commit notebooks without outputs"
+    )
+    start = time.perf_counter()
+    # A cell that raises makes execute() raise CellExecutionError: the test fails.
+    NotebookClient(
+        notebook,
+        timeout=900,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(tmp_path)}},
+    ).execute()
+    print(f"{path.stem}: {time.perf_counter() - start:.1f} s")
