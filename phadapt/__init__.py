@@ -15,6 +15,7 @@ from ._closed_loop import (
     solve as solve,
     vector_field as vector_field,
 )
+from ._compare import Comparison as Comparison, compare as compare
 from ._computed_torque import (
     ComputedTorque as ComputedTorque,
     PDPlusFeedforward as PDPlusFeedforward,
@@ -25,6 +26,12 @@ from ._controller import (
     NominalTracking as NominalTracking,
     regressor as regressor,
     tracking_input as tracking_input,
+)
+from ._excitation import (
+    Excitation as Excitation,
+    desired_excitation as desired_excitation,
+    excitation as excitation,
+    solution_excitation as solution_excitation,
 )
 from ._gains import Gains as Gains
 from ._gradient_free import nelder_mead_tune as nelder_mead_tune

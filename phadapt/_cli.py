@@ -13,6 +13,7 @@ COMMANDS = (
     "phadapt._reproduce_cli",
     "phadapt._tuning_report",
     "phadapt._montecarlo_cli",
+    "phadapt._compare_cli",
 )
 
 

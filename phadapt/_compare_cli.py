@@ -1,0 +1,58 @@
+"""``phadapt compare``: the controllers on one shared Monte Carlo set, table and figure."""
+
+import time
+
+from ._cli import positive, positive_int
+
+
+def add_parser(sub) -> None:
+    from ._compare import CONTROLLERS
+
+    cmp = sub.add_parser(
+        "compare",
+        help="run nominal, PH adaptive, Slotine-Li, computed torque and PD+ on one "
+        "shared Monte Carlo set (the paper's 2R case by default)",
+    )
+    cmp.add_argument("--out", required=True, help="output folder")
+    cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), default="planar_2r")
+    cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
+    cmp.add_argument("--seed", type=int, default=0)
+    cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
+    cmp.add_argument("--num-save", type=positive_int, default=401)
+    cmp.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
+    cmp.add_argument("--q0-spread", type=positive, default=0.5, metavar="RAD")
+    cmp.add_argument("--param-spread", type=float, default=0.2, metavar="FRACTION")
+    cmp.add_argument("--chunk", type=positive_int, default=64)
+    cmp.add_argument(
+        "--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS)
+    )
+    cmp.set_defaults(handler=run)
+
+
+def run(args) -> int:
+    from ._compare import compare, format_table, write_comparison
+    from ._models import planar_2r, vertical_2r
+    from ._montecarlo import UniformSampler
+
+    if not 0.0 <= args.param_spread < 1.0:
+        raise ValueError(f"--param-spread must lie in [0, 1), got {args.param_spread}.")
+    start = time.perf_counter()
+    system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    comparison = compare(
+        system,
+        controllers=tuple(args.controllers),
+        n=args.n,
+        seed=args.seed,
+        sampler=UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread),
+        t1=args.t1,
+        num_save=args.num_save,
+        settle_tol=args.settle_tol,
+        chunk=args.chunk,
+    )
+    write_comparison(comparison, args.out)
+    print(format_table(comparison))
+    print(
+        f"wrote {args.out}/compare.json compare.md compare.png "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0
