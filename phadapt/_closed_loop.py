@@ -4,8 +4,10 @@ import enum
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
+import jax.tree_util as jtu
 import numpy as np
 
 from ._controller import AbstractController
@@ -185,6 +187,68 @@ def _status_code(result, ys) -> Int[Array, ""]:
     ).astype(jnp.int32)
 
 
+def _combine(y0, coeffs, ks):
+    """``y0 + sum_j coeffs[j] ks[j]``, skipping zero coefficients (unrolled at trace time)."""
+    pairs = [(float(a), k) for a, k in zip(coeffs, ks, strict=False) if a != 0]
+
+    def leaf(y, *k_leaves):
+        for (a, _), k in zip(pairs, k_leaves, strict=True):
+            y = y + a * k
+        return y
+
+    return jtu.tree_map(leaf, y0, *[k for _, k in pairs])
+
+
+class _UnrolledERK:
+    """Explicit Runge-Kutta step with its stages unrolled in Python.
+
+    diffrax runs the stages of an ERK step in an inner ``while_loop`` over a stage
+    buffer; under ``vmap`` on CPU that bookkeeping cost ~1.5 us per member and step for
+    Tsit5, more than the closed loop's own right-hand side (benchmarks/README.md).
+    Same tableau, FSAL, error estimate and dense output (``k`` stacked by stage), so
+    the solution is the solver's own to rounding.
+    """
+
+    def init(self, terms, t0, t1, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        tableau = self.tableau
+        control = terms.contr(t0, t1)
+        f0 = jax.lax.cond(
+            eqxi.unvmap_any(made_jump),
+            lambda: terms.vf(t0, y0, args),
+            lambda: solver_state,
+        )
+        ks = [terms.prod(f0, control)]
+        y_stage, f_stage = y0, f0
+        for a_row, c in zip(tableau.a_lower, tableau.c, strict=True):
+            y_stage = _combine(y0, a_row, ks)
+            f_stage = terms.vf(t0 + float(c) * (t1 - t0), y_stage, args)
+            ks.append(terms.prod(f_stage, control))
+        y1 = y_stage if tableau.ssal else _combine(y0, tableau.b_sol, ks)
+        y_error = _combine(jtu.tree_map(jnp.zeros_like, y0), tableau.b_error, ks)
+        dense_info = dict(y0=y0, y1=y1, k=jtu.tree_map(lambda *k: jnp.stack(k), *ks))
+        return y1, y_error, dense_info, f_stage, diffrax.RESULTS.successful
+
+
+class _UnrolledTsit5(_UnrolledERK, diffrax.Tsit5):
+    pass
+
+
+class _UnrolledDopri5(_UnrolledERK, diffrax.Dopri5):
+    pass
+
+
+_UNROLLED = {diffrax.Tsit5: _UnrolledTsit5, diffrax.Dopri5: _UnrolledDopri5}
+
+
+def _fast_solver(solver: diffrax.AbstractSolver) -> diffrax.AbstractSolver:
+    """The unrolled twin of an FSAL ERK solver (Tsit5, Dopri5); others as they are."""
+    unrolled = _UNROLLED.get(type(solver))
+    return solver if unrolled is None else unrolled()
+
+
 def solve(
     system: MechanicalSystem,
     controller: AbstractController,
@@ -200,7 +264,7 @@ def solve(
     layout = _layout(system, controller)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
-        solver,
+        _fast_solver(solver),
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
