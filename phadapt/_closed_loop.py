@@ -12,7 +12,7 @@ import numpy as np
 
 from ._controller import AbstractController
 from ._custom_types import Array, Float, Int, ScalarLike, Vector
-from ._system import MechanicalSystem, _is_concrete
+from ._system import MechanicalSystem, _is_concrete, matvec
 
 #: Integrals accumulated inside the ODE: int ||qbar||^2, int ||ybar||^2, int ||u||^2.
 NUM_INTEGRALS = 3
@@ -68,7 +68,7 @@ def _rates(t, x, system: MechanicalSystem, controller: AbstractController):
     u, zhat_dot = controller.control(system, t, q, qdot, _zhat_or_zeros(system, zhat))
     pdot = (
         -system.hamiltonian_gradient_q(q, qdot, theta)
-        - system.damping_matrix(q, qdot, theta) @ qdot
+        - matvec(system.damping_matrix(q, qdot, theta), qdot)
         + u
     )
     qd, qd1, _ = controller.trajectory.derivatives(t)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from ._custom_types import ParamVector, Regressor, Scalar, ScalarLike, Vector
 from ._gains import Gains
-from ._system import MechanicalSystem, check_affine
+from ._system import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
 from ._trajectory import AbstractTrajectory, as_trajectory
 
 
@@ -39,16 +39,21 @@ def tracking_input(
         return system.mass_matrix(q_, params)
 
     mass, mass_rate_along_qd1 = jax.jvp(mass_of, (q,), (qd1,))
-    grad_kinetic_qd1 = jax.grad(lambda q_: qd1 @ mass_of(q_) @ qd1)(q)
+    grad_kinetic_qd1 = jax.grad(lambda q_: quadratic(qd1, mass_of(q_), qd1))(q)
     coriolis_like = (
         -0.5 * grad_kinetic_qd1
-        + 0.5 * mass_rate_along_qd1 @ qd1
-        + 0.5 * mass_rate_along_qd1 @ y
-        + system.damping(q, y, params) @ qd1
+        + 0.5 * matvec(mass_rate_along_qd1, qd1 + y)
+        + matvec(system.damping(q, y, params), qd1)
     )
     qbar = q - qd
     ybar = y - qd1
-    return mass @ qd2 + coriolis_like + system.rho(q, theta) - gains.kp @ qbar - gains.kd @ ybar
+    return (
+        matvec(mass, qd2)
+        + coriolis_like
+        + system.rho(q, theta)
+        - matvec(gains.kp, qbar)
+        - matvec(gains.kd, ybar)
+    )
 
 
 def regressor(
@@ -100,11 +105,11 @@ class AbstractController(eqx.Module):
         """
         qd, qd1, _ = self.trajectory.derivatives(t)
         mass = system.mass(q, system.real)
-        pbar = p - mass @ qd1
+        pbar = p - matvec(mass, qd1)
         qbar = q - qd
         return (
-            0.5 * pbar @ jnp.linalg.solve(mass, pbar)
-            + 0.5 * qbar @ self.gains.kp @ qbar
+            0.5 * pbar @ solve_spd(mass, pbar)
+            + 0.5 * quadratic(qbar, self.gains.kp, qbar)
             + self.adaptation_energy(system, zhat)
         )
 
@@ -190,7 +195,7 @@ class AdaptivePH(AbstractController):
         u, pullback = jax.vjp(exact_input, system.nominal + zhat)
         ybar = y - self.trajectory.derivatives(t)[1]
         (regressor_t_ybar,) = pullback(ybar)
-        return u, -self.gains.ka @ regressor_t_ybar
+        return u, -matvec(self.gains.ka, regressor_t_ybar)
 
     def adaptation_energy(self, system, zhat):
         zbar = zhat - system.parameter_error

@@ -29,6 +29,47 @@ def _zero_damping(q, qdot, params):
     return jnp.zeros((q.shape[0], q.shape[0]), q.dtype)
 
 
+def matvec(a: Matrix, x: Vector) -> Vector:
+    """``a @ x`` as a multiply and a sum: under ``vmap`` XLA fuses it with its
+    neighbours, where a batched ``dot_general`` of a tiny matrix is a separate kernel."""
+    return jnp.sum(a * x, axis=-1)
+
+
+def quadratic(x: Vector, a: Matrix, y: Vector) -> Scalar:
+    """``x^T a y`` (fusible, see `matvec`)."""
+    return jnp.sum(x[:, None] * a * y[None, :])
+
+
+#: Up to this size, `solve_spd` eliminates in unrolled scalar operations.
+SMALL_SOLVE = 4
+
+
+def solve_spd(a: Matrix, b: Vector) -> Vector:
+    """``a^{-1} b`` for a symmetric positive definite ``a`` (a mass matrix).
+
+    For ``k <= SMALL_SOLVE`` an unrolled ``L D L^T`` elimination (no pivoting needed for
+    SPD, no square roots): elementwise operations that fuse under ``vmap``, where LAPACK
+    would be called once per batch member. Larger ``k`` uses ``jnp.linalg.solve``.
+    """
+    k = a.shape[0]
+    if k > SMALL_SOLVE:
+        return jnp.linalg.solve(a, b)
+    low = [[None] * k for _ in range(k)]
+    diag = [None] * k
+    for j in range(k):
+        diag[j] = a[j, j] - sum((low[j][m] ** 2 * diag[m] for m in range(j)), 0.0)
+        for i in range(j + 1, k):
+            off = a[i, j] - sum((low[i][m] * low[j][m] * diag[m] for m in range(j)), 0.0)
+            low[i][j] = off / diag[j]
+    z = [None] * k
+    for i in range(k):
+        z[i] = b[i] - sum((low[i][m] * z[m] for m in range(i)), 0.0)
+    x = [None] * k
+    for i in reversed(range(k)):
+        x[i] = z[i] / diag[i] - sum((low[m][i] * x[m] for m in range(i + 1, k)), 0.0)
+    return jnp.stack(x)
+
+
 def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
@@ -141,11 +182,11 @@ class MechanicalSystem(eqx.Module):
         """``H(q, p) = 1/2 p^T M(q)^{-1} p + V(q)``."""
         params = self.params(theta)
         mass = self.mass_matrix(q, params)
-        return 0.5 * p @ jnp.linalg.solve(mass, p) + self.potential(q, params)
+        return 0.5 * p @ solve_spd(mass, p) + self.potential(q, params)
 
     def velocity(self, q: Vector, p: Vector, theta: ParamVector) -> Vector:
         """``q' = dH/dp = M(q)^{-1} p``."""
-        return jnp.linalg.solve(self.mass(q, theta), p)
+        return solve_spd(self.mass(q, theta), p)
 
     def hamiltonian_gradient_q(self, q: Vector, qdot: Vector, theta: ParamVector) -> Vector:
         """``dH/dq`` at momentum ``p = M(q) q'``.
@@ -157,7 +198,7 @@ class MechanicalSystem(eqx.Module):
         params = self.params(theta)
 
         def kinetic_at_fixed_velocity(q_):
-            return 0.5 * qdot @ self.mass_matrix(q_, params) @ qdot
+            return 0.5 * quadratic(qdot, self.mass_matrix(q_, params), qdot)
 
         return self.rho(q, theta) - jax.grad(kinetic_at_fixed_velocity)(q)
 
@@ -166,7 +207,7 @@ class MechanicalSystem(eqx.Module):
         qdot = self.velocity(q, p, theta)
         pdot = (
             -self.hamiltonian_gradient_q(q, qdot, theta)
-            - self.damping_matrix(q, qdot, theta) @ qdot
+            - matvec(self.damping_matrix(q, qdot, theta), qdot)
             + u
         )
         return qdot, pdot
