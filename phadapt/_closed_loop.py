@@ -90,6 +90,19 @@ def lyapunov(t, x, system: MechanicalSystem, controller: AbstractController):
     return controller.lyapunov(system, t, q, p, _zhat_or_zeros(system, zhat))
 
 
+def _smallest_eigenvalue(sym: Float[Array, "k k"]) -> Float[Array, ""]:
+    """``lambda_min`` of a symmetric matrix; closed form for ``k <= 2`` (LAPACK is
+    called once per batch member and saved time otherwise)."""
+    k = sym.shape[0]
+    if k == 1:
+        return sym[0, 0]
+    if k == 2:
+        mean = 0.5 * (sym[0, 0] + sym[1, 1])
+        half_gap = 0.5 * (sym[0, 0] - sym[1, 1])
+        return mean - jnp.sqrt(half_gap**2 + sym[0, 1] ** 2)
+    return jnp.linalg.eigvalsh(sym)[0]
+
+
 class Observation(eqx.Module):
     qbar: Vector
     ybar: Vector
@@ -127,7 +140,7 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
         lyapunov=value,
         lyapunov_rate=rate,
         dissipation=ybar @ sym @ ybar,
-        lambda_min=jnp.linalg.eigvalsh(sym)[0],
+        lambda_min=_smallest_eigenvalue(sym),
     )
 
 

@@ -199,4 +199,6 @@ class AdaptivePH(AbstractController):
 
     def adaptation_energy(self, system, zhat):
         zbar = zhat - system.parameter_error
-        return 0.5 * zbar @ jnp.linalg.solve(self.gains.ka, zbar)
+        # Ka^{-1} depends on the gains only: under vmap it is formed once, not solved
+        # per batch member and saved time.
+        return 0.5 * quadratic(zbar, jnp.linalg.inv(self.gains.ka), zbar)
