@@ -262,6 +262,7 @@ def format_table(comparison: Comparison, markdown: bool = False) -> str:
         for r in comparison.rows()
     ]
     if markdown:
+        head = [h.replace("|", "\\|") for h in head]
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in body])
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body, strict=True)]

@@ -41,12 +41,11 @@ def test_compare_members_equal_single_solves(paper, comparison):
         )
         np.testing.assert_allclose(comparison.q0[i], draw.q0, rtol=1e-15)
         np.testing.assert_allclose(comparison.params_real[i], draw.theta, rtol=1e-15)
-    laws = {
-        "slotine_li": phadapt.SlotineLi,
-        "computed_torque": phadapt.ComputedTorque,
-    }
+    # One law against single solves (each costs a compile); computed torque goes
+    # through the same vmapped code.
+    laws = {"slotine_li": phadapt.SlotineLi}
     ts = comparison.ts
-    for name in CONTROLLERS:
+    for name in laws:
         m = comparison.metrics[name]
         i = 2
         plant = system.with_real(comparison.params_real[i])

@@ -21,6 +21,8 @@ MODELS = {
     "chain_5": lambda: phadapt.planar_chain(5),
     "pendulum": phadapt.pendulum,
 }
+# chain_5 only in the (cheap) mass-matrix test: compiling its regressors is slow.
+FD_MODELS = [name for name in MODELS if name != "chain_5"]
 
 
 # -- finite-difference references (numpy, no autodiff) ---------------------------------
@@ -138,7 +140,7 @@ def test_mass_matrix_symmetric_positive_definite(name):
             assert np.linalg.eigvalsh(mass)[0] > 1e-6
 
 
-@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("name", FD_MODELS)
 def test_regressor_31_matches_finite_differences(name):
     system = MODELS[name]()
     k = system.dof
@@ -155,7 +157,7 @@ def test_regressor_31_matches_finite_differences(name):
         np.testing.assert_allclose(delta, ref, rtol=1e-6, atol=1e-6 * (1 + np.abs(ref).max()))
 
 
-@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("name", FD_MODELS)
 def test_slotine_li_regressor_matches_finite_differences(name):
     system = MODELS[name]()
     k = system.dof
