@@ -228,16 +228,15 @@ class _UnrolledERK:
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         tableau = self.tableau
         control = terms.contr(t0, t1)
-        f0 = jax.lax.cond(
-            eqxi.unvmap_any(made_jump),
-            lambda: terms.vf(t0, y0, args),
-            lambda: solver_state,
-        )
+        # Trace the vector field once and call it per stage (the stages still compile
+        # into one fused program; tracing it per stage would multiply the trace time).
+        vf = jax.jit(lambda t, y: terms.vf(t, y, args))
+        f0 = jax.lax.cond(eqxi.unvmap_any(made_jump), lambda: vf(t0, y0), lambda: solver_state)
         ks = [terms.prod(f0, control)]
         y_stage, f_stage = y0, f0
         for a_row, c in zip(tableau.a_lower, tableau.c, strict=True):
             y_stage = _combine(y0, a_row, ks)
-            f_stage = terms.vf(t0 + float(c) * (t1 - t0), y_stage, args)
+            f_stage = vf(t0 + float(c) * (t1 - t0), y_stage)
             ks.append(terms.prod(f_stage, control))
         y1 = y_stage if tableau.ssal else _combine(y0, tableau.b_sol, ks)
         y_error = _combine(jtu.tree_map(jnp.zeros_like, y0), tableau.b_error, ks)
