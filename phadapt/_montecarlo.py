@@ -350,20 +350,31 @@ def _padded(indices: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([indices, pad])
 
 
+def _host_part(out, count: int):
+    """Bring one chunk's output to the host, dropping the padding; ``qbar_norm`` as float32."""
+    out = jax.tree_util.tree_map(lambda x: x[:count], _to_host(out))
+    if isinstance(out, Metrics):
+        out = eqx.tree_at(lambda m: m.qbar_norm, out, out.qbar_norm.astype(np.float32))
+    return out
+
+
 def _run_chunks(dynamic, static, indices, chunk, mesh, full, progress):
+    """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
+    one is copied to the host, so host work overlaps the solve."""
     from tqdm.auto import tqdm
 
-    outputs = []
+    outputs, pending = [], None
     with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
         for start in range(0, len(indices), chunk):
             part = indices[start : start + chunk]
-            out = _chunk_jit(
-                dynamic, static, _global_indices(_padded(part, chunk), mesh), mesh, full
-            )
-            count = len(part)
-            out = jax.tree_util.tree_map(lambda x: x[:count], _to_host(out))  # noqa: B023
-            outputs.append(out)
-            bar.update(len(part))
+            batch = _global_indices(_padded(part, chunk), mesh)
+            out = _chunk_jit(dynamic, static, batch, mesh, full)
+            if pending is not None:
+                outputs.append(_host_part(*pending))
+                bar.update(pending[1])
+            pending = (out, len(part))
+        outputs.append(_host_part(*pending))
+        bar.update(pending[1])
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outputs)
 
 
@@ -451,11 +462,11 @@ def monte_carlo(
     size = _chunk_size(chunk, n, mesh.size)
     args = (system, controller, sampler, key, jnp.asarray(ts), options, jnp.asarray(settle_tol))
     dynamic, static = eqx.partition(args, eqx.is_array)
-    metrics = _run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress)
-    wall = time.perf_counter() - start
     keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
     if keep.size and (keep.min() < 0 or keep.max() >= n):
         raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
+    metrics = _run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress)
+    wall = time.perf_counter() - start
     sols = None
     if keep.size:
         tsize = _chunk_size(keep.size, keep.size, mesh.size)
@@ -477,7 +488,6 @@ def monte_carlo(
 
 def _result(metrics: Metrics, ts, keep, sols, system, settle_tol, info) -> MonteCarloResult:
     fields = {name: np.asarray(getattr(metrics, name)) for name in Metrics.__dataclass_fields__}
-    fields["qbar_norm"] = fields["qbar_norm"].astype(np.float32)
     return MonteCarloResult(
         ts=np.asarray(ts),
         trajectory_indices=keep,

@@ -71,29 +71,39 @@ def plot_estimates(result: MonteCarloResult, nominal=None, max_points: int = 500
 
 
 def plot_sweep(sweeps: dict[str, SweepResult]):
-    """Sec. V: settling time and ``int ||qbar||^2`` against ``||qbar(0)||`` (median and
-    5-95 % over the directions), one line per sweep."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+    """Sec. V: settling time, ``int ||qbar||^2`` and ``||qbar(t1)||`` against
+    ``||qbar(0)||`` (median and 5-95 % over the directions), one line per sweep.
+    Members not settled by ``t1`` are drawn at ``t1``."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8), constrained_layout=True)
+    first = next(iter(sweeps.values())).result
+    t1, tol = float(first.ts[-1]), first.settle_tol
     for label, sweep in sweeps.items():
-        for ax, name in zip(axes, ("settling_time", "ise"), strict=True):
-            low, mid, high = sweep.stats[name].T
+        for ax, name in zip(axes, ("settling_time", "ise", "qbar_final_norm"), strict=True):
+            low, mid, high = np.minimum(
+                sweep.stats[name], t1 if name == "settling_time" else np.inf
+            ).T
             (line,) = ax.plot(sweep.radii, mid, "o-", label=label)
             ax.fill_between(sweep.radii, low, high, color=line.get_color(), alpha=0.2, lw=0)
-    tol = next(iter(sweeps.values())).result.settle_tol
+    axes[0].axhline(t1, color="0.4", ls=":", lw=1, label=f"not settled by t1 = {t1:g} s")
+    xlabel = r"$\|\bar q(0)\|$ [rad]"
     axes[0].set(
-        xlabel=r"$\|\bar q(0)\|$ [rad]",
-        ylabel="settling time [s]",
-        title=f"Settling time (tol {tol:g} rad)",
+        xlabel=xlabel, ylabel="settling time [s]", title=f"Settling time (tol {tol:g} rad)"
     )
     axes[1].set(
-        xlabel=r"$\|\bar q(0)\|$ [rad]",
+        xlabel=xlabel,
         ylabel=r"$\int \|\bar q\|^2 dt$",
         title="Integral squared error",
         yscale="log",
     )
+    axes[2].set(
+        xlabel=xlabel,
+        ylabel=r"$\|\bar q(t_1)\|$ [rad]",
+        title=f"Error left at t1 = {t1:g} s",
+        yscale="log",
+    )
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=8)
     return fig
 
 

@@ -81,7 +81,7 @@ def _per_radius(result: MonteCarloResult, num_radii: int, name: str) -> np.ndarr
 def initial_error_sweep(
     system: MechanicalSystem,
     controller: AbstractController,
-    radii=(0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0),
+    radii=(0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0),
     num_directions: int = 16,
     *,
     velocity: str = "p",
