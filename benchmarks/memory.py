@@ -1,0 +1,73 @@
+# ruff: noqa: E402
+"""Peak memory of a chunked Monte Carlo of the paper's case, in a fresh process.
+
+    python benchmarks/memory.py --n 100000 --chunk 1024
+
+Prints one JSON line: the peak resident set size (``ru_maxrss``, which includes the
+Python + XLA runtime itself) and the resident size right after importing phadapt and
+compiling nothing, so the difference is what the batch costs. Same setup as run.py.
+"""
+
+import os
+
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count()}"
+    ).strip()
+
+import argparse
+import json
+import resource
+import time
+
+
+def rss_gib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=100_000)
+    parser.add_argument("--chunk", type=int, default=1024)
+    args = parser.parse_args(argv)
+    import phadapt
+    from phadapt import _montecarlo as mc
+
+    system = phadapt.planar_2r()
+    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+    baseline = rss_gib()
+    start = time.perf_counter()
+    result = mc.monte_carlo(
+        system,
+        controller,
+        args.n,
+        t1=40.0,
+        num_save=41,
+        options=mc.solver_options(rtol=1e-6, atol=1e-8),
+        chunk=args.chunk,
+        progress=False,
+    )
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
+    print(
+        json.dumps(
+            {
+                "n": args.n,
+                "chunk": args.chunk,
+                "peak_rss_gib": peak,
+                "baseline_rss_gib": baseline,
+                "wall_s": wall,
+                "per_trajectory_s": wall / args.n,
+                "all_succeeded": bool(result.succeeded.all()),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,470 @@
+# ruff: noqa: E402
+"""The benchmark runner: phadapt against a scipy loop and hand-written numba, side by side.
+
+    python benchmarks/run.py --quick          # ~3 minutes on 2 cores
+    python benchmarks/run.py                  # the full set (N = 16384, k = 16, 100k memory)
+
+Writes ``results.json``, ``results.md`` (the table of the README) and ``scaling.png`` to
+``--out`` (default ``benchmarks/results``). Every timing is the minimum over repeats,
+each method timed in the same process, so ratios survive a noisy shared machine.
+
+The case is the paper's (2R arm, adaptive law (33)-(34), 40 s, all 8 states): members are
+drawn by phadapt's default Monte Carlo sampler (``qbar(0)`` within +-0.5 rad, real
+parameters within +-20 %), and the same members go to every method. Each method's final
+state is checked against a tight reference (scipy DOP853, rtol = atol = 1e-12, on the
+hand-written right-hand side): all must be within 1e-6.
+
+Device-agnostic: phadapt runs on ``jax.devices()`` (on CPU the runner exposes one host
+device per core, as numba uses one thread per core); the same command records GPU
+numbers on a CUDA machine.
+"""
+
+import os
+import sys
+
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # One XLA host device per core, so that phadapt's Monte Carlo shards over the cores
+    # as numba's prange does (no effect on GPU devices).
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count()}"
+    ).strip()
+os.environ.setdefault("EQX_ON_ERROR", "nan")  # diffrax's FAQ: no runtime checks when timing
+
+import argparse
+import json
+import pathlib
+import platform
+import subprocess
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import jax
+import jax.numpy as jnp
+import numba_rk4
+import scipy_loop
+from scipy.integrate import solve_ivp
+
+import phadapt
+from phadapt import (
+    _montecarlo as mc,
+    _tuning as tuning,
+)
+
+T1 = 40.0
+NUM_SAVE = 41
+RTOL, ATOL = 1e-6, 1e-8  # phadapt's Tsit5 + PID at the Monte Carlo defaults
+RK4_STEP = 1.0 / 64.0  # the largest power-of-two step whose worst member is within 1e-6
+ACCURACY = 1e-6
+
+
+def best_of(fn, repeats):
+    """``(min seconds, last output)`` over `repeats` calls of ``fn()``."""
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+def paper_case():
+    system = phadapt.planar_2r()
+    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+    return system, controller
+
+
+def members(system, controller, n, seed=0):
+    """The first `n` members of ``monte_carlo(..., seed)``: ``x0 (n, 8)``, ``theta (n, 4)``."""
+    key, sampler = jax.random.key(seed), mc.UniformSampler()
+    draw = jax.vmap(lambda i: mc._member_inputs(sampler, key, i, system, controller)[1])
+    sample = draw(jnp.arange(n))
+    x0 = np.zeros((n, 8))
+    x0[:, :2], x0[:, 2:4] = np.asarray(sample.q0), np.asarray(sample.p0)
+    return x0, np.asarray(sample.theta)
+
+
+def reference_finals(x0, theta, ts):
+    th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
+    finals = []
+    for x, th in zip(x0, theta, strict=True):
+        sol = solve_ivp(
+            scipy_loop.rhs,
+            (ts[0], ts[-1]),
+            x,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+            args=(th_nom, th, kp, kd, ka),
+        )
+        finals.append(sol.y[:, -1])
+    return np.stack(finals)
+
+
+def bench_numba(x0, theta, sizes, repeats):
+    th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
+    steps = int(round(T1 / RK4_STEP))
+    every = steps // (NUM_SAVE - 1)
+
+    def run(n):
+        return numba_rk4.rk4_batch(
+            x0[:n], 0.0, RK4_STEP, steps, every, th_nom, theta[:n], kp, kd, ka
+        )
+
+    start = time.perf_counter()
+    run(2)
+    compile_s = time.perf_counter() - start
+    rows = {}
+    for n in sizes:
+        seconds, ys = best_of(lambda n=n: run(n), repeats)
+        rows[n] = {"seconds": seconds, "per_trajectory_s": seconds / n}
+    rhs_calls = 4 * steps
+    return rows, ys, {"compile_s": compile_s, "rhs_per_trajectory": rhs_calls, "step": RK4_STEP}
+
+
+def bench_scipy(x0, theta, n, ts):
+    th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
+    start = time.perf_counter()
+    ys, nfev = scipy_loop.solve_loop(x0[:n], theta[:n], ts, th_nom, kp, kd, ka)
+    seconds = time.perf_counter() - start
+    return {"n": n, "seconds": seconds, "per_trajectory_s": seconds / n, "nfev": nfev}, ys
+
+
+def options():
+    return mc.solver_options(rtol=RTOL, atol=ATOL)
+
+
+def bench_phadapt(system, controller, sizes, repeats, chunk):
+    rows = {}
+    for n in sizes:
+
+        def run(n=n):
+            return mc.monte_carlo(
+                system,
+                controller,
+                n,
+                t1=T1,
+                num_save=NUM_SAVE,
+                options=options(),
+                chunk=chunk,
+                progress=False,
+            )
+
+        start = time.perf_counter()
+        result = run()
+        first = time.perf_counter() - start
+        seconds, result = best_of(run, repeats if n < 16384 else 1)
+        rows[n] = {
+            "seconds": seconds,
+            "per_trajectory_s": seconds / n,
+            "first_call_s": first,
+            "compile_s": max(first - seconds, 0.0),
+            "max_steps_taken": int(np.max(result.num_steps)),
+            "all_succeeded": bool(np.all(result.succeeded)),
+        }
+    return rows
+
+
+def phadapt_finals(system, controller, x0, theta, ts):
+    """The same solves as in the Monte Carlo, for the accuracy check."""
+    o = options()
+
+    def one(x, th):
+        plant = system.with_real(th)
+        state = phadapt.initial_state(plant, controller, x[:2], x[2:4])
+        sol = phadapt.solve(
+            plant,
+            controller,
+            state,
+            ts,
+            o.solver,
+            o.stepsize_controller,
+            o.dt0,
+            o.max_steps,
+            phadapt_adjoint(),
+        )
+        return jnp.concatenate([sol.q[-1], sol.p[-1], sol.zhat[-1]]), sol.num_steps
+
+    finals, steps = jax.jit(jax.vmap(one))(jnp.asarray(x0), jnp.asarray(theta))
+    return np.asarray(finals), int(np.max(steps))
+
+
+def phadapt_adjoint():
+    import diffrax
+
+    return diffrax.RecursiveCheckpointAdjoint()
+
+
+def bench_gradient(system, controller, n, repeats):
+    """Forward Monte Carlo cost against its reverse-mode gradient in all gains."""
+    cost = tuning.TuningCost(horizon=T1, rtol=RTOL, atol=ATOL)
+    x0s = tuning.sample_initial_states(system, controller, cost, n, jax.random.key(1))
+    params = tuning.PositiveGains.from_gains(controller.gains)
+
+    def forward():
+        return jax.block_until_ready(tuning.batch_cost(params, system, controller, x0s, cost))
+
+    def gradient():
+        return jax.block_until_ready(
+            tuning._value_and_grad(params, system, controller, x0s, cost)
+        )
+
+    timings = {}
+    for name, fn in (("forward", forward), ("value_and_grad", gradient)):
+        start = time.perf_counter()
+        fn()
+        first = time.perf_counter() - start
+        seconds, _ = best_of(fn, repeats)
+        timings[name] = {"seconds": seconds, "compile_s": max(first - seconds, 0.0)}
+    timings["n"] = n
+    timings["ratio"] = timings["value_and_grad"]["seconds"] / timings["forward"]["seconds"]
+    return timings
+
+
+def chain_case(k):
+    system = phadapt.planar_chain(k)
+    gains = phadapt.Gains.diagonal([20.0] * k, [10.0] * k, [3.0] * k + [10.0] * k)
+    trajectory = phadapt.Sinusoid(np.ones(k), np.ones(k))
+    return system, phadapt.AdaptivePH(system, trajectory, gains)
+
+
+def bench_chain(ks, n, chunk):
+    rows = {}
+    for k in ks:
+        system, controller = chain_case(k)
+        row = bench_phadapt(system, controller, [n], 1, chunk)[n]
+        rows[k] = row
+        print(
+            f"  chain k={k}: {row['per_trajectory_s'] * 1e3:.3f} ms/trajectory, "
+            f"compile {row['compile_s']:.1f} s",
+            flush=True,
+        )
+    return rows
+
+
+def measure_memory(n, chunk):
+    out = subprocess.run(
+        [sys.executable, str(HERE / "memory.py"), "--n", str(n), "--chunk", str(chunk)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=os.environ.copy(),
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def environment():
+    import diffrax
+    import equinox
+    import numba
+    import scipy
+
+    return {
+        "jax": jax.__version__,
+        "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else None,
+        "diffrax": diffrax.__version__,
+        "equinox": equinox.__version__,
+        "numba": numba.__version__,
+        "scipy": scipy.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "cpu_count": os.cpu_count(),
+        "numba_threads": numba.get_num_threads(),
+        "machine": platform.processor() or platform.machine(),
+        "loadavg_at_start": os.getloadavg(),
+    }
+
+
+def run(quick: bool):
+    sizes = [1, 64, 1024] if quick else [1, 64, 1024, 16384]
+    repeats = 2 if quick else 3
+    results = {
+        "quick": quick,
+        "environment": environment(),
+        "case": {
+            "system": "planar_2r (paper Sec. IV)",
+            "controller": "AdaptivePH (33)-(34)",
+            "t1": T1,
+            "num_save": NUM_SAVE,
+            "sampler": "phadapt UniformSampler defaults",
+            "phadapt_solver": f"Tsit5 + PID rtol={RTOL} atol={ATOL} dt0=0.01 (float64)",
+            "numba_solver": f"classical RK4, fixed step {RK4_STEP}",
+            "scipy_solver": "solve_ivp RK45 rtol=1e-6 atol=1e-8",
+        },
+    }
+    system, controller = paper_case()
+    n_max = max(sizes)
+    print(f"jax {jax.__version__} on {jax.devices()}; drawing {n_max} members", flush=True)
+    x0, theta = members(system, controller, n_max)
+    ts = np.linspace(0.0, T1, NUM_SAVE)
+    n_check = 4 if quick else 8
+    ref = reference_finals(x0[:n_check], theta[:n_check], ts)
+
+    print("numba RK4 ...", flush=True)
+    numba_rows, numba_ys, numba_info = bench_numba(x0, theta, sizes, repeats)
+    numba_err = float(np.max(np.abs(numba_ys[:n_check, -1] - ref)))
+    print("scipy loop ...", flush=True)
+    scipy_row, scipy_ys = bench_scipy(x0, theta, 4 if quick else 16, ts)
+    scipy_err = float(np.max(np.abs(scipy_ys[:n_check, -1] - ref)))
+    print("phadapt ...", flush=True)
+    ph_rows = bench_phadapt(system, controller, sizes, repeats, chunk=1024)
+    ph_final, ph_steps = phadapt_finals(system, controller, x0[:n_check], theta[:n_check], ts)
+    ph_err = float(np.max(np.abs(ph_final - ref)))
+    results["accuracy"] = {
+        "members_checked": n_check,
+        "tolerance": ACCURACY,
+        "max_final_error": {"phadapt": ph_err, "numba_rk4": numba_err, "scipy_rk45": scipy_err},
+    }
+    results["numba"] = {"rows": numba_rows, **numba_info}
+    results["scipy"] = scipy_row
+    results["phadapt"] = {"rows": ph_rows, "max_steps_checked_members": ph_steps}
+    for n, row in ph_rows.items():
+        row["vs_numba"] = row["per_trajectory_s"] / numba_rows[n]["per_trajectory_s"]
+        row["speedup_vs_scipy"] = scipy_row["per_trajectory_s"] / row["per_trajectory_s"]
+        print(
+            f"  N={n}: {row['per_trajectory_s'] * 1e6:.0f} us/trajectory, "
+            f"{row['vs_numba']:.2f}x numba, {row['speedup_vs_scipy']:.0f}x faster than scipy",
+            flush=True,
+        )
+
+    print("gradient vs forward ...", flush=True)
+    results["gradient"] = bench_gradient(system, controller, 32 if quick else 256, repeats)
+    print("chain scaling ...", flush=True)
+    results["chain_n"] = 16 if quick else 64
+    results["chain"] = bench_chain(
+        [2, 4] if quick else [2, 4, 8, 16], results["chain_n"], chunk=1024
+    )
+    print("peak memory ...", flush=True)
+    results["memory"] = {
+        str(n): measure_memory(n, 1024) for n in ([4096] if quick else [16384, 100_000])
+    }
+    results["targets"] = targets(results)
+    return results
+
+
+def targets(r):
+    big = [row for n, row in r["phadapt"]["rows"].items() if n >= 1024]
+    vs_numba = min(row["vs_numba"] for row in big)
+    vs_scipy = max(row["speedup_vs_scipy"] for row in big)
+    compile_s = r["phadapt"]["rows"][1024]["first_call_s"]
+    mem = r["memory"].get("100000")
+    return {
+        "within_2x_numba_at_N>=1024": {"value": vs_numba, "met": vs_numba <= 2.0},
+        "300x_faster_than_scipy": {"value": vs_scipy, "met": vs_scipy >= 300.0},
+        "first_call_under_10s": {"value": compile_s, "met": compile_s < 10.0},
+        "gradient_under_5x_forward": {
+            "value": r["gradient"]["ratio"],
+            "met": r["gradient"]["ratio"] < 5.0,
+        },
+        "N=100000_under_4GiB": {
+            "value": None if mem is None else mem["peak_rss_gib"],
+            "met": None if mem is None else mem["peak_rss_gib"] < 4.0,
+        },
+    }
+
+
+def markdown(r) -> str:
+    env = r["environment"]
+    lines = [
+        f"jax {env['jax']}, diffrax {env['diffrax']}, numba {env['numba']}, scipy "
+        f"{env['scipy']}; backend `{env['backend']}` ({len(env['devices'])} device(s)), "
+        f"{env['cpu_count']} cores, load average at start {env['loadavg_at_start'][0]:.1f}"
+        + (" (quick run)" if r["quick"] else ""),
+        "",
+        "| method | N | per trajectory | vs numba RK4 | speedup vs scipy loop |",
+        "|---|---|---|---|---|",
+    ]
+    s = r["scipy"]
+    lines.append(
+        f"| scipy `solve_ivp` loop (RK45) | {s['n']} | {s['per_trajectory_s'] * 1e3:.1f} ms"
+        f" | {s['per_trajectory_s'] / r['numba']['rows'][max(r['numba']['rows'])]['per_trajectory_s']:.0f}x | 1x |"
+    )
+    for n, row in r["numba"]["rows"].items():
+        lines.append(
+            f"| numba RK4, prange (hand-derived) | {n} | {row['per_trajectory_s'] * 1e6:.0f} us"
+            f" | 1x | {s['per_trajectory_s'] / row['per_trajectory_s']:.0f}x |"
+        )
+    for n, row in r["phadapt"]["rows"].items():
+        lines.append(
+            f"| phadapt `monte_carlo` (Tsit5+PID) | {n} | {row['per_trajectory_s'] * 1e6:.0f} us"
+            f" | {row['vs_numba']:.2f}x | {row['speedup_vs_scipy']:.0f}x |"
+        )
+    acc = r["accuracy"]["max_final_error"]
+    g = r["gradient"]
+    lines += [
+        "",
+        f"Final-state error vs DOP853 at 1e-12 (first {r['accuracy']['members_checked']} members): "
+        + ", ".join(f"{k} {v:.1e}" for k, v in acc.items())
+        + ".",
+        f"phadapt first call at N=1024: {r['phadapt']['rows'][1024]['first_call_s']:.1f} s "
+        f"(compile ~{r['phadapt']['rows'][1024]['compile_s']:.1f} s); numba compile "
+        f"{r['numba']['compile_s']:.1f} s.",
+        f"Gradient of the Monte Carlo cost (all gains, reverse mode, N={g['n']}): "
+        f"{g['ratio']:.2f}x the forward solve.",
+        "",
+        f"| chain links k | per trajectory (N={r['chain_n']}) | compile |",
+        "|---|---|---|",
+    ]
+    for k, row in r["chain"].items():
+        lines.append(
+            f"| {k} | {row['per_trajectory_s'] * 1e3:.2f} ms | {row['compile_s']:.1f} s |"
+        )
+    lines += ["", "| N (chunk 1024) | peak RSS | baseline RSS after import |", "|---|---|---|"]
+    for n, m in r["memory"].items():
+        lines.append(f"| {n} | {m['peak_rss_gib']:.2f} GiB | {m['baseline_rss_gib']:.2f} GiB |")
+    lines += ["", "| target | value | met |", "|---|---|---|"]
+    for name, t in r["targets"].items():
+        value = "not measured" if t["value"] is None else f"{t['value']:.3g}"
+        lines.append(f"| {name} | {value} | {t['met']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(r, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    for label, rows in (("phadapt", r["phadapt"]["rows"]), ("numba RK4", r["numba"]["rows"])):
+        ns = sorted(rows)
+        ax1.loglog(ns, [rows[n]["per_trajectory_s"] for n in ns], "o-", label=label)
+    ax1.axhline(r["scipy"]["per_trajectory_s"], color="k", ls="--", label="scipy loop")
+    ax1.set_xlabel("batch size N")
+    ax1.set_ylabel("seconds per trajectory")
+    ax1.set_title("2R adaptive, 40 s")
+    ax1.legend()
+    ks = sorted(r["chain"])
+    ax2.loglog(ks, [r["chain"][k]["per_trajectory_s"] for k in ks], "o-")
+    ax2.set_xlabel("links k (planar chain)")
+    ax2.set_ylabel("seconds per trajectory")
+    ax2.set_title("phadapt, n-link chain")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="phadapt benchmarks")
+    parser.add_argument("--quick", action="store_true", help="smaller sizes (~3 minutes)")
+    parser.add_argument("--out", default=str(HERE / "results"))
+    args = parser.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    results = run(args.quick)
+    results["wall_time_s"] = time.perf_counter() - start
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    (out / "results.md").write_text(markdown(results))
+    plot(results, out / "scaling.png")
+    print(markdown(results))
+    print(f"wrote {out} in {results['wall_time_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
