@@ -118,7 +118,8 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
     """Everything derived from one state: errors, input, H (36) and its rate.
 
     ``lyapunov_rate`` is ``dH/dt`` along the vector field, by one JVP of H in the
-    direction ``(1, f(t, x))``; eq. (38) says it equals ``-dissipation``.
+    direction ``(1, f(t, x))``; eq. (38) says it equals ``-dissipation`` (the
+    controller's own certificate, `AbstractController.dissipation`).
     """
     layout = _layout(system, controller)
     xdot, u, qdot, zhat = _rates(t, x, system, controller)
@@ -139,7 +140,7 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
         estimates=controller.estimates(system, _zhat_or_zeros(system, zhat)),
         lyapunov=value,
         lyapunov_rate=rate,
-        dissipation=ybar @ sym @ ybar,
+        dissipation=controller.dissipation(system, t, q, qdot),
         lambda_min=_smallest_eigenvalue(sym),
     )
 
@@ -149,8 +150,9 @@ class ClosedLoopSolution(eqx.Module):
 
     - `q`, `p`, `zhat`: the state; `qbar = q - q_d`, `ybar = q' - q_d'`; `u` the input.
     - `estimates`: physical estimates ``nominal + zhat`` (columns: `parameter_names`).
-    - `lyapunov`: H of eq. (36); `dissipation`: ``ybar^T (D + Kd) ybar``.
-    - `energy_residual`: ``dH/dt + ybar^T (D + Kd) ybar`` pointwise, zero by eq. (38)
+    - `lyapunov`: the controller's Lyapunov function (H of eq. (36) for the PH laws);
+      `dissipation`: its claimed decay rate (``ybar^T (D + Kd) ybar``, eq. (38)).
+    - `energy_residual`: ``dH/dt + dissipation`` pointwise, zero by eq. (38)
       for the adaptive law (not for the nominal law, whose model is wrong).
     - `ise`, `ybar_l2_squared`, `control_effort`: running integrals of ``||qbar||^2``,
       ``||ybar||^2``, ``||u||^2``, accumulated inside the ODE (exact, not from samples).

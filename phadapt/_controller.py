@@ -94,6 +94,16 @@ class AbstractController(eqx.Module):
     def adaptation_energy(self, system: MechanicalSystem, zhat: ParamVector) -> Scalar:
         """The estimation term of the Lyapunov function (36), zero if non-adaptive."""
 
+    def dissipation(
+        self, system: MechanicalSystem, t: ScalarLike, q: Vector, y: Vector
+    ) -> Scalar:
+        """``-dH/dt`` as the certificate states it: ``ybar^T (D + Kd) ybar`` for the PH
+        laws, eq. (38), with the plant's real damping. Controllers with another
+        Lyapunov function override this together with `lyapunov`."""
+        ybar = y - self.trajectory.derivatives(t)[1]
+        total = system.damping_matrix(q, y, system.real) + self.gains.kd
+        return ybar @ (0.5 * (total + total.T)) @ ybar
+
     def lyapunov(
         self, system: MechanicalSystem, t: ScalarLike, q: Vector, p: Vector, zhat: ParamVector
     ) -> Scalar:

@@ -119,8 +119,8 @@ class SlotineLi(AbstractController):
     skew (`dissipation` returns the negated right-hand side). So ``V`` never increases,
     ``s``, ``qbar``, ``ybar`` are square integrable and, with bounded ``q_d, q_d', q_d''``,
     ``qbar, ybar -> 0`` (Barbalat). Parameter convergence needs ``Y`` persistently
-    exciting. Note that the solution's ``dissipation`` and ``energy_residual`` fields are
-    those of the PH balance (38), which this law does not satisfy; use `dissipation`.
+    exciting. In a `ClosedLoopSolution` of this law, ``lyapunov`` is ``V``,
+    ``dissipation`` is ``-dV/dt`` above and ``energy_residual`` their balance (zero).
     """
 
     trajectory: AbstractTrajectory

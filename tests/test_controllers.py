@@ -102,6 +102,9 @@ def test_slotine_li_converges_with_exact_parameters(exact):
     )
     assert float(jnp.max(diss)) > 1.0
     np.testing.assert_allclose(rate, -diss, rtol=0, atol=1e-9 * float(jnp.max(diss)))
+    # The solution carries the same certificate through the controller's hooks.
+    np.testing.assert_allclose(sol.dissipation, diss, rtol=1e-12, atol=1e-14)
+    assert float(jnp.max(jnp.abs(sol.energy_residual))) <= 1e-9 * float(jnp.max(diss))
 
 
 def test_slotine_li_exact_parameters_on_trajectory_stay_put(exact):
