@@ -1,0 +1,180 @@
+"""Shared-step, batch-last closed-loop solve of many members (one ``diffeqsolve``).
+
+``jax.vmap(phadapt.solve)`` runs one adaptive solve per member: under vmap every member
+keeps its own step size, error estimate and accept/reject masks, and the state is laid
+out member-first (``[N, n]``), so each state component is a strided column. Here the
+batch is one ODE whose state is ``[n, N]`` (batch last: each component contiguous over
+the members) and whose step is shared: the step-size controller takes the worst member's
+error (`worst_member_rms`), so no member is integrated less accurately than by its own
+controller at the same tolerances. Fixed steps (``ConstantStepSize``) work unchanged.
+Measured against the vmapped path in benchmarks/README.md.
+"""
+
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._closed_loop import (
+    ClosedLoopSolution,
+    Status,
+    _fast_solver,
+    _layout,
+    observe,
+    vector_field,
+)
+from ._controller import AbstractController
+from ._custom_types import Array, Float, Scalar
+from ._system import MechanicalSystem
+
+
+def worst_member_rms(scaled_error: Float[Array, "n N"]) -> Scalar:
+    """The largest per-member RMS norm of a batch-last scaled error ``[n, N]``.
+
+    Each member's own PID controller would use the RMS over its ``n`` components
+    (diffrax's default ``optx.rms_norm``); the shared step keeps the worst one <= 1.
+    """
+    return jnp.max(jnp.sqrt(jnp.mean(scaled_error**2, axis=0)))
+
+
+def shared_stepsize_controller(stepsize_controller):
+    """`stepsize_controller` with its norm replaced by `worst_member_rms` (PID only)."""
+    if isinstance(stepsize_controller, diffrax.PIDController):
+        return eqx.tree_at(lambda c: c.norm, stepsize_controller, worst_member_rms)
+    if isinstance(stepsize_controller, diffrax.ConstantStepSize | diffrax.StepTo):
+        return stepsize_controller
+    raise ValueError(
+        "The shared-step solve supports diffrax.PIDController, ConstantStepSize and "
+        f"StepTo, got {type(stepsize_controller).__name__}."
+    )
+
+
+class ClassicalRK4(diffrax.AbstractSolver):
+    """Classical 4th-order Runge-Kutta, fixed steps only (diffrax has no RK4); stages
+    unrolled. Linear interpolation between steps: save at step boundaries (``ts`` on
+    multiples of the step) for 4th-order saved states. The numba baseline's method."""
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def order(self, terms):
+        return 4
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        vf = jax.jit(lambda t, y: terms.vf_prod(t, y, args, terms.contr(t0, t1)))
+        half = 0.5 * (t1 - t0)
+        k1 = vf(t0, y0)
+        k2 = vf(t0 + half, y0 + 0.5 * k1)
+        k3 = vf(t0 + half, y0 + 0.5 * k2)
+        k4 = vf(t1, y0 + k3)
+        y1 = y0 + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+
+def _batch_vector_field(t, xs, args):
+    """``x' = f(t, x)`` for every member: state and parameters batch last ``[., N]``."""
+    system, controller, thetas = args
+
+    def member(x, theta):
+        return vector_field(t, x, (system.with_real(theta), controller))
+
+    return jax.vmap(member, in_axes=(-1, -1), out_axes=-1)(xs, thetas)
+
+
+def _member_solution(system, controller, theta, ts, xs, result, num_steps):
+    """One member's `ClosedLoopSolution` from its states ``xs [t, n]`` (as `solve` builds)."""
+    plant = system.with_real(theta)
+    layout = _layout(plant, controller)
+    obs = jax.vmap(lambda t, x: observe(t, x, plant, controller))(ts, xs)
+    q, p, zhat, integrals = jax.vmap(layout.split)(xs)
+    if layout.num_adaptive == 0:
+        zhat = jnp.zeros((ts.shape[0], plant.num_parameters), xs.dtype)
+    finite = jnp.all(jnp.isfinite(xs))
+    status = jnp.where(
+        result == diffrax.RESULTS.successful,
+        jnp.where(finite, Status.SUCCESS, Status.NON_FINITE),
+        jnp.where(
+            result == diffrax.RESULTS.max_steps_reached,
+            Status.MAX_STEPS_REACHED,
+            Status.SOLVER_FAILURE,
+        ),
+    ).astype(jnp.int32)
+    return ClosedLoopSolution(
+        ts=ts,
+        q=q,
+        p=p,
+        zhat=zhat,
+        qbar=obs.qbar,
+        ybar=obs.ybar,
+        u=obs.u,
+        estimates=obs.estimates,
+        lyapunov=obs.lyapunov,
+        dissipation=obs.dissipation,
+        energy_residual=obs.lyapunov_rate + obs.dissipation,
+        ise=integrals[:, 0],
+        ybar_l2_squared=integrals[:, 1],
+        control_effort=integrals[:, 2],
+        lambda_min=jnp.min(obs.lambda_min),
+        status=status,
+        num_steps=num_steps,
+        parameter_names=plant.parameter_names,
+    )
+
+
+def solve_batch(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    x0s: Float[Array, "N n"],
+    ts: Float[Array, " t"],
+    solver: diffrax.AbstractSolver,
+    stepsize_controller: diffrax.AbstractStepSizeController,
+    dt0,
+    max_steps: int,
+    adjoint: diffrax.AbstractAdjoint,
+    real_params: Float[Array, "N m"],
+) -> ClosedLoopSolution:
+    """Solve the closed loops of ``N`` members in one shared-step ``diffeqsolve``.
+
+    Member ``i`` is the plant ``system.with_real(real_params[i])`` from ``x0s[i]``;
+    arguments otherwise as `phadapt.solve`. The returned fields have the member first,
+    as ``jax.vmap(solve)`` gives them. `status` is per member: a failure of the shared
+    solve (max steps, step underflow) marks every member, a non-finite state only its
+    own; `num_steps` is the shared count of accepted steps.
+    """
+    x0s = jnp.asarray(x0s)
+    real_params = jnp.asarray(real_params, x0s.dtype)
+    if x0s.ndim != 2 or real_params.ndim != 2 or x0s.shape[0] != real_params.shape[0]:
+        raise ValueError(
+            "`x0s` must be [N, n] and `real_params` [N, m] with the same N, got "
+            f"{x0s.shape} and {real_params.shape}."
+        )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_batch_vector_field),
+        _fast_solver(solver),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=dt0,
+        y0=x0s.T,
+        args=(system, controller, real_params.T),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=shared_stepsize_controller(stepsize_controller),
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+    num_steps = jnp.asarray(sol.stats["num_accepted_steps"])
+    return jax.vmap(
+        lambda theta, xs: _member_solution(
+            system, controller, theta, ts, xs, sol.result, num_steps
+        ),
+        in_axes=(0, 2),
+    )(real_params, sol.ys)

@@ -1,0 +1,136 @@
+"""The shared-step, batch-last solve against per-member solves and finite differences."""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phadapt
+from phadapt._batched import ClassicalRK4, solve_batch
+
+T1 = 4.0
+TS = jnp.linspace(0.0, T1, 5)
+ADJOINT = diffrax.RecursiveCheckpointAdjoint()
+
+
+@pytest.fixture(scope="module")
+def case(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    rng = np.random.default_rng(3)
+    q0 = np.asarray(trajectory.derivatives(0.0)[0]) + rng.uniform(-0.5, 0.5, (3, 2))
+    p0 = rng.uniform(-0.3, 0.3, (3, 2))
+    thetas = np.asarray(system.real) * (1 + rng.uniform(-0.2, 0.2, (3, 4)))
+    x0s = jnp.stack(
+        [phadapt.initial_state(system, controller, q, p) for q, p in zip(q0, p0, strict=True)]
+    )
+    return system, controller, q0, p0, jnp.asarray(thetas), x0s
+
+
+def _pid(rtol, atol):
+    return diffrax.PIDController(rtol=rtol, atol=atol)
+
+
+def _batch(case, solver, stepsize_controller, dt0, max_steps=20_000, x0s=None):
+    system, controller, _, _, thetas, x0 = case
+    x0s = x0 if x0s is None else x0s
+    return solve_batch(
+        system,
+        controller,
+        x0s,
+        TS,
+        solver,
+        stepsize_controller,
+        dt0,
+        max_steps,
+        ADJOINT,
+        thetas,
+    )
+
+
+def test_equals_loop_of_simulate_at_tight_tolerance(case):
+    system, controller, q0, p0, thetas, _ = case
+    sol = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), _pid(1e-10, 1e-12), 0.01)
+    assert sol.q.shape == (3, TS.shape[0], 2)
+    np.testing.assert_array_equal(sol.status, 0)
+    for i in range(3):
+        ref = phadapt.simulate(
+            system.with_real(thetas[i]), controller, q0=q0[i], p0=p0[i], ts=TS,
+            rtol=1e-10, atol=1e-12,
+        )  # fmt: skip
+        for name in ("q", "p", "zhat", "ise", "ybar_l2_squared", "control_effort"):
+            np.testing.assert_allclose(
+                getattr(sol, name)[i], getattr(ref, name), rtol=1e-8, atol=1e-8, err_msg=name
+            )
+        np.testing.assert_allclose(sol.lyapunov[i], ref.lyapunov, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(sol.lambda_min[i], ref.lambda_min, rtol=1e-13)
+    # Eq. (38): dH/dt = -ybar^T (D + Kd) ybar holds pointwise, to rounding.
+    assert float(jnp.max(jnp.abs(sol.energy_residual))) < 1e-10
+
+
+def test_vmapped_solve_agrees_within_tolerance(case):
+    system, controller, _, _, thetas, x0s = case
+    pid = _pid(1e-6, 1e-8)
+
+    def per_member(x0, theta):
+        return phadapt.solve(
+            system.with_real(theta), controller, x0, TS, diffrax.Tsit5(), pid, 0.01, 20_000,
+            ADJOINT,
+        )  # fmt: skip
+
+    ref = jax.jit(jax.vmap(per_member))(x0s, thetas)
+    sol = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), pid, 0.01)
+    for name in ("q", "p", "zhat"):
+        np.testing.assert_allclose(getattr(sol, name), getattr(ref, name), rtol=0, atol=5e-5)
+    # The shared step follows the worst member: never fewer steps than any member needs.
+    assert int(sol.num_steps[0]) >= int(jnp.max(ref.num_steps))
+    np.testing.assert_array_equal(sol.num_steps, sol.num_steps[0])
+
+
+def test_fixed_step_rk4_and_per_member_status(case):
+    system, controller, q0, p0, thetas, x0s = case
+    bad = x0s.at[1, 0].set(jnp.nan)
+    step = diffrax.ConstantStepSize()
+    rk4 = eqx.filter_jit(_batch)
+    sol, coarse = (rk4(case, ClassicalRK4(), step, h, x0s=bad) for h in (1.0 / 64, 1.0 / 32))
+    # A non-finite member marks only itself; the others are RK4 at h = 1/64.
+    np.testing.assert_array_equal(sol.status, [0, phadapt.Status.NON_FINITE, 0])
+    assert int(sol.num_steps[0]) == round(T1 * 64)
+    for i in (0, 2):
+        ref = phadapt.simulate(
+            system.with_real(thetas[i]), controller, q0=q0[i], p0=p0[i], ts=TS,
+            rtol=1e-10, atol=1e-12,
+        )  # fmt: skip
+        err = float(jnp.max(jnp.abs(sol.zhat[i] - ref.zhat)))
+        assert err < 3e-6
+        np.testing.assert_allclose(sol.q[i], ref.q, rtol=0, atol=1e-6)
+        # Fourth order: halving the step divides the error by ~16.
+        assert 10 < float(jnp.max(jnp.abs(coarse.zhat[i] - ref.zhat))) / err < 24
+    # A failure of the shared solve marks every member.
+    short = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), _pid(1e-6, 1e-8), 0.01, 5)
+    np.testing.assert_array_equal(short.status, phadapt.Status.MAX_STEPS_REACHED)
+
+
+def test_gradient_matches_central_differences(case):
+    system, controller, _, _, thetas, x0s = case
+    pid = _pid(1e-10, 1e-12)
+
+    def cost(kp00):
+        gains = eqx.tree_at(
+            lambda g: g.kp, controller.gains, controller.gains.kp.at[0, 0].set(kp00)
+        )
+        ctrl = eqx.tree_at(lambda c: c.gains, controller, gains)
+        sol = solve_batch(
+            system, ctrl, x0s, TS, diffrax.Tsit5(), pid, 0.01, 20_000, ADJOINT, thetas
+        )
+        return jnp.mean(sol.ise[:, -1] + 0.1 * sol.control_effort[:, -1] * 1e-3)
+
+    kp00 = controller.gains.kp[0, 0]
+    grad = jax.jit(jax.grad(cost))(kp00)
+    eps = 1e-4 * kp00
+    f = jax.jit(cost)
+    fd = (f(kp00 + eps) - f(kp00 - eps)) / (2 * eps)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4)
+    assert abs(float(grad)) > 1e-6
