@@ -1,5 +1,14 @@
-import jax
-import pytest
+import os
+
+# Twice, on an oversubscribed 2-core machine, XLA:CPU stalled for good on a freshly
+# compiled batch (README, Monte Carlo); these flags avoided it in every later run. They
+# must be set before jax starts its backend; subprocesses and notebook kernels inherit them.
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_cpu_parallel_codegen_split_count=1"
+)
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
