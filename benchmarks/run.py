@@ -138,7 +138,8 @@ def options():
     return mc.solver_options(rtol=RTOL, atol=ATOL)
 
 
-def bench_phadapt(system, controller, sizes, repeats, chunk):
+def bench_phadapt(system, controller, sizes, repeats, chunk, opts=None, batching="per-member"):
+    opts = options() if opts is None else opts
     rows = {}
     for n in sizes:
 
@@ -149,9 +150,10 @@ def bench_phadapt(system, controller, sizes, repeats, chunk):
                 n,
                 t1=T1,
                 num_save=NUM_SAVE,
-                options=options(),
+                options=opts,
                 chunk=chunk,
                 progress=False,
+                batching=batching,
             )
 
         start = time.perf_counter()
@@ -212,34 +214,23 @@ def shared_step_fn(system, controller, kind, ts):
     )
 
 
-def bench_shared(system, controller, x0, theta, ts, kind, sizes, repeats, chunk=1024):
-    """Chunks of `chunk` members through the shared-step solve, as `monte_carlo` chunks."""
-    fn = shared_step_fn(system, controller, kind, ts)
-    state = np.asarray(
-        jax.vmap(
-            lambda x, th: phadapt.initial_state(system.with_real(th), controller, x[:2], x[2:4])
-        )(jnp.asarray(x0), jnp.asarray(theta))
+def bench_shared(system, controller, x0, theta, ts, kind, sizes, repeats, n_check, chunk=1024):
+    """``monte_carlo(..., batching="shared-step")`` (the same members as every method);
+    the accuracy check solves the first members as their own shared-step batch (fewer
+    members -> larger shared steps: the check is conservative)."""
+    rows = bench_phadapt(
+        system, controller, sizes, repeats, chunk, shared_options(kind), "shared-step"
     )
-
-    def run(n):
-        outs = [fn(state[s : s + chunk], theta[s : s + chunk]) for s in range(0, n, chunk)]
-        return jax.block_until_ready(outs)
-
-    rows = {}
-    for n in sizes:
-        start = time.perf_counter()
-        run(min(n, chunk))
-        first = time.perf_counter() - start
-        seconds, outs = best_of(lambda n=n: run(n), repeats if n < 16384 else 1)
-        rows[n] = {
-            "seconds": seconds,
-            "per_trajectory_s": seconds / n,
-            "first_call_s": first,
-            "max_steps_taken": int(max(np.max(o[1]) for o in outs)),
-            "all_succeeded": bool(all(np.all(o[2] == 0) for o in outs)),
-            "max_energy_residual": float(max(np.max(np.abs(o[3])) for o in outs)),
-        }
-    return rows, np.asarray(outs[0][0])
+    fn = shared_step_fn(system, controller, kind, ts)
+    n = -(-n_check // len(jax.devices())) * len(jax.devices())
+    state = jax.vmap(
+        lambda x, th: phadapt.initial_state(system.with_real(th), controller, x[:2], x[2:4])
+    )(jnp.asarray(x0[:n]), jnp.asarray(theta[:n]))
+    finals, _, status, residual = fn(state, jnp.asarray(theta[:n]))
+    for row in rows.values():
+        row["accuracy_batch_ok"] = bool(np.all(np.asarray(status) == 0))
+        row["max_energy_residual"] = float(np.max(np.abs(residual)))
+    return rows, np.asarray(finals)
 
 
 def phadapt_finals(system, controller, x0, theta, ts):
@@ -396,7 +387,9 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
             continue
         print(f"{label} ...", flush=True)
         sizes_v = [n for n in sizes if n >= 1024] if kind is None else [1024]
-        rows, finals = bench_shared(system, controller, x0, theta, ts, kind, sizes_v, repeats)
+        rows, finals = bench_shared(
+            system, controller, x0, theta, ts, kind, sizes_v, repeats, n_check
+        )
         for n, row in rows.items():
             row["vs_numba"] = row["per_trajectory_s"] / numba_rows[n]["per_trajectory_s"]
             row["vs_vmapped"] = row["per_trajectory_s"] / ph_rows[n]["per_trajectory_s"]

@@ -21,6 +21,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._batched import solve_batch
 from ._closed_loop import (
     ClosedLoopSolution,
     Status,
@@ -241,11 +242,40 @@ def _member(system, controller, sampler, key, index, ts, options, tol, full):
     return (metrics, sol) if full else metrics
 
 
-def _chunk(dynamic, static, indices, mesh, full):
-    """Vmap `_member` over `indices`, the batch axis split over `mesh` by shard_map."""
+def _shared_step_members(system, controller, sampler, key, indices, ts, options, tol, full):
+    """The members of `indices` as one shared-step, batch-last solve (`solve_batch`)."""
+    sample, safe, finite = jax.vmap(
+        lambda i: _member_inputs(sampler, key, i, system, controller)
+    )(indices)
+
+    def x0(s):
+        return initial_state(system.with_real(s.theta), controller, s.q0, s.p0)
+
+    x0s = jax.vmap(x0)(safe)
+    sols = solve_batch(
+        system,
+        controller,
+        x0s,
+        ts,
+        options.solver,
+        options.stepsize_controller,
+        options.dt0,
+        options.max_steps,
+        diffrax.RecursiveCheckpointAdjoint(),
+        safe.theta,
+    )
+    metrics = jax.vmap(_metrics, in_axes=(0, 0, 0, 0, None))(sols, sample, safe, finite, tol)
+    return (metrics, sols) if full else metrics
+
+
+def _chunk(dynamic, static, indices, mesh, full, batching="per-member"):
+    """Vmap `_member` over `indices` (or one shared-step solve of them), the batch axis
+    split over `mesh` by shard_map."""
 
     def local(dynamic_, indices_):
         args = eqx.combine(dynamic_, static)
+        if batching == "shared-step":
+            return _shared_step_members(*args[:4], indices_, *args[4:], full)
         return jax.vmap(lambda i: _member(*args[:4], i, *args[4:], full))(indices_)
 
     sharded = jax.shard_map(
@@ -358,7 +388,7 @@ def _host_part(out, count: int):
     return out
 
 
-def _run_chunks(dynamic, static, indices, chunk, mesh, full, progress):
+def _run_chunks(dynamic, static, indices, chunk, mesh, full, progress, batching="per-member"):
     """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
     one is copied to the host, so host work overlaps the solve."""
     from tqdm.auto import tqdm
@@ -368,7 +398,7 @@ def _run_chunks(dynamic, static, indices, chunk, mesh, full, progress):
         for start in range(0, len(indices), chunk):
             part = indices[start : start + chunk]
             batch = _global_indices(_padded(part, chunk), mesh)
-            out = _chunk_jit(dynamic, static, batch, mesh, full)
+            out = _chunk_jit(dynamic, static, batch, mesh, full, batching)
             if pending is not None:
                 outputs.append(_host_part(*pending))
                 bar.update(pending[1])
@@ -420,6 +450,7 @@ def monte_carlo(
     trajectories: Sequence[int] = (),
     devices=None,
     progress: bool = True,
+    batching: str = "per-member",
 ) -> MonteCarloResult:
     """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
 
@@ -447,6 +478,13 @@ def monte_carlo(
     - `devices`: devices to split each chunk over (default: all, ``jax.devices()``;
       across hosts after ``jax.distributed.initialize()``).
     - `progress`: show a tqdm bar over chunks.
+    - `batching`: ``"per-member"`` (default): each member its own adaptive solve, vmapped;
+      ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
+      state and the step set by the worst member's error (`phadapt._batched.solve_batch`;
+      faster on CPU, benchmarks/README.md, and no member less accurate). Its members
+      share their fate: one member whose state blows up stalls the shared step and marks
+      its whole chunk-shard as failed, `num_steps` is the shared count, and kept
+      `trajectories` come from their own solve (equal to the members' within tolerance).
 
     **Returns** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
     solver failure, non-finite input or state) are kept with their status and excluded
@@ -455,6 +493,8 @@ def monte_carlo(
     start = time.perf_counter()
     ts = np.linspace(0.0, float(t1), int(num_save)) if ts is None else np.asarray(ts, float)
     _check_inputs(system, controller, n, chunk, ts, settle_tol)
+    if batching not in ("per-member", "shared-step"):
+        raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
     key = jax.random.key(seed) if key is None else key
     sampler = UniformSampler() if sampler is None else sampler
     options = solver_options() if options is None else options
@@ -465,17 +505,18 @@ def monte_carlo(
     keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
     if keep.size and (keep.min() < 0 or keep.max() >= n):
         raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
-    metrics = _run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress)
+    metrics = _run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress, batching)
     wall = time.perf_counter() - start
     sols = None
     if keep.size:
         tsize = _chunk_size(keep.size, keep.size, mesh.size)
-        _, sols = _run_chunks(dynamic, static, keep, tsize, mesh, True, False)
+        _, sols = _run_chunks(dynamic, static, keep, tsize, mesh, True, False, batching)
     info = {
         "n": int(n),
         "controller": type(controller).__name__,
         "chunk": int(size),
         "devices": int(mesh.size),
+        "batching": batching,
         "t1": float(ts[-1]),
         "num_save": int(ts.shape[0]),
         "wall_time_s": wall,

@@ -134,3 +134,26 @@ def test_gradient_matches_central_differences(case):
     fd = (f(kp00 + eps) - f(kp00 - eps)) / (2 * eps)
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
     assert abs(float(grad)) > 1e-6
+
+
+def test_monte_carlo_shared_step_agrees_with_per_member(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    options = phadapt.solver_options(rtol=1e-8, atol=1e-10)
+
+    def run(batching):
+        return phadapt.monte_carlo(
+            system, controller, 4, t1=T1, num_save=5, options=options, chunk=4,
+            progress=False, batching=batching,
+        )  # fmt: skip
+
+    ref, shared = run("per-member"), run("shared-step")
+    assert shared.info["batching"] == "shared-step"
+    np.testing.assert_array_equal(shared.status, 0)
+    np.testing.assert_array_equal(shared.q0, ref.q0)
+    for name in ("qbar_final", "ise", "control_effort", "estimates_final", "qbar_max"):
+        np.testing.assert_allclose(
+            getattr(shared, name), getattr(ref, name), rtol=1e-6, atol=1e-7, err_msg=name
+        )
+    with pytest.raises(ValueError, match="batching"):
+        run("shared")
