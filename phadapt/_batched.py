@@ -19,10 +19,8 @@ import jax.numpy as jnp
 
 from ._closed_loop import (
     ClosedLoopSolution,
-    Status,
     _fast_solver,
-    _layout,
-    observe,
+    solution_from_states,
     vector_field,
 )
 from ._controller import AbstractController
@@ -92,42 +90,7 @@ def _batch_vector_field(t, xs, args):
 
 def _member_solution(system, controller, theta, ts, xs, result, num_steps):
     """One member's `ClosedLoopSolution` from its states ``xs [t, n]`` (as `solve` builds)."""
-    plant = system.with_real(theta)
-    layout = _layout(plant, controller)
-    obs = jax.vmap(lambda t, x: observe(t, x, plant, controller))(ts, xs)
-    q, p, zhat, integrals = jax.vmap(layout.split)(xs)
-    if layout.num_adaptive == 0:
-        zhat = jnp.zeros((ts.shape[0], plant.num_parameters), xs.dtype)
-    finite = jnp.all(jnp.isfinite(xs))
-    status = jnp.where(
-        result == diffrax.RESULTS.successful,
-        jnp.where(finite, Status.SUCCESS, Status.NON_FINITE),
-        jnp.where(
-            result == diffrax.RESULTS.max_steps_reached,
-            Status.MAX_STEPS_REACHED,
-            Status.SOLVER_FAILURE,
-        ),
-    ).astype(jnp.int32)
-    return ClosedLoopSolution(
-        ts=ts,
-        q=q,
-        p=p,
-        zhat=zhat,
-        qbar=obs.qbar,
-        ybar=obs.ybar,
-        u=obs.u,
-        estimates=obs.estimates,
-        lyapunov=obs.lyapunov,
-        dissipation=obs.dissipation,
-        energy_residual=obs.lyapunov_rate + obs.dissipation,
-        ise=integrals[:, 0],
-        ybar_l2_squared=integrals[:, 1],
-        control_effort=integrals[:, 2],
-        lambda_min=jnp.min(obs.lambda_min),
-        status=status,
-        num_steps=num_steps,
-        parameter_names=plant.parameter_names,
-    )
+    return solution_from_states(system.with_real(theta), controller, ts, xs, result, num_steps)
 
 
 def solve_batch(

@@ -275,7 +275,6 @@ def solve(
     adjoint: diffrax.AbstractAdjoint,
 ) -> ClosedLoopSolution:
     """Solve the closed loop from ``x0`` and save at ``ts`` (pure; vmap and grad freely)."""
-    layout = _layout(system, controller)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         _fast_solver(solver),
@@ -290,7 +289,22 @@ def solve(
         adjoint=adjoint,
         throw=False,
     )
-    xs = sol.ys
+    return solution_from_states(
+        system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"]
+    )
+
+
+def solution_from_states(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    ts: Float[Array, " t"],
+    xs: Float[Array, "t n"],
+    result,
+    num_steps,
+) -> ClosedLoopSolution:
+    """One member's `ClosedLoopSolution` from its saved states ``xs`` and the solver's
+    `result` (shared by `solve` and the batch-last solver)."""
+    layout = _layout(system, controller)
     obs = jax.vmap(lambda t, x: observe(t, x, system, controller))(ts, xs)
     q, p, zhat, integrals = jax.vmap(layout.split)(xs)
     if layout.num_adaptive == 0:
@@ -311,8 +325,8 @@ def solve(
         ybar_l2_squared=integrals[:, 1],
         control_effort=integrals[:, 2],
         lambda_min=jnp.min(obs.lambda_min),
-        status=_status_code(sol.result, xs),
-        num_steps=jnp.asarray(sol.stats["num_accepted_steps"]),
+        status=_status_code(result, xs),
+        num_steps=jnp.asarray(num_steps),
         parameter_names=system.parameter_names,
     )
 
