@@ -116,31 +116,35 @@ def sample_initial_states(
     return jax.vmap(lambda e: initial_state(system, controller, qd0 + e, p0))(qbar0)
 
 
+def solve_for_cost(system, controller, x0, ts, cost: TuningCost):
+    """One closed-loop solve with the cost's solver settings (Tsit5, PID, dt0 0.01)."""
+    solver, step_control, _ = default_solver_options(rtol=cost.rtol, atol=cost.atol)
+    return solve(
+        system,
+        controller,
+        x0,
+        ts,
+        solver,
+        step_control,
+        jnp.asarray(0.01),
+        cost.max_steps,
+        # Discretize-then-optimize with checkpointing: exact gradients of the discrete
+        # solve (they match finite differences), memory O(log steps) per member.
+        # BacksolveAdjoint would save memory but re-solves the stiff adjoint backwards
+        # with its own error, so its gradients are only approximate.
+        diffrax.RecursiveCheckpointAdjoint(),
+    )
+
+
 def _member_costs(params, system, controller, x0s, cost: TuningCost):
     controller = eqx.tree_at(lambda c: c.gains, controller, params.to_gains())
-    solver, step_control, dt0 = default_solver_options(rtol=cost.rtol, atol=cost.atol)
     ts = jnp.array([0.0, cost.horizon])
 
     def one(x0):
-        sol = solve(
-            system,
-            controller,
-            x0,
-            ts,
-            solver,
-            step_control,
-            jnp.asarray(0.01),
-            cost.max_steps,
-            # Discretize-then-optimize with checkpointing: exact gradients of the
-            # discrete solve (they match finite differences), memory O(log steps) per
-            # member. BacksolveAdjoint would save memory but re-solves the stiff
-            # adjoint backwards with its own error, so gradients are only approximate.
-            diffrax.RecursiveCheckpointAdjoint(),
-        )
+        sol = solve_for_cost(system, controller, x0, ts, cost)
         integral = sol.ise[-1] + cost.control_weight * sol.control_effort[-1]
         return integral / cost.horizon, sol.status
 
-    del dt0
     return jax.vmap(one)(x0s)
 
 

@@ -4,41 +4,29 @@ import json
 import pathlib
 import time
 
-import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._closed_loop import default_solver_options, solve
 from ._controller import AdaptivePH
 from ._models import paper_gains, paper_trajectory, planar_2r
 from ._plotting import plt, save
-from ._tuning import TuningCost, batch_cost, sample_initial_states, tune
+from ._tuning import TuningCost, batch_cost, sample_initial_states, solve_for_cost, tune
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):
     """Median and 5-95 % band of ``||qbar(t)||`` over the initial states ``x0s``."""
-    import equinox as eqx
-
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
-    solver, step_control, _ = default_solver_options(rtol=1e-7, atol=1e-9)
+    cost = TuningCost(horizon=horizon)
     ts = jnp.linspace(0.0, horizon, num)
 
     @jax.jit
     def norms(x0s):
         def one(x0):
-            sol = solve(
-                system,
-                controller,
-                x0,
-                ts,
-                solver,
-                step_control,
-                jnp.asarray(0.01),
-                20_000,
-                diffrax.RecursiveCheckpointAdjoint(),
+            return jnp.linalg.norm(
+                solve_for_cost(system, controller, x0, ts, cost).qbar, axis=1
             )
-            return jnp.linalg.norm(sol.qbar, axis=1)
 
         return jax.vmap(one)(x0s)
 
