@@ -13,19 +13,25 @@ import json
 import pathlib
 import time
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._closed_loop import Status, initial_state, solve
+from ._closed_loop import Status
 from ._computed_torque import ComputedTorque, PDPlusFeedforward
 from ._controller import AbstractController, AdaptivePH, NominalTracking
 from ._custom_types import Array, Float, Int
 from ._gains import Gains
 from ._models import paper_gains, paper_trajectory, planar_2r
-from ._montecarlo import Sample, SolverOptions, UniformSampler, settling_time, solver_options
+from ._montecarlo import (
+    Sample,
+    SolverOptions,
+    UniformSampler,
+    _member_solution,
+    settling_time,
+    solver_options,
+)
 from ._slotine_li import SlotineLi
 from ._system import MechanicalSystem
 from ._trajectory import AbstractTrajectory
@@ -70,19 +76,7 @@ class MemberMetrics(eqx.Module):
 
 
 def _member(system, controller, sample: Sample, ts, options: SolverOptions, tol):
-    plant = system.with_real(sample.theta)
-    x0 = initial_state(plant, controller, sample.q0, sample.p0)
-    sol = solve(
-        plant,
-        controller,
-        x0,
-        ts,
-        options.solver,
-        options.stepsize_controller,
-        options.dt0,
-        options.max_steps,
-        diffrax.RecursiveCheckpointAdjoint(),
-    )
+    sol = _member_solution(system, controller, sample, ts, options)
     norm = jnp.linalg.norm(sol.qbar, axis=1)
     return MemberMetrics(
         status=sol.status,
