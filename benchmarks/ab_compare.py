@@ -23,7 +23,6 @@ WORKLOAD = r"""
 import json, sys, time
 import numpy as np, jax, jax.numpy as jnp, equinox as eqx, diffrax
 import phadapt
-from phadapt._closed_loop import default_solver_options
 n, mode, value, num_save, t1, grad = sys.argv[1:7]
 n, value, num_save, t1, grad = int(n), float(value), int(num_save), float(t1), grad == "1"
 system, gains, traj = phadapt.planar_2r(), phadapt.paper_gains(), phadapt.paper_trajectory()
@@ -32,13 +31,12 @@ q0 = jnp.asarray(np.random.default_rng(0).uniform(-0.5, 0.5, size=(n, 2)))
 x0 = jax.vmap(lambda q: phadapt.initial_state(system, ctrl, q0=q))(q0)
 ts = jnp.linspace(0.0, t1, num_save)
 if mode == "fixed":
-    solver, sc, dt0 = default_solver_options(fixed_step=value)
+    options = phadapt.solver_options("batch", fixed_step=value, max_steps=20000)
 else:
-    solver, sc, dt0 = default_solver_options(rtol=value, atol=value * 1e-2, dt0=0.01)
-adjoint = diffrax.RecursiveCheckpointAdjoint()
+    options = phadapt.solver_options("batch", rtol=value, atol=value * 1e-2, max_steps=20000)
 def cost(kp, x0):
     c = eqx.tree_at(lambda c: c.gains.kp, ctrl, kp)
-    sol = jax.vmap(lambda x: phadapt.solve(system, c, x, ts, solver, sc, dt0, 20000, adjoint))(x0)
+    sol = jax.vmap(lambda x: phadapt.solve(system, c, x, ts, options=options))(x0)
     return jnp.mean(sol.ise[:, -1]), sol
 f = eqx.filter_jit(lambda kp, x0: jax.grad(lambda k: cost(k, x0)[0])(kp) if grad else cost(kp, x0))
 start = time.perf_counter(); out = jax.block_until_ready(f(gains.kp, x0)); first = time.perf_counter() - start

@@ -8,7 +8,6 @@ Python + XLA runtime itself) and the resident size right after importing phadapt
 compiling nothing, so the difference is what the batch costs. Same setup as run.py.
 """
 
-
 from _xla_env import configure  # noqa: I001 (sets XLA_FLAGS before jax)
 
 configure()
@@ -36,19 +35,18 @@ def main(argv=None):
     )
     args = parser.parse_args(argv)
     import phadapt
-    from phadapt import _montecarlo as mc
 
     system = phadapt.planar_2r()
     controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
     baseline = rss_gib()
     start = time.perf_counter()
-    result = mc.monte_carlo(
+    result = phadapt.monte_carlo(
         system,
         controller,
         args.n,
         t1=40.0,
         num_save=41,
-        options=mc.solver_options(rtol=1e-6, atol=1e-8),
+        options=phadapt.solver_options(rtol=1e-6, atol=1e-8),
         chunk=args.chunk,
         progress=False,
         batching=args.batching,

@@ -46,10 +46,6 @@ import scipy_loop
 from scipy.integrate import solve_ivp
 
 import phadapt
-from phadapt import (
-    _montecarlo as mc,
-    _tuning as tuning,
-)
 
 T1 = 40.0
 NUM_SAVE = 41
@@ -76,8 +72,8 @@ def paper_case():
 
 def members(system, controller, n, seed=0):
     """The first `n` members of ``monte_carlo(..., seed)``: ``x0 (n, 8)``, ``theta (n, 4)``."""
-    key, sampler = jax.random.key(seed), mc.UniformSampler()
-    draw = jax.vmap(lambda i: mc._member_inputs(sampler, key, i, system, controller)[1])
+    key, sampler = jax.random.key(seed), phadapt.UniformSampler()
+    draw = jax.vmap(lambda i: sampler(jax.random.fold_in(key, i), i, system, controller))
     sample = draw(jnp.arange(n))
     x0 = np.zeros((n, 8))
     x0[:, :2], x0[:, 2:4] = np.asarray(sample.q0), np.asarray(sample.p0)
@@ -131,7 +127,7 @@ def bench_scipy(x0, theta, n, ts):
 
 
 def options():
-    return mc.solver_options(rtol=RTOL, atol=ATOL)
+    return phadapt.solver_options(rtol=RTOL, atol=ATOL)
 
 
 def bench_phadapt(system, controller, sizes, repeats, chunk, opts=None, batching="per-member"):
@@ -140,7 +136,7 @@ def bench_phadapt(system, controller, sizes, repeats, chunk, opts=None, batching
     for n in sizes:
 
         def run(n=n):
-            return mc.monte_carlo(
+            return phadapt.monte_carlo(
                 system,
                 controller,
                 n,
@@ -177,30 +173,22 @@ SHARED_VARIANTS = {
 def shared_options(kind):
     import diffrax
 
-    from phadapt._batched import ClassicalRK4
-
     if kind is None:
         return options()
-    solver = ClassicalRK4() if kind == "rk4" else diffrax.Tsit5()
-    return mc.solver_options(solver=solver, fixed_step=RK4_STEP)
+    solver = phadapt.ClassicalRK4() if kind == "rk4" else diffrax.Tsit5()
+    return phadapt.solver_options(solver=solver, fixed_step=RK4_STEP)
 
 
 def shared_step_fn(system, controller, kind, ts):
-    """`phadapt._batched.solve_batch` on each device's share of the members (shard_map,
+    """`phadapt.solve_batch` on each device's share of the members (shard_map,
     as `monte_carlo` shards): final ``[q, p, zhat]`` and steps per member."""
-    import diffrax
     from jax.sharding import Mesh, PartitionSpec
-
-    from phadapt._batched import solve_batch
 
     o = shared_options(kind)
     mesh = Mesh(np.asarray(jax.devices()), ("b",))
 
     def local(x0s, thetas):
-        sol = solve_batch(
-            system, controller, x0s, jnp.asarray(ts), o.solver, o.stepsize_controller,
-            o.dt0, o.max_steps, diffrax.RecursiveCheckpointAdjoint(), thetas,
-        )  # fmt: skip
+        sol = phadapt.solve_batch(system, controller, x0s, jnp.asarray(ts), thetas, options=o)
         finals = jnp.concatenate([sol.q[:, -1], sol.p[:, -1], sol.zhat[:, -1]], axis=1)
         return finals, sol.num_steps, sol.status, sol.energy_residual
 
@@ -236,41 +224,25 @@ def phadapt_finals(system, controller, x0, theta, ts):
     def one(x, th):
         plant = system.with_real(th)
         state = phadapt.initial_state(plant, controller, x[:2], x[2:4])
-        sol = phadapt.solve(
-            plant,
-            controller,
-            state,
-            ts,
-            o.solver,
-            o.stepsize_controller,
-            o.dt0,
-            o.max_steps,
-            phadapt_adjoint(),
-        )
+        sol = phadapt.solve(plant, controller, state, ts, options=o)
         return jnp.concatenate([sol.q[-1], sol.p[-1], sol.zhat[-1]]), sol.num_steps
 
     finals, steps = jax.jit(jax.vmap(one))(jnp.asarray(x0), jnp.asarray(theta))
     return np.asarray(finals), int(np.max(steps))
 
 
-def phadapt_adjoint():
-    import diffrax
-
-    return diffrax.RecursiveCheckpointAdjoint()
-
-
 def bench_gradient(system, controller, n, repeats):
     """Forward Monte Carlo cost against its reverse-mode gradient in all gains."""
-    cost = tuning.TuningCost(horizon=T1, rtol=RTOL, atol=ATOL)
-    x0s = tuning.sample_initial_states(system, controller, cost, n, jax.random.key(1))
-    params = tuning.PositiveGains.from_gains(controller.gains)
+    cost = phadapt.TuningCost(horizon=T1, rtol=RTOL, atol=ATOL)
+    x0s = phadapt.sample_initial_states(system, controller, cost, n, jax.random.key(1))
+    params = phadapt.PositiveGains.from_gains(controller.gains)
 
     def forward():
-        return jax.block_until_ready(tuning.batch_cost(params, system, controller, x0s, cost))
+        return jax.block_until_ready(phadapt.batch_cost(params, system, controller, x0s, cost))
 
     def gradient():
         return jax.block_until_ready(
-            tuning._value_and_grad(params, system, controller, x0s, cost)
+            phadapt.batch_cost_and_grad(params, system, controller, x0s, cost)
         )
 
     timings = {}

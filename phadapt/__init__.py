@@ -1,88 +1,177 @@
 """phadapt: differentiable simulation and gain tuning of adaptive tracking controllers
-for fully actuated port-Hamiltonian mechanical systems (Dirksz & Scherpen, CCA 2010)."""
+for fully actuated port-Hamiltonian mechanical systems (Dirksz & Scherpen, CCA 2010).
 
-import jax
+The top level holds what a user needs to model, simulate, batch, compare and tune; the
+figures are in `phadapt.plot`, the paper's studies in `phadapt.paper` and the command
+line in `phadapt.cli`.
+"""
+
+import jax as _jax
 
 # Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
-jax.config.update("jax_enable_x64", True)
+_jax.config.update("jax_enable_x64", True)
 
-from ._closed_loop import (
-    ClosedLoopSolution as ClosedLoopSolution,
-    Status as Status,
-    initial_state as initial_state,
-    lyapunov as lyapunov,
-    simulate as simulate,
-    solve as solve,
-    vector_field as vector_field,
-)
-from ._compare import Comparison as Comparison, compare as compare
-from ._computed_torque import (
-    ComputedTorque as ComputedTorque,
-    PDPlusFeedforward as PDPlusFeedforward,
-)
-from ._controller import (
-    AbstractController as AbstractController,
-    AdaptivePH as AdaptivePH,
-    NominalTracking as NominalTracking,
-    regressor as regressor,
-    tracking_input as tracking_input,
-)
-from ._excitation import (
+from . import cli as cli, paper as paper, plot as plot
+from ._analysis import (
     Excitation as Excitation,
     desired_excitation as desired_excitation,
     excitation as excitation,
     solution_excitation as solution_excitation,
 )
-from ._gains import Gains as Gains
-from ._gradient_free import nelder_mead_tune as nelder_mead_tune
-from ._models import (
+from ._batch import (
+    Comparison as Comparison,
+    Metrics as Metrics,
+    MonteCarloResult as MonteCarloResult,
+    Sample as Sample,
+    Sampler as Sampler,
+    UniformSampler as UniformSampler,
+    compare as compare,
+    envelope as envelope,
+    format_table as format_table,
+    monte_carlo as monte_carlo,
+    settling_time as settling_time,
+    summarize as summarize,
+)
+from ._controllers import (
+    AbstractAdaptiveLaw as AbstractAdaptiveLaw,
+    AbstractController as AbstractController,
+    AbstractNominalLaw as AbstractNominalLaw,
+    AbstractTrajectory as AbstractTrajectory,
+    AdaptivePH as AdaptivePH,
+    ComputedTorque as ComputedTorque,
+    FunctionTrajectory as FunctionTrajectory,
+    Gains as Gains,
+    NominalTracking as NominalTracking,
+    PDPlusFeedforward as PDPlusFeedforward,
+    Sinusoid as Sinusoid,
+    SlotineLi as SlotineLi,
     paper_gains as paper_gains,
     paper_trajectory as paper_trajectory,
+    reference_torque as reference_torque,
+    regressor as regressor,
+    slotine_li_regressor as slotine_li_regressor,
+    tracking_input as tracking_input,
+)
+from ._sim import (
+    JOB_DEFAULTS as JOB_DEFAULTS,
+    ClassicalRK4 as ClassicalRK4,
+    ClosedLoopSolution as ClosedLoopSolution,
+    SolverOptions as SolverOptions,
+    Status as Status,
+    initial_state as initial_state,
+    lyapunov as lyapunov,
+    simulate as simulate,
+    solve as solve,
+    solve_batch as solve_batch,
+    solve_on_lanes as solve_on_lanes,
+    solver_options as solver_options,
+    vector_field as vector_field,
+)
+from ._systems import (
+    MechanicalSystem as MechanicalSystem,
+    check_affine as check_affine,
+    coriolis as coriolis,
     pendulum as pendulum,
     planar_2r as planar_2r,
     planar_chain as planar_chain,
     vertical_2r as vertical_2r,
-)
-from ._montecarlo import (
-    MonteCarloResult as MonteCarloResult,
-    Sample as Sample,
-    SolverOptions as SolverOptions,
-    UniformSampler as UniformSampler,
-    monte_carlo as monte_carlo,
-    settling_time as settling_time,
-    solver_options as solver_options,
-)
-from ._plotting import (
-    plot_energy as plot_energy,
-    plot_estimates as plot_estimates,
-    plot_tracking_errors as plot_tracking_errors,
-)
-from ._sensitivity import (
-    RadialSampler as RadialSampler,
-    SweepResult as SweepResult,
-    initial_error_sweep as initial_error_sweep,
-    sec5_finding as sec5_finding,
-)
-from ._slotine_li import (
-    SlotineLi as SlotineLi,
-    coriolis as coriolis,
-    reference_torque as reference_torque,
-    slotine_li_regressor as slotine_li_regressor,
-)
-from ._system import MechanicalSystem as MechanicalSystem, check_affine as check_affine
-from ._trajectory import (
-    AbstractTrajectory as AbstractTrajectory,
-    FunctionTrajectory as FunctionTrajectory,
-    Sinusoid as Sinusoid,
 )
 from ._tuning import (
     PositiveGains as PositiveGains,
     TuningCost as TuningCost,
     TuningResult as TuningResult,
     batch_cost as batch_cost,
+    batch_cost_and_grad as batch_cost_and_grad,
+    error_envelope as error_envelope,
+    nelder_mead_tune as nelder_mead_tune,
     sample_initial_states as sample_initial_states,
     tune as tune,
 )
-from ._tuning_report import error_envelope as error_envelope
+from .plot import (
+    plot_energy as plot_energy,
+    plot_estimates as plot_estimates,
+    plot_tracking_errors as plot_tracking_errors,
+)
 
 __version__ = "0.1.0"
+
+#: The public API, by job (every name is also documented in the API reference).
+__all__ = [
+    # systems: the plant (12)-(13), the A.4 check, built-in models
+    "MechanicalSystem",
+    "check_affine",
+    "coriolis",
+    "pendulum",
+    "planar_2r",
+    "planar_chain",
+    "vertical_2r",
+    # controllers: gains, desired motions, the laws (30), (33)-(34) and classical ones
+    "AbstractAdaptiveLaw",
+    "AbstractController",
+    "AbstractNominalLaw",
+    "AbstractTrajectory",
+    "AdaptivePH",
+    "ComputedTorque",
+    "FunctionTrajectory",
+    "Gains",
+    "NominalTracking",
+    "PDPlusFeedforward",
+    "Sinusoid",
+    "SlotineLi",
+    "paper_gains",
+    "paper_trajectory",
+    "reference_torque",
+    "regressor",
+    "slotine_li_regressor",
+    "tracking_input",
+    # simulation: solver options, the closed loop, solves
+    "JOB_DEFAULTS",
+    "ClassicalRK4",
+    "ClosedLoopSolution",
+    "SolverOptions",
+    "Status",
+    "initial_state",
+    "lyapunov",
+    "simulate",
+    "solve",
+    "solve_batch",
+    "solve_on_lanes",
+    "solver_options",
+    "vector_field",
+    # batches: Monte Carlo and the comparison of controllers
+    "Comparison",
+    "Metrics",
+    "MonteCarloResult",
+    "Sample",
+    "Sampler",
+    "UniformSampler",
+    "compare",
+    "envelope",
+    "format_table",
+    "monte_carlo",
+    "settling_time",
+    "summarize",
+    # analysis: persistent excitation of the regressor (31)
+    "Excitation",
+    "desired_excitation",
+    "excitation",
+    "solution_excitation",
+    # tuning: gains through the solve, the gradient-free baseline
+    "PositiveGains",
+    "TuningCost",
+    "TuningResult",
+    "batch_cost",
+    "batch_cost_and_grad",
+    "error_envelope",
+    "nelder_mead_tune",
+    "sample_initial_states",
+    "tune",
+    # figures of one solution (all figures: phadapt.plot)
+    "plot_energy",
+    "plot_estimates",
+    "plot_tracking_errors",
+    # namespaces
+    "cli",
+    "paper",
+    "plot",
+]

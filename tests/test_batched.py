@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._batched import ClassicalRK4, solve_batch
+from phadapt import ClassicalRK4, SolverOptions, solve_batch
 
 T1 = 4.0
 TS = jnp.linspace(0.0, T1, 5)
 ADJOINT = diffrax.RecursiveCheckpointAdjoint()
+TIGHT = phadapt.solver_options("simulate", rtol=1e-10, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -36,18 +37,8 @@ def _pid(rtol, atol):
 def _batch(case, solver, stepsize_controller, dt0, max_steps=20_000, x0s=None):
     system, controller, _, _, thetas, x0 = case
     x0s = x0 if x0s is None else x0s
-    return solve_batch(
-        system,
-        controller,
-        x0s,
-        TS,
-        solver,
-        stepsize_controller,
-        dt0,
-        max_steps,
-        ADJOINT,
-        thetas,
-    )
+    options = SolverOptions(solver, stepsize_controller, jnp.asarray(dt0), max_steps, ADJOINT)
+    return solve_batch(system, controller, x0s, TS, thetas, options=options)
 
 
 def test_equals_loop_of_simulate_at_tight_tolerance(case):
@@ -58,7 +49,7 @@ def test_equals_loop_of_simulate_at_tight_tolerance(case):
     for i in range(3):
         ref = phadapt.simulate(
             system.with_real(thetas[i]), controller, q0=q0[i], p0=p0[i], ts=TS,
-            rtol=1e-10, atol=1e-12,
+            options=TIGHT,
         )  # fmt: skip
         for name in ("q", "p", "zhat", "ise", "ybar_l2_squared", "control_effort"):
             np.testing.assert_allclose(
@@ -75,10 +66,8 @@ def test_vmapped_solve_agrees_within_tolerance(case):
     pid = _pid(1e-6, 1e-8)
 
     def per_member(x0, theta):
-        return phadapt.solve(
-            system.with_real(theta), controller, x0, TS, diffrax.Tsit5(), pid, 0.01, 20_000,
-            ADJOINT,
-        )  # fmt: skip
+        options = SolverOptions(diffrax.Tsit5(), pid, jnp.asarray(0.01), 20_000, ADJOINT)
+        return phadapt.solve(system.with_real(theta), controller, x0, TS, options=options)
 
     ref = jax.jit(jax.vmap(per_member))(x0s, thetas)
     sol = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), pid, 0.01)
@@ -99,7 +88,7 @@ def test_a_diverging_member_does_not_stall_the_shared_step(case):
     for i in (0, 2):
         ref = phadapt.simulate(
             system.with_real(thetas[i]), controller, q0=q0[i], p0=p0[i], ts=TS,
-            rtol=1e-10, atol=1e-12,
+            options=TIGHT,
         )  # fmt: skip
         np.testing.assert_allclose(sol.q[i], ref.q, rtol=1e-8, atol=1e-8)
 
@@ -116,7 +105,7 @@ def test_fixed_step_rk4_and_per_member_status(case):
     for i in (0, 2):
         ref = phadapt.simulate(
             system.with_real(thetas[i]), controller, q0=q0[i], p0=p0[i], ts=TS,
-            rtol=1e-10, atol=1e-12,
+            options=TIGHT,
         )  # fmt: skip
         err = float(jnp.max(jnp.abs(sol.zhat[i] - ref.zhat)))
         assert err < 3e-6
@@ -137,9 +126,8 @@ def test_gradient_matches_central_differences(case):
             lambda g: g.kp, controller.gains, controller.gains.kp.at[0, 0].set(kp00)
         )
         ctrl = eqx.tree_at(lambda c: c.gains, controller, gains)
-        sol = solve_batch(
-            system, ctrl, x0s, TS, diffrax.Tsit5(), pid, 0.01, 20_000, ADJOINT, thetas
-        )
+        options = SolverOptions(diffrax.Tsit5(), pid, jnp.asarray(0.01), 20_000, ADJOINT)
+        sol = solve_batch(system, ctrl, x0s, TS, thetas, options=options)
         return jnp.mean(sol.ise[:, -1] + 0.1 * sol.control_effort[:, -1] * 1e-3)
 
     kp00 = controller.gains.kp[0, 0]

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from phadapt._cli import main
+from phadapt.cli import main
 
 
 def test_reproduce_writes_figures_and_summary(tmp_path, capsys):

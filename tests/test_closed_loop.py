@@ -15,7 +15,8 @@ def test_matches_scipy_hand_written_rhs(paper, adaptive):
     controller = law(system, trajectory, gains)
     q0, p0 = np.array([0.2, -0.3]), np.array([0.1, 0.4])
     ts = np.linspace(0.0, 10.0, 51)
-    sol = phadapt.simulate(system, controller, q0=q0, p0=p0, ts=ts, rtol=1e-11, atol=1e-13)
+    options = phadapt.solver_options("simulate", rtol=1e-11, atol=1e-13)
+    sol = phadapt.simulate(system, controller, q0=q0, p0=p0, ts=ts, options=options)
     args = tuple(
         np.asarray(a) for a in (system.nominal, system.real, gains.kp, gains.kd, gains.ka)
     )
@@ -110,7 +111,7 @@ def test_paper_reproduction(paper):
 def test_new_gains_and_states_do_not_retrace(paper):
     import equinox as eqx
 
-    from phadapt._closed_loop import _traced_solve
+    from phadapt._sim._solve import _traced_solve
 
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)
@@ -128,7 +129,8 @@ def test_new_gains_and_states_do_not_retrace(paper):
 def test_failed_solve_reports_status(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)
-    sol = phadapt.simulate(system, controller, max_steps=5, throw=False)
+    options = phadapt.solver_options("simulate", max_steps=5)
+    sol = phadapt.simulate(system, controller, options=options, throw=False)
     assert int(sol.status) == phadapt.Status.MAX_STEPS_REACHED
     with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED"):
-        phadapt.simulate(system, controller, max_steps=5)
+        phadapt.simulate(system, controller, options=options)

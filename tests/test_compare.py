@@ -10,14 +10,14 @@ import pytest
 from helpers import regressor_2r
 
 import phadapt
-from phadapt._cli import main
-from phadapt._compare import compare, format_table
-from phadapt._excitation import (
+from phadapt import compare, format_table
+from phadapt._analysis._excitation import (
     desired_excitation,
     excitation,
     solution_excitation,
     study_references,
 )
+from phadapt.cli import main
 
 CONTROLLERS = ("slotine_li", "computed_torque")
 # The CLI test reuses these shapes, so its solves hit the fixture's compiled code.
@@ -55,8 +55,7 @@ def test_compare_members_equal_single_solves(paper, comparison):
             q0=comparison.q0[i],
             p0=comparison.p0[i],
             ts=ts,
-            rtol=1e-10,
-            atol=1e-12,
+            options=phadapt.solver_options("simulate", rtol=1e-10, atol=1e-12),
         )
         assert m["status"][i] == phadapt.Status.SUCCESS
         assert m["ise"][i] == pytest.approx(float(sol.ise[-1]), rel=1e-4)
@@ -103,7 +102,10 @@ def test_compare_cli(tmp_path, capsys, comparison):
     assert (tmp_path / "compare.png").stat().st_size > 10_000
     assert "Slotine-Li" in (tmp_path / "compare.md").read_text()
     assert "peak |u|" in capsys.readouterr().out
-    assert main([*args, "--param-spread", "1.5"]) == 1
+    with pytest.raises(SystemExit) as refused:  # the parser refuses it, in one line
+        main([*args, "--param-spread", "1.5"])
+    assert refused.value.code == 2
+    assert "--param-spread: must lie in [0, 1)" in capsys.readouterr().err
 
 
 # -- persistent excitation ---------------------------------------------------------------

@@ -1,7 +1,6 @@
 """Slotine-Li, computed torque and PD+ in the closed-loop harness, against hand formulas
 (2R arm), a linear error ODE, and their Lyapunov identities."""
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -136,7 +135,8 @@ def test_computed_torque_exact_model_gives_linear_error_dynamics(exact):
     q0, ydot0 = np.array([0.3, -0.2]), np.array([0.1, 0.4])
     p0 = mass_2r(q0, 1.0, 1.0) @ (np.cos([0.0, 0.0]) + ydot0)
     ts = np.linspace(0.0, 6.0, 31)
-    sol = phadapt.simulate(system, controller, q0=q0, p0=p0, ts=ts, rtol=1e-11, atol=1e-12)
+    options = phadapt.solver_options("simulate", rtol=1e-11, atol=1e-12)
+    sol = phadapt.simulate(system, controller, q0=q0, p0=p0, ts=ts, options=options)
     a = np.block(
         [[np.zeros((2, 2)), np.eye(2)], [-np.asarray(gains.kp), -np.asarray(gains.kd)]]
     )
@@ -181,17 +181,19 @@ def test_new_controllers_vmap_like_a_loop(paper):
     system, gains, trajectory = paper
     ts = jnp.linspace(0.0, 3.0, 7)
     q0s = jnp.array([[0.1, -0.2], [0.4, 0.3], [-0.3, 0.0]])
-    solver, step, dt0 = diffrax.Tsit5(), diffrax.PIDController(rtol=1e-8, atol=1e-10), 0.01
+    options = phadapt.solver_options("simulate", max_steps=4096, dt0=0.01)
     for controller in (phadapt.SlotineLi(system, trajectory, gains),):
 
         def one(q0, controller=controller):
             x0 = phadapt.initial_state(system, controller, q0=q0)
-            args = (solver, step, dt0, 4096, diffrax.RecursiveCheckpointAdjoint())
-            return phadapt.solve(system, controller, x0, ts, *args).q
+            return phadapt.solve(system, controller, x0, ts, options=options).q
 
         batched = eqx.filter_jit(jax.vmap(one))(q0s)
         for i in range(q0s.shape[0]):
-            single = phadapt.simulate(system, controller, q0=q0s[i], ts=ts, dt0=0.01)
+            single = phadapt.simulate(
+                system, controller, q0=q0s[i], ts=ts,
+                options=phadapt.solver_options("simulate", dt0=0.01),
+            )  # fmt: skip
             np.testing.assert_allclose(batched[i], single.q, rtol=0, atol=1e-7)
 
 

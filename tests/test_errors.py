@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._models import PAPER_CONSTANTS, planar_2r_damping, planar_2r_mass_matrix
+from phadapt._systems import PAPER_CONSTANTS, planar_2r_damping, planar_2r_mass_matrix
 
 
 def test_non_affine_parameter_is_named(paper):

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phadapt._closed_loop import _fast_solver, _smallest_eigenvalue
-from phadapt._system import matvec, quadratic, solve_spd
+from phadapt._sim import fast_solver
+from phadapt._systems import matvec, quadratic, smallest_eigenvalue, solve_spd
 
 
 def _pendulum(t, y, args):
@@ -31,9 +31,9 @@ def test_unrolled_step_equals_diffrax(solver, adaptive):
             saveat=diffrax.SaveAt(ts=ts),
             stepsize_controller=controller,
         )
-        for s in (solver, _fast_solver(solver))
+        for s in (solver, fast_solver(solver))
     ]
-    assert type(_fast_solver(solver)) is not type(solver)
+    assert type(fast_solver(solver)) is not type(solver)
     np.testing.assert_allclose(sols[1].ys, sols[0].ys, rtol=0, atol=1e-12)
     assert int(sols[1].stats["num_steps"]) == int(sols[0].stats["num_steps"])
 
@@ -48,6 +48,4 @@ def test_small_solves_and_products(k):
     np.testing.assert_allclose(matvec(a, b), np.asarray(a) @ np.asarray(b), rtol=1e-13)
     np.testing.assert_allclose(quadratic(b, a, c), b @ a @ c, rtol=1e-12)
     sym = 0.5 * (a + a.T) - 2.0 * jnp.eye(k)
-    np.testing.assert_allclose(
-        _smallest_eigenvalue(sym), np.linalg.eigvalsh(sym)[0], rtol=1e-12
-    )
+    np.testing.assert_allclose(smallest_eigenvalue(sym), np.linalg.eigvalsh(sym)[0], rtol=1e-12)

@@ -9,14 +9,14 @@ import pytest
 from jax import lax
 
 import phadapt
-from phadapt._batched import _member_vector_field
-from phadapt._closed_loop import solve, solve_on_lanes
-from phadapt._lanes import NotLaneable, lane_vmap, lane_vmap_or_vmap
+from phadapt import SolverOptions, solve, solve_on_lanes
+from phadapt._sim import NotLaneable, lane_vmap, lane_vmap_or_vmap
+from phadapt._sim._shared_step import _member_vector_field
 
 N = 5
 RNG = np.random.default_rng(11)
 #: solver, step control, dt0, max_steps, adjoint of the solve comparisons
-_SOLVE_OPTIONS = (
+_SOLVE_OPTIONS = SolverOptions(
     diffrax.Tsit5(),
     diffrax.PIDController(rtol=1e-8, atol=1e-10),
     0.01,
@@ -163,7 +163,7 @@ def test_bad_batch_axes_are_refused():
 
 def test_observation_on_lanes_equals_vmap():
     """`observe` (input, H (36) and its JVP rate, lambda_min) per (time, member) lane."""
-    from phadapt._batched import _member_observation
+    from phadapt._sim._shared_step import _member_observation
 
     system, controller = _closed_loop_cases()["2r-adaptive"]
     ts = jnp.asarray(RNG.uniform(0.0, 40.0, N))
@@ -189,7 +189,7 @@ def test_solve_on_lanes_under_vmap_equals_solve():
         def run(q0, theta):
             plant = system.with_real(theta)
             x0 = phadapt.initial_state(plant, controller, q0)
-            return fn(plant, controller, x0, ts, *_SOLVE_OPTIONS)
+            return fn(plant, controller, x0, ts, options=_SOLVE_OPTIONS)
 
         return jax.jit(jax.vmap(run))(q0s, thetas)
 
@@ -212,7 +212,7 @@ def test_reverse_mode_through_lanes_equals_plain_solve():
 
         def one(q0):
             x0 = phadapt.initial_state(system, ctrl, q0)
-            sol = fn(system, ctrl, x0, ts, *_SOLVE_OPTIONS)
+            sol = fn(system, ctrl, x0, ts, options=_SOLVE_OPTIONS)
             return sol.ise[-1] + 1e-3 * sol.control_effort[-1]
 
         return jnp.mean(jax.vmap(one)(q0s))

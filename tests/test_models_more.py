@@ -307,7 +307,7 @@ def test_vertical_arm_energy_balance_eq38():
 def test_large_spd_solve_without_lapack(k):
     """`solve_spd` beyond the unrolled size (`_cholesky_solve`, loops instead of
     LAPACK) against numpy, in value, under vmap and in a symmetric direction's gradient."""
-    from phadapt._system import solve_spd
+    from phadapt._systems import solve_spd
 
     rng = np.random.default_rng(k)
     a = rng.normal(size=(3, k, k))

@@ -14,7 +14,8 @@ import pytest
 from helpers import mass_2r
 
 import phadapt
-from phadapt._montecarlo import _traced_chunk, percentiles
+from phadapt._batch import percentiles
+from phadapt._batch._engine import _traced_chunk
 
 N, T1, NUM_SAVE = 8, 3.0, 31
 SPREADS = dict(q0_spread=0.6, param_spread=0.4, velocity_spread=0.5)
@@ -90,10 +91,7 @@ def test_batch_equals_loop_of_simulations(batch, adaptive):
             p0=batch.p0[i],
             t1=T1,
             num_save=NUM_SAVE,
-            rtol=1e-6,
-            atol=1e-8,
-            dt0=0.01,
-            max_steps=16_384,
+            options=phadapt.solver_options("batch"),
         )
         norm = np.linalg.norm(np.asarray(sol.qbar), axis=1)
         close = dict(rtol=1e-9, atol=1e-12)
@@ -217,7 +215,7 @@ def test_failed_members_flagged_and_excluded(batch, adaptive):
 
 def test_cli_writes_results(tmp_path, batch):
     """`phadapt montecarlo` with the fixture's distribution: same draws, same numbers."""
-    from phadapt._cli import main
+    from phadapt.cli import main
 
     args = ["montecarlo", "--out", str(tmp_path), "--n", str(N), "--seed", "7"]
     args += ["--t1", str(T1), "--num-save", str(NUM_SAVE), "--chunk", str(N)]
@@ -243,7 +241,7 @@ def test_cli_writes_results(tmp_path, batch):
 
 def test_sec5_sweep_inputs_and_members(adaptive):
     radii = (0.0, 0.4)
-    sweep = phadapt.initial_error_sweep(
+    sweep = phadapt.paper.initial_error_sweep(
         phadapt.planar_2r(), adaptive, radii, num_directions=3, t1=T1, num_save=NUM_SAVE
     )
     res = sweep.result
@@ -256,12 +254,10 @@ def test_sec5_sweep_inputs_and_members(adaptive):
         q0=res.q0[4],
         t1=T1,
         num_save=NUM_SAVE,
-        rtol=1e-6,
-        atol=1e-8,
-        dt0=0.01,
+        options=phadapt.solver_options("batch"),
     )
     np.testing.assert_allclose(res.ise[4], sol.ise[-1], rtol=1e-9)
-    finding = phadapt.sec5_finding(sweep)
+    finding = phadapt.paper.sec5_finding(sweep)
     assert finding["verdict"] in ("confirmed", "refuted", "mixed")
     assert finding["ise_median"][1] == pytest.approx(sweep.stats["ise"][1, 1])
 
@@ -281,8 +277,7 @@ def test_bad_input_is_refused(adaptive):
 def test_cli_passes_batching_through(tmp_path, monkeypatch):
     """`phadapt montecarlo --batching shared-step` reaches `monte_carlo`; bad values are
     refused by the parser."""
-    from phadapt import _montecarlo
-    from phadapt._cli import main
+    from phadapt.cli import main
 
     seen = {}
 
@@ -293,7 +288,7 @@ def test_cli_passes_batching_through(tmp_path, monkeypatch):
         seen.update(kwargs)
         raise Stop
 
-    monkeypatch.setattr(_montecarlo, "monte_carlo", fake)
+    monkeypatch.setattr(phadapt, "monte_carlo", fake)
     with pytest.raises(Stop):
         main(["montecarlo", "--out", str(tmp_path), "--batching", "shared-step"])
     assert seen["batching"] == "shared-step"

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._cli import main
-from phadapt._tuning import (
+from phadapt._tuning._gradient import (
     PositiveGains,
     TuningCost,
-    _value_and_grad,
     batch_cost,
+    batch_cost_and_grad,
     sample_initial_states,
     tune,
 )
+from phadapt.cli import main
 
 SHORT = TuningCost(horizon=5.0)
 
@@ -34,7 +34,7 @@ def test_gradient_matches_central_differences(paper_case):
     cost = TuningCost()
     x0s = sample_initial_states(system, controller, cost, 4, jax.random.PRNGKey(3))
     params = PositiveGains.from_gains(controller.gains)
-    _, _, grads = _value_and_grad(params, system, controller, x0s, cost)
+    _, _, grads = batch_cost_and_grad(params, system, controller, x0s, cost)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     flat_grad, _ = jax.flatten_util.ravel_pytree(grads)
     eps = 1e-5  # relative to log-gains of order 1-3: truncation ~1e-10, rounding ~1e-9

@@ -1,0 +1,181 @@
+"""Persistent excitation of the regressor along a trajectory.
+
+Theorem 3 gives ``qbar, ybar -> 0``; the estimates converge to the real parameters only
+if the regressor ``Delta`` of eq. (31) is persistently exciting: for some window ``T``
+and level ``alpha > 0``, for all ``t``::
+
+    W(t) = int_{t-T}^{t} Delta(q, y, s)^T Delta(q, y, s) ds  >=  alpha I.
+
+`excitation` evaluates ``lambda_min(W(t))`` on a uniform time grid (trapezoid rule). A
+level near zero names parameter directions that the motion does not reveal: along those
+the adaptive law has nothing to learn from and the estimates stall. A constant reference
+on the horizontal 2R arm gives ``Delta = 0`` on the desired motion (``alpha = 0``); the
+paper's sinusoid excites all four parameters; a slower sinusoid excites the masses
+(through ``q_d''``) far less, see `excitation_study`.
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._controllers import (
+    AbstractTrajectory,
+    AdaptivePH,
+    Gains,
+    Sinusoid,
+    paper_gains,
+    regressor,
+)
+from .._custom_types import Array, Float
+from .._sim import ClosedLoopSolution, simulate
+from .._systems import MechanicalSystem, planar_2r
+
+#: ``regressor_fn(t, q, y) -> (k, m)``; default: the paper's Delta of eq. (31).
+RegressorFn = Callable[[Array, Array, Array], Array]
+
+
+class Excitation(eqx.Module):
+    """``lambda_min`` and ``lambda_max`` of ``W(t) = int_{t-T}^t Delta^T Delta`` at the
+    window end times `ts` (``ts[0] = t0 + window``); `gram` is ``W`` at the last time."""
+
+    ts: Float[Array, " n"]
+    lambda_min: Float[Array, " n"]
+    lambda_max: Float[Array, " n"]
+    gram: Float[Array, "m m"]
+    window: float = eqx.field(static=True)
+
+    @property
+    def level(self):
+        """``alpha = min_t lambda_min(W(t))``: the persistent-excitation level."""
+        return jnp.min(self.lambda_min)
+
+
+def _window_steps(ts: np.ndarray, window: float) -> int:
+    dt = np.diff(ts)
+    if ts.ndim != 1 or ts.shape[0] < 2 or not np.allclose(dt, dt[0], rtol=1e-9, atol=0):
+        raise ValueError("`ts` must be a uniform, increasing 1-D time grid.")
+    steps = int(round(window / dt[0]))
+    if not 1 <= steps < ts.shape[0] or not np.isclose(steps * dt[0], window, rtol=1e-6):
+        raise ValueError(
+            f"`window` = {window} must be a positive multiple of the grid step {dt[0]:.6g} "
+            f"and shorter than the span {ts[-1] - ts[0]:.6g}."
+        )
+    return steps
+
+
+def excitation(
+    system: MechanicalSystem,
+    trajectory: AbstractTrajectory,
+    gains: Gains,
+    ts,
+    q,
+    y,
+    window: float,
+    regressor_fn: RegressorFn | None = None,
+) -> Excitation:
+    """Sliding-window excitation of the regressor along samples ``(ts, q, y)``.
+
+    ``ts`` must be uniform; ``q``, ``y`` have shape ``(len(ts), k)``. The regressor is
+    the paper's (31) unless `regressor_fn` is given (e.g. the Slotine-Li ``Y``).
+    """
+    ts_np = np.asarray(ts, float)
+    steps = _window_steps(ts_np, float(window))
+    if regressor_fn is None:
+
+        def regressor_fn(t, q_, y_):
+            return regressor(system, trajectory, gains, t, q_, y_)
+
+    return _excitation(jnp.asarray(ts_np), jnp.asarray(q), jnp.asarray(y), regressor_fn, steps)
+
+
+def _excitation(ts, q, y, regressor_fn, steps) -> Excitation:
+    deltas = jax.vmap(regressor_fn)(ts, q, y)  # (n, k, m)
+    grams = jnp.einsum("nki,nkj->nij", deltas, deltas)
+    dt = ts[1] - ts[0]
+    increments = 0.5 * dt * (grams[1:] + grams[:-1])
+    cumulative = jnp.concatenate([jnp.zeros_like(grams[:1]), jnp.cumsum(increments, 0)])
+    windows = cumulative[steps:] - cumulative[:-steps]
+    eig = jnp.linalg.eigvalsh(0.5 * (windows + jnp.swapaxes(windows, 1, 2)))
+    return Excitation(
+        ts=ts[steps:],
+        lambda_min=eig[:, 0],
+        lambda_max=eig[:, -1],
+        gram=windows[-1],
+        window=float(steps * (ts[1] - ts[0])),
+    )
+
+
+def desired_excitation(
+    system: MechanicalSystem,
+    trajectory: AbstractTrajectory,
+    gains: Gains,
+    *,
+    window: float,
+    t1: float,
+    dt: float = 0.01,
+    regressor_fn: RegressorFn | None = None,
+) -> Excitation:
+    """Excitation on the desired motion itself (``q = q_d``, ``y = q_d'``), where the
+    closed loop ends up: the condition that decides parameter convergence."""
+    ts = jnp.asarray(np.arange(int(round(t1 / dt)) + 1) * dt)
+    qd, qd1, _ = jax.vmap(trajectory.derivatives)(ts)
+    return excitation(system, trajectory, gains, ts, qd, qd1, window, regressor_fn)
+
+
+def solution_excitation(
+    system: MechanicalSystem, controller, sol: ClosedLoopSolution, window: float
+) -> Excitation:
+    """Excitation of the paper's Delta along a closed-loop solution (uniform ``sol.ts``)."""
+    qd1 = jax.vmap(lambda t: controller.trajectory.derivatives(t)[1])(sol.ts)
+    return excitation(
+        system, controller.trajectory, controller.gains, sol.ts, sol.q, sol.ybar + qd1, window
+    )
+
+
+def study_references() -> dict:
+    """The references of `excitation_study`: the paper's, a four times slower one, a
+    constant. (A function, not a module constant: building arrays at import would start
+    the XLA backend before the command line can set its flags.)"""
+    return {
+        "paper sinusoid sin(t)": Sinusoid((1.0, 1.0), (1.0, 1.0)),
+        "slow sinusoid sin(t/4)": Sinusoid((1.0, 1.0), (0.25, 0.25)),
+        "constant (0.5, -0.3)": Sinusoid((0.0, 0.0), (1.0, 1.0), offset=(0.5, -0.3)),
+    }
+
+
+def excitation_study(t1: float = 40.0, window: float = 10.0, num_save: int = 801) -> dict:
+    """The paper's 2R case under three references: the PE level on the desired motion
+    and along the adaptive closed loop, and the final parameter error.
+
+    Returns ``{reference: {"level_desired", "level_closed_loop", "parameter_error_final",
+    "qbar_final_norm"}}`` (``parameter_error_final``: ``||estimates(t1) - real||``).
+    """
+    system, gains = planar_2r(), paper_gains()
+    out = {}
+    for name, reference in study_references().items():
+        controller = AdaptivePH(system, reference, gains)
+        sol = simulate(system, controller, t1=t1, num_save=num_save)
+        desired = desired_excitation(system, reference, gains, window=window, t1=t1, dt=0.05)
+        along = solution_excitation(system, controller, sol, window)
+        out[name] = {
+            "level_desired": float(desired.level),
+            "level_closed_loop": float(along.level),
+            "parameter_error_final": float(jnp.linalg.norm(sol.estimates[-1] - system.real)),
+            "qbar_final_norm": float(jnp.linalg.norm(sol.qbar[-1])),
+        }
+    return out
+
+
+def format_study(study: dict) -> str:
+    """A plain-text table of `excitation_study`."""
+    head = f"{'reference':26s}{'alpha desired':>15s}{'alpha loop':>13s}{'|zbar(T)|':>11s}"
+    lines = [head + f"{'|qbar(T)|':>11s}"]
+    for name, row in study.items():
+        lines.append(
+            f"{name:26s}{row['level_desired']:15.3e}{row['level_closed_loop']:13.3e}"
+            f"{row['parameter_error_final']:11.3e}{row['qbar_final_norm']:11.3e}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,32 @@
+"""Batch layer: samplers, the chunk engine (vmapped, sharded over devices), Monte Carlo
+results and statistics, the controller comparison and the Sec. V sweep. Imports the
+systems, controllers and simulation layers."""
+
+from ._compare import (
+    CONTROLLERS as CONTROLLERS,
+    LABELS as LABELS,
+    Comparison as Comparison,
+    compare as compare,
+    format_table as format_table,
+    write_comparison as write_comparison,
+)
+from ._metrics import Metrics as Metrics, settling_time as settling_time
+from ._montecarlo import MonteCarloResult as MonteCarloResult, monte_carlo as monte_carlo
+from ._samplers import (
+    RadialSampler as RadialSampler,
+    Sample as Sample,
+    Sampler as Sampler,
+    UniformSampler as UniformSampler,
+)
+from ._summary import (
+    NPZ_FIELDS as NPZ_FIELDS,
+    envelope as envelope,
+    percentiles as percentiles,
+    save_results as save_results,
+    summarize as summarize,
+)
+from ._sweep import (
+    SweepResult as SweepResult,
+    initial_error_sweep as initial_error_sweep,
+    sec5_finding as sec5_finding,
+)

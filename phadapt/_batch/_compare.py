@@ -1,0 +1,236 @@
+"""Controllers side by side on one shared Monte Carlo set, with matched gains.
+
+Every controller gets the same `Gains` (Kp, Kd, Ka), read as gains of matched stiffness
+and damping: the PH laws use them as written; Slotine-Li as ``K = Kd``,
+``Lambda = Kd^{-1} Kp``, ``Gamma = Ka`` (so ``K s = Kd ybar + Kp qbar``); computed torque
+and PD+ feed back ``-Kp qbar - Kd ybar`` in torque units. Each controller is one
+`monte_carlo` run with the same key and sampler: member ``i`` is drawn from
+``jax.random.fold_in(key, i)`` (the sampler sees the controller only through its desired
+trajectory, which all of them share), so the set is the one ``phadapt.monte_carlo`` draws
+for the same seed and sampler.
+"""
+
+import pathlib
+
+import equinox as eqx
+import numpy as np
+
+from .._controllers import (
+    AbstractController,
+    AbstractTrajectory,
+    AdaptivePH,
+    ComputedTorque,
+    Gains,
+    NominalTracking,
+    PDPlusFeedforward,
+    SlotineLi,
+    paper_gains,
+    paper_trajectory,
+)
+from .._io import write_json, write_text
+from .._sim import SolverOptions, Status
+from .._systems import MechanicalSystem, planar_2r
+from ._montecarlo import MonteCarloResult, monte_carlo
+
+#: Controller name -> class, in table order.
+CONTROLLERS = {
+    "nominal": NominalTracking,
+    "ph_adaptive": AdaptivePH,
+    "slotine_li": SlotineLi,
+    "computed_torque": ComputedTorque,
+    "pd_plus": PDPlusFeedforward,
+}
+#: What a table row calls each controller.
+LABELS = {
+    "nominal": "nominal (30), no adaptation",
+    "ph_adaptive": "PH adaptive (33)-(34)",
+    "slotine_li": "Slotine-Li adaptive",
+    "computed_torque": "computed torque (nominal)",
+    "pd_plus": "PD+ feedforward (nominal)",
+}
+
+
+#: The per-member fields of `Comparison.metrics` (norms where the Monte Carlo keeps vectors).
+COMPARISON_FIELDS = (
+    "status",
+    "ise",
+    "peak_torque",
+    "settling_time",
+    "qbar_final_norm",
+    "parameter_error_initial",
+    "parameter_error_final",
+    "lyapunov_max_increase",
+    "qbar_norm",
+)
+
+
+def _comparison_metrics(result: MonteCarloResult, nominal) -> dict:
+    """`COMPARISON_FIELDS` of one controller's run: ``parameter_error_*`` are the norms
+    ``||theta_hat - theta_real||`` at ``t = 0`` (the nominal model) and at the end."""
+    return {
+        "status": result.status,
+        "ise": result.ise,
+        "peak_torque": result.peak_torque,
+        "settling_time": result.settling_time,
+        "qbar_final_norm": result.qbar_final_norm,
+        "parameter_error_initial": np.linalg.norm(
+            np.asarray(nominal) - result.params_real, axis=1
+        ),
+        "parameter_error_final": np.linalg.norm(result.parameter_error_final, axis=1),
+        "lyapunov_max_increase": result.lyapunov_max_increase,
+        "qbar_norm": result.qbar_norm,
+    }
+
+
+class Comparison(eqx.Module):
+    """Results of `compare`: `metrics[name][field]` per member (`COMPARISON_FIELDS`),
+    the shared inputs `q0`, `p0`, `params_real`, the save times `ts` and `info`."""
+
+    metrics: dict
+    ts: np.ndarray
+    q0: np.ndarray
+    p0: np.ndarray
+    params_real: np.ndarray
+    names: tuple[str, ...] = eqx.field(static=True)
+    settle_tol: float = eqx.field(static=True)
+    info: dict = eqx.field(static=True)
+
+    def rows(self) -> list[dict]:
+        """One summary row per controller (statistics over its successful members)."""
+        return [_row(name, self.metrics[name]) for name in self.names]
+
+
+def _median(x):
+    return float(np.median(x)) if x.size else float("nan")
+
+
+def _row(name: str, m: dict) -> dict:
+    ok = m["status"] == Status.SUCCESS
+    settle = m["settling_time"][ok]
+    ratio = m["parameter_error_final"][ok] / np.maximum(
+        m["parameter_error_initial"][ok], 1e-300
+    )
+    return {
+        "controller": name,
+        "n": int(ok.size),
+        "failures": int(np.sum(~ok)),
+        "ise_median": _median(m["ise"][ok]),
+        "ise_p95": float(np.percentile(m["ise"][ok], 95)) if ok.any() else float("nan"),
+        "peak_torque_median": _median(m["peak_torque"][ok]),
+        "peak_torque_max": float(np.max(m["peak_torque"][ok])) if ok.any() else float("nan"),
+        "settling_time_median": _median(settle),
+        "not_settled": int(np.sum(~np.isfinite(settle))),
+        "qbar_final_median": _median(m["qbar_final_norm"][ok]),
+        "parameter_error_ratio_median": _median(ratio),
+        "lyapunov_max_increase": float(np.max(m["lyapunov_max_increase"][ok]))
+        if ok.any()
+        else float("nan"),
+    }
+
+
+def _build(name: str, system, trajectory, gains) -> AbstractController:
+    if name not in CONTROLLERS:
+        raise ValueError(f"Unknown controller {name!r}; choose from {list(CONTROLLERS)}.")
+    return CONTROLLERS[name](system, trajectory, gains)
+
+
+def compare(
+    system: MechanicalSystem | None = None,
+    trajectory: AbstractTrajectory | None = None,
+    gains: Gains | None = None,
+    *,
+    controllers=tuple(CONTROLLERS),
+    n: int = 64,
+    seed: int = 0,
+    sampler=None,
+    t1: float = 40.0,
+    num_save: int = 401,
+    settle_tol: float = 0.01,
+    options: SolverOptions | None = None,
+    chunk: int = 64,
+) -> Comparison:
+    """Run `controllers` (names of `CONTROLLERS`) on one shared Monte Carlo set.
+
+    Defaults: the paper's 2R arm, sinusoid and gains; ``n = 64`` members from
+    `UniformSampler()` (``qbar(0)`` within +-0.5 rad, ``p0 = 0``, real parameters within
+    +-20 % of Table I); 40 s saved at 401 points; Tsit5 at rtol 1e-6 (``solver_options("batch")``).
+    Settling time: when ``||qbar||`` last drops below `settle_tol` [rad] (``inf`` if it
+    does not by ``t1``). Each controller is one `monte_carlo` run (one compile).
+    """
+    system = planar_2r() if system is None else system
+    trajectory = paper_trajectory() if trajectory is None else trajectory
+    gains = paper_gains() if gains is None else gains
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"`n` must be a positive int, got {n!r}.")
+    if not controllers:
+        raise ValueError("`controllers` is empty.")
+    built = {name: _build(name, system, trajectory, gains) for name in controllers}
+    batch = dict(seed=seed, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
+    batch |= dict(options=options, chunk=chunk, progress=False)
+    metrics, timings, first = {}, {}, None
+    for name, controller in built.items():
+        result = monte_carlo(system, controller, n, **batch)
+        first = result if first is None else first
+        metrics[name] = _comparison_metrics(result, system.nominal)
+        timings[name] = result.info["wall_time_s"]
+    info = {
+        "n": n,
+        "seed": seed,
+        "t1": float(t1),
+        "num_save": int(num_save),
+        "settle_tol": float(settle_tol),
+        "gains": gains.diagonals(),
+        "parameter_names": list(system.parameter_names),
+        "devices": first.info["devices"],
+        "wall_time_s": timings,
+    }
+    return Comparison(
+        names=tuple(built),
+        metrics=metrics,
+        ts=first.ts,
+        q0=first.q0,
+        p0=first.p0,
+        params_real=first.params_real,
+        settle_tol=float(settle_tol),
+        info=info,
+    )
+
+
+# -- report -----------------------------------------------------------------------------
+
+_COLUMNS = (
+    ("ISE med", "ise_median", "{:.4f}"),
+    ("peak |u| med", "peak_torque_median", "{:.2f}"),
+    ("peak |u| max", "peak_torque_max", "{:.2f}"),
+    ("settle med [s]", "settling_time_median", "{:.2f}"),
+    ("unsettled", "not_settled", "{:d}"),
+    ("|zbar| T/0 med", "parameter_error_ratio_median", "{:.3f}"),
+    ("failures", "failures", "{:d}"),
+)
+
+
+def format_table(comparison: Comparison, markdown: bool = False) -> str:
+    """The comparison table (statistics over each controller's successful members)."""
+    head = ["controller", *(c[0] for c in _COLUMNS)]
+    body = [
+        [LABELS.get(r["controller"], r["controller"])]
+        + [fmt.format(r[key]) for _, key, fmt in _COLUMNS]
+        for r in comparison.rows()
+    ]
+    if markdown:
+        head = [h.replace("|", "\\|") for h in head]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in body])
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body, strict=True)]
+    fmt_row = "  ".join(f"{{:{'<' if i == 0 else '>'}{w}s}}" for i, w in enumerate(widths))
+    return "\n".join(fmt_row.format(*row) for row in [head, *body])
+
+
+def write_comparison(comparison: Comparison, out) -> pathlib.Path:
+    """Write compare.json and compare.md (the table) into `out`; returns the folder.
+    (The figure, `phadapt.plot.comparison`, is drawn by the caller.)"""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "compare.json", {"rows": comparison.rows(), **comparison.info})
+    write_text(out / "compare.md", format_table(comparison, markdown=True) + "\n")
+    return out

@@ -1,0 +1,132 @@
+"""The chunk engine: members solved in compiled, vmapped chunks split over the devices.
+
+One chunk is one call of a compiled function of the member indices; its batch axis is
+sharded over a `Mesh` of `jax.devices()` with ``shard_map`` (across hosts after
+``jax.distributed.initialize()``: each process fills only its own shards). The last
+chunk is padded, so one shape compiles once.
+"""
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .._sim import SolverOptions, initial_state, solve_batch, solve_on_lanes
+from ._metrics import Metrics, member_metrics
+from ._samplers import Sample, member_inputs
+
+_AXIS = "batch"
+
+
+def member_solution(system, controller, sample: Sample, ts, options: SolverOptions):
+    """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes."""
+    plant = system.with_real(sample.theta)
+    x0 = initial_state(plant, controller, sample.q0, sample.p0)
+    return solve_on_lanes(plant, controller, x0, ts, options=options)
+
+
+def _member(system, controller, sampler, key, index, ts, options, tol, full):
+    sample, safe, finite = member_inputs(sampler, key, index, system, controller)
+    sol = member_solution(system, controller, safe, ts, options)
+    metrics = member_metrics(sol, sample, safe, finite, tol)
+    return (metrics, sol) if full else metrics
+
+
+def _shared_step_members(system, controller, sampler, key, indices, ts, options, tol, full):
+    """The members of `indices` as one shared-step, batch-last solve (`solve_batch`)."""
+    sample, safe, finite = jax.vmap(
+        lambda i: member_inputs(sampler, key, i, system, controller)
+    )(indices)
+
+    def x0(s):
+        return initial_state(system.with_real(s.theta), controller, s.q0, s.p0)
+
+    x0s = jax.vmap(x0)(safe)
+    sols = solve_batch(system, controller, x0s, ts, safe.theta, options=options)
+    metrics = jax.vmap(member_metrics, in_axes=(0, 0, 0, 0, None))(
+        sols, sample, safe, finite, tol
+    )
+    return (metrics, sols) if full else metrics
+
+
+def _chunk(dynamic, static, indices, mesh, full, batching="per-member"):
+    """Vmap `_member` over `indices` (or one shared-step solve of them), the batch axis
+    split over `mesh` by shard_map."""
+
+    def local(dynamic_, indices_):
+        args = eqx.combine(dynamic_, static)
+        if batching == "shared-step":
+            return _shared_step_members(*args[:4], indices_, *args[4:], full)
+        return jax.vmap(lambda i: _member(*args[:4], i, *args[4:], full))(indices_)
+
+    sharded = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(PartitionSpec(), PartitionSpec(_AXIS)),
+        out_specs=PartitionSpec(_AXIS),
+        check_vma=False,
+    )
+    return sharded(dynamic, indices)
+
+
+# One compiled entry point per chunk shape; trace counting lets the tests prove it.
+_traced_chunk = eqx.debug.assert_max_traces(_chunk, max_traces=None)
+_chunk_jit = eqx.filter_jit(_traced_chunk)
+
+
+def mesh_of(devices) -> Mesh:
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), (_AXIS,))
+
+
+def _global_indices(indices: np.ndarray, mesh: Mesh):
+    """The chunk's member indices as one global array sharded over the mesh (works
+    across processes under ``jax.distributed``: each process fills its own shards)."""
+    sharding = NamedSharding(mesh, PartitionSpec(_AXIS))
+    return jax.make_array_from_callback(indices.shape, sharding, lambda idx: indices[idx])
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _padded(indices: np.ndarray, size: int) -> np.ndarray:
+    """Pad with copies of the first index: a copy never outlasts the slowest member."""
+    pad = np.full(size - indices.shape[0], indices[0], indices.dtype)
+    return np.concatenate([indices, pad])
+
+
+def _host_part(out, count: int):
+    """Bring one chunk's output to the host, dropping the padding; ``qbar_norm`` as float32."""
+    out = jax.tree_util.tree_map(lambda x: x[:count], _to_host(out))
+    if isinstance(out, Metrics):
+        out = eqx.tree_at(lambda m: m.qbar_norm, out, out.qbar_norm.astype(np.float32))
+    return out
+
+
+def run_chunks(dynamic, static, indices, chunk, mesh, full, progress, batching="per-member"):
+    """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
+    one is copied to the host, so host work overlaps the solve."""
+    from tqdm.auto import tqdm
+
+    outputs, pending = [], None
+    with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
+        for start in range(0, len(indices), chunk):
+            part = indices[start : start + chunk]
+            batch = _global_indices(_padded(part, chunk), mesh)
+            out = _chunk_jit(dynamic, static, batch, mesh, full, batching)
+            if pending is not None:
+                outputs.append(_host_part(*pending))
+                bar.update(pending[1])
+            pending = (out, len(part))
+        outputs.append(_host_part(*pending))
+        bar.update(pending[1])
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outputs)
+
+
+def chunk_size(chunk: int, n: int, num_devices: int) -> int:
+    size = min(int(chunk), n)
+    return -(-size // num_devices) * num_devices

@@ -1,0 +1,203 @@
+"""Batch Monte Carlo of the closed loop over initial errors and real parameters.
+
+One member = one closed-loop solve (`phadapt.solve`) of the plant ``system.with_real(theta)``
+from ``(q0, p0)`` under a controller that only knows the nominal model. Members are
+drawn from ``jax.random.fold_in(key, index)``, solved in chunks by one compiled, vmapped
+function whose batch axis is split over the devices (`_engine`), and reduced to
+per-member metrics inside the compiled function; full trajectories are kept only for
+requested indices.
+"""
+
+import pathlib
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._controllers import AbstractController
+from .._sim import ClosedLoopSolution, SolverOptions, Status, solver_options
+from .._systems import MechanicalSystem
+from ._engine import chunk_size, mesh_of, run_chunks
+from ._metrics import Metrics
+from ._samplers import Sampler, UniformSampler
+from ._summary import save_results, summarize
+
+
+class MonteCarloResult(eqx.Module):
+    """Per-member results of `monte_carlo` (numpy arrays, leading axis: member index).
+
+    `metrics` is a `Metrics` of numpy arrays; each of its fields is also an attribute of
+    the result (``result.settling_time`` is ``result.metrics.settling_time``).
+    `trajectories` holds full solutions (leading axis: `trajectory_indices`) or None;
+    `info`: configuration and timings.
+    """
+
+    ts: np.ndarray
+    metrics: Metrics
+    trajectory_indices: np.ndarray
+    trajectories: ClosedLoopSolution | None
+    parameter_names: tuple[str, ...] = eqx.field(static=True)
+    settle_tol: float = eqx.field(static=True)
+    info: dict = eqx.field(static=True)
+
+    def __getattr__(self, name):
+        # Only reached when normal lookup fails: forward the per-member metrics.
+        if name.startswith("__") or name == "metrics":
+            raise AttributeError(name)
+        if name in Metrics.__dataclass_fields__:
+            return getattr(self.metrics, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    @property
+    def n(self) -> int:
+        return int(self.status.shape[0])
+
+    @property
+    def succeeded(self) -> np.ndarray:
+        return self.status == Status.SUCCESS
+
+    @property
+    def failed_indices(self) -> np.ndarray:
+        return np.flatnonzero(~self.succeeded)
+
+    def summary(self, max_listed: int = 1000) -> dict:
+        """n, n_failed, the failed members (index, status, inputs), percentiles of each
+        metric over the successful members only, and `info` (timings, configuration)."""
+        return summarize(self, max_listed)
+
+    def save(self, out) -> pathlib.Path:
+        """Write ``results.npz`` (per-member arrays) and ``summary.json`` into `out`."""
+        return save_results(self, out)
+
+
+def check_inputs(system, controller, n, chunk, ts, settle_tol):
+    if not isinstance(system, MechanicalSystem):
+        raise ValueError(f"`system` must be a MechanicalSystem, got {type(system).__name__}.")
+    if not isinstance(controller, AbstractController):
+        raise ValueError(
+            f"`controller` must be an AbstractController, got {type(controller).__name__}."
+        )
+    if not (isinstance(n, int | np.integer) and n >= 1):
+        raise ValueError(f"`n` must be a positive integer, got {n!r}.")
+    if not (isinstance(chunk, int | np.integer) and chunk >= 1):
+        raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
+    if ts.ndim != 1 or ts.shape[0] < 2 or not np.all(np.diff(ts) > 0) or ts[0] != 0:
+        raise ValueError(
+            "`ts` must be a strictly increasing 1-D array of >= 2 times from 0 (members "
+            "start at t = 0), and `t1` must be positive."
+        )
+    if not (np.isfinite(settle_tol) and settle_tol > 0):
+        raise ValueError(f"`settle_tol` must be positive, got {settle_tol}.")
+
+
+def monte_carlo(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    n: int,
+    *,
+    seed: int = 0,
+    key=None,
+    sampler: Sampler | None = None,
+    t1: float = 40.0,
+    num_save: int = 401,
+    ts=None,
+    settle_tol: float = 0.01,
+    options: SolverOptions | None = None,
+    chunk: int = 1024,
+    trajectories: Sequence[int] = (),
+    devices=None,
+    progress: bool = True,
+    batching: str = "per-member",
+) -> MonteCarloResult:
+    """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
+
+    **Arguments:**
+
+    - `system`: any `MechanicalSystem`; its nominal values are what the controller knows,
+      each member's plant is ``system.with_real(theta)`` with ``theta`` from the sampler.
+    - `controller`: any `AbstractController` (e.g. `AdaptivePH`, `NominalTracking`).
+    - `n`: the number of members. Member ``i`` is drawn from
+      ``jax.random.fold_in(key, i)``, so results do not depend on `chunk` or `devices`.
+    - `seed` or `key`: the randomness (`key`, a ``jax.random.key``, wins if given).
+    - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``, a
+      traceable function for one member; default ``UniformSampler()`` (qbar(0) within
+      +-0.5 rad, p0 = 0, real parameters within +-20 % of ``system.real``).
+    - `t1`, `num_save` or `ts`: the horizon from 0 and the grid on which ``||qbar||`` is
+      saved for `qbar_max`, `settling_time` and envelopes (integrals are exact, in-ODE).
+    - `settle_tol`: the settling tolerance on ``||qbar||`` [rad].
+    - `options`: a `SolverOptions`; default ``solver_options("batch")`` (Tsit5 + PID, rtol
+      1e-6, atol 1e-8, dt0 0.01, 16384 steps; ``solver_options(fixed_step=h)`` for
+      constant steps).
+    - `chunk`: members per compiled call (rounded up to a multiple of the device count;
+      the last chunk is padded, so one shape compiles once). Memory grows with
+      ``chunk * len(ts)``; under vmap every member of a chunk steps until the slowest
+      one finishes (jax issue 2586), so very large chunks waste work.
+    - `trajectories`: member indices whose full `ClosedLoopSolution` is kept.
+    - `devices`: devices to split each chunk over (default: all, ``jax.devices()``;
+      across hosts after ``jax.distributed.initialize()``).
+    - `progress`: show a tqdm bar over chunks.
+    - `batching`: ``"per-member"`` (default): each member its own adaptive solve, vmapped;
+      ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
+      state and the step set by the worst finite member's error
+      (`phadapt.solve_batch`, the right-hand side unrolled on batch-last lanes; faster on
+      CPU, see benchmarks/README.md; no member less accurate). A member whose state becomes non-finite is flagged on its own,
+      but the members of a shard share the step count: one very stiff member slows its
+      shard, and reaching `max_steps` fails the whole shard. `num_steps` is the shared
+      count; kept `trajectories` come from their own solve (equal within tolerance).
+
+    **Returns** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
+    solver failure, non-finite input or state) are kept with their status and excluded
+    from `MonteCarloResult.summary` statistics, which counts and lists them.
+    """
+    start = time.perf_counter()
+    ts = np.linspace(0.0, float(t1), int(num_save)) if ts is None else np.asarray(ts, float)
+    check_inputs(system, controller, n, chunk, ts, settle_tol)
+    if batching not in ("per-member", "shared-step"):
+        raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
+    key = jax.random.key(seed) if key is None else key
+    sampler = UniformSampler() if sampler is None else sampler
+    options = solver_options("batch") if options is None else options
+    if not isinstance(options, SolverOptions):
+        raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
+    mesh = mesh_of(devices)
+    size = chunk_size(chunk, n, mesh.size)
+    args = (system, controller, sampler, key, jnp.asarray(ts), options, jnp.asarray(settle_tol))
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
+    if keep.size and (keep.min() < 0 or keep.max() >= n):
+        raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
+    metrics = run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress, batching)
+    wall = time.perf_counter() - start
+    sols = None
+    if keep.size:
+        tsize = chunk_size(keep.size, keep.size, mesh.size)
+        _, sols = run_chunks(dynamic, static, keep, tsize, mesh, True, False, batching)
+    info = {
+        "n": int(n),
+        "controller": type(controller).__name__,
+        "chunk": int(size),
+        "devices": int(mesh.size),
+        "batching": batching,
+        "t1": float(ts[-1]),
+        "num_save": int(ts.shape[0]),
+        "wall_time_s": wall,
+        "trajectories_per_second": n / wall,
+        "jax_version": jax.__version__,
+        "backend": jax.default_backend(),
+    }
+    return _result(metrics, ts, keep, sols, system, settle_tol, info)
+
+
+def _result(metrics: Metrics, ts, keep, sols, system, settle_tol, info) -> MonteCarloResult:
+    return MonteCarloResult(
+        ts=np.asarray(ts),
+        metrics=jax.tree_util.tree_map(np.asarray, metrics),
+        trajectory_indices=keep,
+        trajectories=sols,
+        parameter_names=system.parameter_names,
+        settle_tol=float(settle_tol),
+        info=info,
+    )

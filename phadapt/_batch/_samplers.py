@@ -1,0 +1,145 @@
+"""Who the members of a batch are: samplers of initial states and real parameters."""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._controllers import AbstractController
+from .._custom_types import Array, Float, Int, ParamVector, Vector
+from .._systems import MechanicalSystem
+
+
+class Sample(eqx.Module):
+    """The inputs of one member: initial state ``(q0, p0)`` and the plant's real parameters."""
+
+    q0: Vector
+    p0: Vector
+    theta: ParamVector
+
+
+#: ``sampler(key, index, system, controller) -> Sample``, traceable, for one member.
+Sampler = Callable[[Array, Int[Array, ""], MechanicalSystem, AbstractController], Sample]
+
+
+class UniformSampler(eqx.Module):
+    """Independent uniform draws around a reference case, per member.
+
+    - ``qbar(0)_i ~ U(-q0_spread, q0_spread)`` [rad], i.e. ``q0 = q_d(t0) + qbar(0)``.
+    - ``velocity="p"``: ``p0_i ~ p0_center_i + U(-velocity_spread, velocity_spread)``
+      (the paper starts from ``p0 = 0``); ``velocity="ybar"``: ``ybar(0)_i ~ U(-s, s)``
+      and ``p0 = M_theta(q0) (q_d'(t0) + ybar(0))`` with the member's real parameters.
+    - ``theta_j = c_j (1 + U(-param_spread, param_spread))`` with ``c`` the system's
+      ``real`` values (``center="real"``, default: the paper's Table I) or its ``nominal``
+      values (``center="nominal"``; a parameter whose nominal is 0 then stays 0).
+
+    Spreads are array fields: changing them does not recompile.
+    """
+
+    q0_spread: Float[Array, ""]
+    velocity_spread: Float[Array, ""]
+    param_spread: Float[Array, ""]
+    p0_center: Float[Array, " k"] | None
+    velocity: str = eqx.field(static=True)
+    center: str = eqx.field(static=True)
+
+    def __init__(
+        self,
+        q0_spread=0.5,
+        param_spread=0.2,
+        velocity_spread=0.0,
+        *,
+        velocity: str = "p",
+        center: str = "real",
+        p0_center=None,
+    ):
+        for name, value in (("q0_spread", q0_spread), ("velocity_spread", velocity_spread)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {value}.")
+        if not (np.isfinite(param_spread) and 0 <= param_spread < 1):
+            raise ValueError(
+                f"`param_spread` is relative and must lie in [0, 1) so that parameters keep "
+                f"their sign, got {param_spread}."
+            )
+        if velocity not in ("p", "ybar"):
+            raise ValueError(f'`velocity` must be "p" or "ybar", got {velocity!r}.')
+        if center not in ("real", "nominal"):
+            raise ValueError(f'`center` must be "real" or "nominal", got {center!r}.')
+        dtype = jnp.result_type(float)
+        self.q0_spread = jnp.asarray(q0_spread, dtype)
+        self.velocity_spread = jnp.asarray(velocity_spread, dtype)
+        self.param_spread = jnp.asarray(param_spread, dtype)
+        self.p0_center = None if p0_center is None else jnp.asarray(p0_center, dtype)
+        self.velocity = velocity
+        self.center = center
+
+    def __call__(self, key, index, system, controller) -> Sample:
+        del index
+        k, m = system.dof, system.num_parameters
+        kq, kv, kt = jax.random.split(key, 3)
+        dtype = system.real.dtype
+        centre = system.real if self.center == "real" else system.nominal
+        unit = jax.random.uniform(kt, (m,), dtype, -1.0, 1.0)
+        theta = centre * (1.0 + self.param_spread * unit)
+        qd, qd1, _ = controller.trajectory.derivatives(0.0)
+        q0 = qd + self.q0_spread * jax.random.uniform(kq, (k,), dtype, -1.0, 1.0)
+        dv = self.velocity_spread * jax.random.uniform(kv, (k,), dtype, -1.0, 1.0)
+        if self.velocity == "ybar":
+            p0 = system.mass(q0, theta) @ (qd1 + dv)
+        else:
+            p0 = dv if self.p0_center is None else self.p0_center + dv
+        return Sample(q0=q0, p0=p0, theta=theta)
+
+
+class RadialSampler(eqx.Module):
+    """Member ``i`` starts at ``qbar(0) = radii[i // D] * direction_i`` with ``D`` =
+    `num_directions`, the real parameters of the system (no parameter spread) and either
+    ``p0 = 0`` (``velocity="p"``, the paper's start) or ``ybar(0) = 0`` (``"ybar"``:
+    on the desired velocity, so only the position error differs from zero).
+
+    Directions are evenly spaced angles for two joints, random unit vectors otherwise.
+    """
+
+    radii: Float[Array, " r"]
+    num_directions: int = eqx.field(static=True)
+    velocity: str = eqx.field(static=True)
+
+    def __call__(self, key, index, system, controller) -> Sample:
+        radius = self.radii[index // self.num_directions]
+        j = index % self.num_directions
+        dtype = system.real.dtype
+        if system.dof == 2:
+            angle = 2 * jnp.pi * j.astype(dtype) / self.num_directions
+            direction = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+        else:
+            direction = jax.random.normal(key, (system.dof,), dtype)
+            direction = direction / jnp.linalg.norm(direction)
+        qd, qd1, _ = controller.trajectory.derivatives(0.0)
+        q0 = qd + radius * direction
+        theta = system.real
+        if self.velocity == "ybar":
+            p0 = system.mass(q0, theta) @ qd1
+        else:
+            p0 = jnp.zeros(system.dof, dtype)
+        return Sample(q0=q0, p0=p0, theta=theta)
+
+
+def member_inputs(sampler, key, index, system, controller):
+    """The member's sample; a non-finite one is replaced by the reference case (and
+    flagged) so that it cannot stall the batch."""
+    sample = sampler(jax.random.fold_in(key, index), index, system, controller)
+    sample = Sample(
+        *(jnp.asarray(x, system.real.dtype) for x in (sample.q0, sample.p0, sample.theta))
+    )
+    finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(sample)])
+    )
+    qd = controller.trajectory.derivatives(0.0)[0]
+    safe = Sample(
+        jnp.where(finite, sample.q0, qd),
+        jnp.where(finite, sample.p0, 0.0),
+        jnp.where(finite, sample.theta, system.real),
+    )
+    return sample, safe, finite

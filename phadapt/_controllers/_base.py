@@ -1,0 +1,187 @@
+"""The controller family: one abstract base that validates, two abstract kinds.
+
+`AbstractController` owns construction and the fields every law has (the trajectory,
+the gains, the system's sizes); its `__check_init__` checks the gain sizes and the
+trajectory's shape, and an adaptive law also checks assumption A.4 when it is built.
+Concrete laws are final and implement only abstract members (the equinox abstract/final
+pattern):
+
+- `AbstractNominalLaw`: no adaptive state, the nominal model (laws (30), computed torque,
+  PD+); certificate: the error energy (36) without the estimation term.
+- `AbstractAdaptiveLaw`: estimates ``zhat`` of every uncertain parameter, with the
+  estimation energy ``1/2 zbar^T Ka^{-1} zbar`` of (36).
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._custom_types import ParamVector, Scalar, ScalarLike, Vector
+from .._systems import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
+from ._gains import Gains
+from ._trajectory import AbstractTrajectory, as_trajectory
+
+
+class AbstractController(eqx.Module):
+    """A control law for the closed loop: input ``u`` and adaptive-state rate.
+
+    Every law is built as ``Law(system, trajectory, gains)``: `system` is the model the
+    controller knows (its nominal parameters), `trajectory` an `AbstractTrajectory` or a
+    function ``t -> q_d(t)``, `gains` a `Gains`.
+
+    **Raises** `ValueError` if the gains or the trajectory do not fit the system, or (for
+    an adaptive law) if assumption A.4 fails.
+    """
+
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+    #: Whether the law estimates the uncertain parameters (then A.4 is checked).
+    adaptive: eqx.AbstractClassVar[bool]
+
+    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
+        if not isinstance(system, MechanicalSystem):
+            raise ValueError(
+                f"`system` must be a MechanicalSystem, got {type(system).__name__}."
+            )
+        if not isinstance(gains, Gains):
+            raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")
+        self.trajectory = as_trajectory(trajectory)
+        self.gains = gains
+        self.dof = system.dof
+        self.num_parameters = system.num_parameters
+        if self.adaptive:
+            check_affine(system)
+
+    def __check_init__(self):
+        k, m = self.dof, self.num_parameters
+        if self.gains.kp.shape != (k, k):
+            raise ValueError(
+                f"`kp` and `kd` must be ({k}, {k}) for dof={k}, got {self.gains.kp.shape}."
+            )
+        if self.adaptive and self.gains.ka.shape != (m, m):
+            raise ValueError(
+                f"`ka` must be ({m}, {m}) for the {m} uncertain parameters, "
+                f"got {self.gains.ka.shape}."
+            )
+        qd = jax.eval_shape(self.trajectory, 0.0)
+        if qd.shape != (k,):
+            raise ValueError(
+                f"The desired trajectory returns shape {qd.shape}; dof={k} needs ({k},)."
+            )
+
+    @abc.abstractmethod
+    def num_adaptive_states(self, system: MechanicalSystem) -> int:
+        """How many adaptive states (``zhat``) the controller carries."""
+
+    @abc.abstractmethod
+    def control(
+        self, system: MechanicalSystem, t: ScalarLike, q: Vector, y: Vector, zhat: ParamVector
+    ) -> tuple[Vector, ParamVector]:
+        """``(u, zhat')`` from the measured ``q``, ``y = q'`` and the estimates."""
+
+    @abc.abstractmethod
+    def adaptation_energy(self, system: MechanicalSystem, zhat: ParamVector) -> Scalar:
+        """The estimation term of the Lyapunov function (36), zero if non-adaptive."""
+
+    @abc.abstractmethod
+    def estimates(self, system: MechanicalSystem, zhat: ParamVector) -> ParamVector:
+        """The physical parameter values the law uses."""
+
+    @abc.abstractmethod
+    def lyapunov(
+        self, system: MechanicalSystem, t: ScalarLike, q: Vector, p: Vector, zhat: ParamVector
+    ) -> Scalar:
+        """The law's Lyapunov function (its certificate), with the plant's real parameters."""
+
+    @abc.abstractmethod
+    def dissipation(
+        self, system: MechanicalSystem, t: ScalarLike, q: Vector, y: Vector
+    ) -> Scalar:
+        """``-dH/dt`` as the law's certificate states it (eq. (38) for the PH laws)."""
+
+
+def ph_lyapunov(
+    controller: AbstractController,
+    system: MechanicalSystem,
+    t: ScalarLike,
+    q: Vector,
+    p: Vector,
+    zhat: ParamVector,
+) -> Scalar:
+    """The Lyapunov function H of eq. (36), with the plant's real parameters::
+
+        H = 1/2 pbar^T M^{-1} pbar + 1/2 qbar^T Kp qbar + 1/2 zbar^T Ka^{-1} zbar,
+
+    ``pbar = p - M(q) qd'``; the last term is the controller's `adaptation_energy`.
+    """
+    qd, qd1, _ = controller.trajectory.derivatives(t)
+    mass = system.mass(q, system.real)
+    pbar = p - matvec(mass, qd1)
+    qbar = q - qd
+    return (
+        0.5 * pbar @ solve_spd(mass, pbar)
+        + 0.5 * quadratic(qbar, controller.gains.kp, qbar)
+        + controller.adaptation_energy(system, zhat)
+    )
+
+
+def ph_dissipation(
+    controller: AbstractController,
+    system: MechanicalSystem,
+    t: ScalarLike,
+    q: Vector,
+    y: Vector,
+) -> Scalar:
+    """``ybar^T (D + Kd) ybar`` with the plant's real damping: ``-dH/dt`` by eq. (38)."""
+    ybar = y - controller.trajectory.derivatives(t)[1]
+    total = system.damping_matrix(q, y, system.real) + controller.gains.kd
+    return ybar @ (0.5 * (total + total.T)) @ ybar
+
+
+class AbstractNominalLaw(AbstractController):
+    """A law on the nominal model alone: no adaptive state, estimates fixed at nominal.
+
+    Its `lyapunov` is the error energy (36) without the estimation term and `dissipation`
+    the rate eq. (38) would give; with a wrong model neither is a guarantee.
+    """
+
+    adaptive: ClassVar[bool] = False
+
+    def num_adaptive_states(self, system):
+        return 0
+
+    def adaptation_energy(self, system, zhat):
+        return jnp.zeros((), zhat.dtype)
+
+    def estimates(self, system, zhat):
+        return system.nominal
+
+    def lyapunov(self, system, t, q, p, zhat):
+        return ph_lyapunov(self, system, t, q, p, zhat)
+
+    def dissipation(self, system, t, q, y):
+        return ph_dissipation(self, system, t, q, y)
+
+
+class AbstractAdaptiveLaw(AbstractController):
+    """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``."""
+
+    adaptive: ClassVar[bool] = True
+
+    def num_adaptive_states(self, system):
+        return system.num_parameters
+
+    def adaptation_energy(self, system, zhat):
+        """``1/2 zbar^T Ka^{-1} zbar``, ``zbar = zhat - z``: the estimation term of (36)."""
+        zbar = zhat - system.parameter_error
+        # Ka^{-1} depends on the gains only: under vmap it is formed once, not solved per
+        # member and saved time.
+        return 0.5 * quadratic(zbar, jnp.linalg.inv(self.gains.ka), zbar)
+
+    def estimates(self, system, zhat):
+        return system.nominal + zhat

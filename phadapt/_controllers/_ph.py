@@ -1,0 +1,108 @@
+"""The paper's laws: the tracking input (30), the regressor (31) and the adaptive law
+(33)-(34)."""
+
+import jax
+
+from .._custom_types import ParamVector, Regressor, ScalarLike, Vector
+from .._systems import MechanicalSystem, matvec, quadratic
+from ._base import AbstractAdaptiveLaw, AbstractNominalLaw, ph_dissipation, ph_lyapunov
+from ._gains import Gains
+from ._trajectory import AbstractTrajectory
+
+
+def tracking_input(
+    system: MechanicalSystem,
+    theta: ParamVector,
+    trajectory: AbstractTrajectory,
+    gains: Gains,
+    t: ScalarLike,
+    q: Vector,
+    y: Vector,
+) -> Vector:
+    """The tracking input of eq. (30) for model parameters ``theta``::
+
+        u = M qd'' - (1/2 [d(M qd')/dq]^T - 1/2 d(M qd')/dq - 1/2 d(M y)/dq - D) qd'
+            + rho(q) - Kp qbar - Kd ybar
+
+    Only products of the Jacobians with ``qd'`` are needed, so each comes from one
+    JVP or VJP of ``M`` rather than a full ``k x k`` Jacobian:
+    ``d(M qd')/dq qd' = M'[qd'] qd'``, ``d(M y)/dq qd' = M'[qd'] y`` and
+    ``[d(M qd')/dq]^T qd' = d/dq (qd'^T M qd')``, where ``M'[v]`` is the directional
+    derivative of ``M(q)`` along ``v``.
+    """
+    qd, qd1, qd2 = trajectory.derivatives(t)
+    params = system.params(theta)
+
+    def mass_of(q_):
+        return system.mass_matrix(q_, params)
+
+    mass, mass_rate_along_qd1 = jax.jvp(mass_of, (q,), (qd1,))
+    grad_kinetic_qd1 = jax.grad(lambda q_: quadratic(qd1, mass_of(q_), qd1))(q)
+    coriolis_like = (
+        -0.5 * grad_kinetic_qd1
+        + 0.5 * matvec(mass_rate_along_qd1, qd1 + y)
+        + matvec(system.damping(q, y, params), qd1)
+    )
+    qbar = q - qd
+    ybar = y - qd1
+    return (
+        matvec(mass, qd2)
+        + coriolis_like
+        + system.rho(q, theta)
+        - matvec(gains.kp, qbar)
+        - matvec(gains.kd, ybar)
+    )
+
+
+def regressor(
+    system: MechanicalSystem,
+    trajectory: AbstractTrajectory,
+    gains: Gains,
+    t: ScalarLike,
+    q: Vector,
+    y: Vector,
+) -> Regressor:
+    """The regressor ``Delta(q, y, t)`` of eq. (31): ``d u_exact / d z``.
+
+    Under assumption A.4 the input (30) is affine in the parameters, so its Jacobian
+    with respect to them is the regressor, column ``i`` being ``h_i`` of eq. (31).
+    """
+    return jax.jacfwd(lambda th: tracking_input(system, th, trajectory, gains, t, q, y))(
+        system.nominal
+    )
+
+
+class NominalTracking(AbstractNominalLaw):
+    """The tracking input (30) with the nominal parameters, no adaptation (paper Fig. 2)."""
+
+    def control(self, system, t, q, y, zhat):
+        u = tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
+        return u, zhat
+
+
+class AdaptivePH(AbstractAdaptiveLaw):
+    """The adaptive tracking law (33) with the adaptation law (34)::
+
+        u = u0(q, y, t) + Delta(q, y, t) zhat,    zhat' = -Ka Delta^T ybar.
+
+    Building it checks assumption A.4 (M, D, rho affine in the uncertain parameters).
+    Its certificate is H of eq. (36), whose rate is ``-ybar^T (D + Kd) ybar``, eq. (38).
+    """
+
+    def control(self, system, t, q, y, zhat):
+        # Under A.4, u0 + Delta zhat equals the exact-model input (30) at the estimate
+        # nominal + zhat, and Delta^T ybar is that input's VJP: one reverse pass gives
+        # both, with no Jacobian formed.
+        def exact_input(theta):
+            return tracking_input(system, theta, self.trajectory, self.gains, t, q, y)
+
+        u, pullback = jax.vjp(exact_input, system.nominal + zhat)
+        ybar = y - self.trajectory.derivatives(t)[1]
+        (regressor_t_ybar,) = pullback(ybar)
+        return u, -matvec(self.gains.ka, regressor_t_ybar)
+
+    def lyapunov(self, system, t, q, p, zhat):
+        return ph_lyapunov(self, system, t, q, p, zhat)
+
+    def dissipation(self, system, t, q, y):
+        return ph_dissipation(self, system, t, q, y)

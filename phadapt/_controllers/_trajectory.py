@@ -1,0 +1,76 @@
+"""Desired trajectories q_d(t); q_d' and q_d'' come from forward-mode autodiff."""
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._custom_types import ScalarLike, Vector
+
+
+class AbstractTrajectory(eqx.Module):
+    """A desired motion ``t -> q_d(t)``; derivatives by nested ``jax.jvp``."""
+
+    @abc.abstractmethod
+    def __call__(self, t: ScalarLike) -> Vector:
+        """The desired position ``q_d(t)``."""
+
+    def derivatives(self, t: ScalarLike) -> tuple[Vector, Vector, Vector]:
+        """``(q_d, q_d', q_d'')`` at time ``t``."""
+        t = jnp.asarray(t, jnp.result_type(float))
+        one = jnp.ones_like(t)
+
+        def position_and_velocity(t_):
+            return jax.jvp(self.__call__, (t_,), (one,))
+
+        (qd, qd1), (_, qd2) = jax.jvp(position_and_velocity, (t,), (one,))
+        return qd, qd1, qd2
+
+
+class Sinusoid(AbstractTrajectory):
+    """``q_id(t) = c_i sin(omega_i t)``, eq. (42)-(43) of the paper.
+
+    The paper uses ``c = omega = (1, 1)``; `phase` and `offset` extend it.
+    """
+
+    amplitude: Vector
+    frequency: Vector
+    phase: Vector
+    offset: Vector
+
+    def __init__(self, amplitude=(1.0, 1.0), frequency=None, phase=None, offset=None):
+        dtype = jnp.result_type(float)
+        self.amplitude = jnp.asarray(amplitude, dtype)
+        zeros = jnp.zeros_like(self.amplitude)
+        self.frequency = zeros + (1.0 if frequency is None else jnp.asarray(frequency, dtype))
+        self.phase = zeros if phase is None else jnp.asarray(phase, dtype) + zeros
+        self.offset = zeros if offset is None else jnp.asarray(offset, dtype) + zeros
+        if self.amplitude.ndim != 1:
+            raise ValueError(
+                f"`amplitude` must be one value per joint, got shape {self.amplitude.shape}."
+            )
+
+    def __call__(self, t):
+        return self.offset + self.amplitude * jnp.sin(self.frequency * t + self.phase)
+
+
+class FunctionTrajectory(AbstractTrajectory):
+    """Wraps any JAX function ``t -> q_d(t)`` (it must be twice differentiable)."""
+
+    fn: Callable = eqx.field(static=True)
+
+    def __call__(self, t):
+        return jnp.asarray(self.fn(t))
+
+
+def as_trajectory(trajectory) -> AbstractTrajectory:
+    if isinstance(trajectory, AbstractTrajectory):
+        return trajectory
+    if callable(trajectory):
+        return FunctionTrajectory(trajectory)
+    raise ValueError(
+        "A desired trajectory must be an AbstractTrajectory or a function t -> q_d(t), "
+        f"got {type(trajectory).__name__}."
+    )

@@ -1,0 +1,39 @@
+"""Simulation layer: the closed loop, its solver options, solvers, the per-member and
+shared-step solves and the lanes that evaluate right-hand sides elementwise. Imports
+the systems and controllers layers."""
+
+from ._closed_loop import (
+    NUM_INTEGRALS as NUM_INTEGRALS,
+    ClosedLoopSolution as ClosedLoopSolution,
+    Observation as Observation,
+    StateLayout as StateLayout,
+    Status as Status,
+    initial_state as initial_state,
+    lyapunov as lyapunov,
+    observe as observe,
+    solution_from_states as solution_from_states,
+    vector_field as vector_field,
+)
+from ._lanes import (
+    NotLaneable as NotLaneable,
+    lane_batched as lane_batched,
+    lane_vmap as lane_vmap,
+    lane_vmap_or_vmap as lane_vmap_or_vmap,
+)
+from ._options import (
+    JOB_DEFAULTS as JOB_DEFAULTS,
+    JobDefaults as JobDefaults,
+    SolverOptions as SolverOptions,
+    solver_options as solver_options,
+)
+from ._shared_step import (
+    shared_stepsize_controller as shared_stepsize_controller,
+    solve_batch as solve_batch,
+    worst_member_rms as worst_member_rms,
+)
+from ._solve import simulate as simulate, solve as solve, solve_on_lanes as solve_on_lanes
+from ._solvers import (
+    ClassicalRK4 as ClassicalRK4,
+    UnrolledERK as UnrolledERK,
+    fast_solver as fast_solver,
+)

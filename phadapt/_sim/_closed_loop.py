@@ -1,0 +1,249 @@
+"""The closed loop: plant (12)-(13) + control law, its state, observations and solution."""
+
+import enum
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._controllers import AbstractController
+from .._custom_types import Array, Float, Int, Vector
+from .._misc import is_concrete
+from .._systems import MechanicalSystem, smallest_eigenvalue
+
+#: Integrals accumulated inside the ODE: int ||qbar||^2, int ||ybar||^2, int ||u||^2.
+NUM_INTEGRALS = 3
+
+
+class Status(enum.IntEnum):
+    """Outcome of one closed-loop solve (one batch member)."""
+
+    SUCCESS = 0
+    MAX_STEPS_REACHED = 1
+    SOLVER_FAILURE = 2  # step size underflow or another diffrax failure
+    NON_FINITE = 3  # the solver finished but the state holds NaN or inf
+
+
+class StateLayout(eqx.Module):
+    """Slices of the flat closed-loop state ``x = [q, p, zhat, integrals]``.
+
+    One flat array keeps the solver's carry small (cheaper steps and gradients).
+    """
+
+    dof: int = eqx.field(static=True)
+    num_adaptive: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return 2 * self.dof + self.num_adaptive + NUM_INTEGRALS
+
+    def split(self, x):
+        k, m = self.dof, self.num_adaptive
+        return x[:k], x[k : 2 * k], x[2 * k : 2 * k + m], x[2 * k + m :]
+
+    def join(self, q, p, zhat, integrals):
+        return jnp.concatenate([q, p, zhat, integrals])
+
+
+def _layout(system: MechanicalSystem, controller: AbstractController) -> StateLayout:
+    return StateLayout(system.dof, controller.num_adaptive_states(system))
+
+
+def _zhat_or_zeros(system, zhat):
+    # The non-adaptive law carries no estimates; it sees zhat = 0.
+    if zhat.shape[0] == system.num_parameters:
+        return zhat
+    return jnp.zeros(system.num_parameters, zhat.dtype)
+
+
+def _rates(t, x, system: MechanicalSystem, controller: AbstractController):
+    """The closed-loop vector field and the input: ``(x', u, q', zhat)``."""
+    layout = _layout(system, controller)
+    q, p, zhat, _ = layout.split(x)
+    theta = system.real
+    qdot = system.velocity(q, p, theta)
+    u, zhat_dot = controller.control(system, t, q, qdot, _zhat_or_zeros(system, zhat))
+    pdot = system.momentum_rate(q, qdot, u, theta)
+    qd, qd1, _ = controller.trajectory.derivatives(t)
+    qbar, ybar = q - qd, qdot - qd1
+    integrands = jnp.stack([qbar @ qbar, ybar @ ybar, u @ u])
+    xdot = layout.join(qdot, pdot, zhat_dot[: layout.num_adaptive], integrands)
+    return xdot, u, qdot, zhat
+
+
+def vector_field(t, x, args):
+    """Closed-loop right-hand side ``x' = f(t, x)`` for diffrax (``args = (system, controller)``)."""
+    system, controller = args
+    return _rates(t, x, system, controller)[0]
+
+
+def lyapunov(t, x, system: MechanicalSystem, controller: AbstractController):
+    """The controller's Lyapunov function (eq. (36) for the PH laws) at state ``x``."""
+    q, p, zhat, _ = _layout(system, controller).split(x)
+    return controller.lyapunov(system, t, q, p, _zhat_or_zeros(system, zhat))
+
+
+class Observation(eqx.Module):
+    qbar: Vector
+    ybar: Vector
+    u: Vector
+    estimates: Vector
+    lyapunov: Float[Array, ""]
+    lyapunov_rate: Float[Array, ""]
+    dissipation: Float[Array, ""]
+    lambda_min: Float[Array, ""]
+
+
+def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> Observation:
+    """Everything derived from one state: errors, input, H (36) and its rate.
+
+    ``lyapunov_rate`` is ``dH/dt`` along the vector field, by one JVP of H in the
+    direction ``(1, f(t, x))``; eq. (38) says it equals ``-dissipation`` (the
+    controller's own certificate, `AbstractController.dissipation`).
+    """
+    layout = _layout(system, controller)
+    xdot, u, qdot, zhat = _rates(t, x, system, controller)
+    q = layout.split(x)[0]
+    qd, qd1, _ = controller.trajectory.derivatives(t)
+    qbar, ybar = q - qd, qdot - qd1
+    value, rate = jax.jvp(
+        lambda t_, x_: lyapunov(t_, x_, system, controller),
+        (jnp.asarray(t, x.dtype), x),
+        (jnp.ones((), x.dtype), xdot),
+    )
+    total_damping = system.damping_matrix(q, qdot, system.real) + controller.gains.kd
+    sym = 0.5 * (total_damping + total_damping.T)
+    return Observation(
+        qbar=qbar,
+        ybar=ybar,
+        u=u,
+        estimates=controller.estimates(system, _zhat_or_zeros(system, zhat)),
+        lyapunov=value,
+        lyapunov_rate=rate,
+        dissipation=controller.dissipation(system, t, q, qdot),
+        lambda_min=smallest_eigenvalue(sym),
+    )
+
+
+class ClosedLoopSolution(eqx.Module):
+    """One closed-loop simulation, sampled at ``ts`` (arrays have time first).
+
+    - `q`, `p`, `zhat`: the state; `qbar = q - q_d`, `ybar = q' - q_d'`; `u` the input.
+    - `estimates`: physical estimates ``nominal + zhat`` (columns: `parameter_names`).
+    - `lyapunov`: the controller's Lyapunov function (H of eq. (36) for the PH laws);
+      `dissipation`: its claimed decay rate (``ybar^T (D + Kd) ybar``, eq. (38)).
+    - `energy_residual`: ``dH/dt + dissipation`` pointwise, zero by eq. (38)
+      for the adaptive law (not for the nominal law, whose model is wrong).
+    - `ise`, `ybar_l2_squared`, `control_effort`: running integrals of ``||qbar||^2``,
+      ``||ybar||^2``, ``||u||^2``, accumulated inside the ODE (exact, not from samples).
+    - `lambda_min`: smallest eigenvalue of ``D + Kd`` met at the saved times, eq. (45).
+    - `status`: a `Status` code; `num_steps`: accepted solver steps.
+    """
+
+    ts: Float[Array, " t"]
+    q: Float[Array, "t k"]
+    p: Float[Array, "t k"]
+    zhat: Float[Array, "t m"]
+    qbar: Float[Array, "t k"]
+    ybar: Float[Array, "t k"]
+    u: Float[Array, "t k"]
+    estimates: Float[Array, "t m"]
+    lyapunov: Float[Array, " t"]
+    dissipation: Float[Array, " t"]
+    energy_residual: Float[Array, " t"]
+    ise: Float[Array, " t"]
+    ybar_l2_squared: Float[Array, " t"]
+    control_effort: Float[Array, " t"]
+    lambda_min: Float[Array, ""]
+    status: Int[Array, ""]
+    num_steps: Int[Array, ""]
+    parameter_names: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def l2_bound(self):
+        """``H(0) / lambda_min(D + Kd)``: the bound of eq. (45) on ``int ||ybar||^2``."""
+        return self.lyapunov[..., 0] / self.lambda_min
+
+    @property
+    def succeeded(self):
+        return self.status == Status.SUCCESS
+
+
+def _status_code(result, ys) -> Int[Array, ""]:
+    finite = jnp.all(jnp.isfinite(ys))
+    return jnp.where(
+        result == diffrax.RESULTS.successful,
+        jnp.where(finite, Status.SUCCESS, Status.NON_FINITE),
+        jnp.where(
+            result == diffrax.RESULTS.max_steps_reached,
+            Status.MAX_STEPS_REACHED,
+            Status.SOLVER_FAILURE,
+        ),
+    ).astype(jnp.int32)
+
+
+def solution_from_states(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    ts: Float[Array, " t"],
+    xs: Float[Array, "t n"],
+    result,
+    num_steps,
+    obs: Observation | None = None,
+) -> ClosedLoopSolution:
+    """One member's `ClosedLoopSolution` from its saved states ``xs`` and the solver's
+    `result` (shared by `solve` and the batch-last solver). `obs`: the `observe` of
+    every saved state, time first, if the caller computed it already."""
+    layout = _layout(system, controller)
+    if obs is None:
+        obs = jax.vmap(lambda t, x: observe(t, x, system, controller))(ts, xs)
+    q, p, zhat, integrals = jax.vmap(layout.split)(xs)
+    if layout.num_adaptive == 0:
+        zhat = jnp.zeros((ts.shape[0], system.num_parameters), xs.dtype)
+    return ClosedLoopSolution(
+        ts=ts,
+        q=q,
+        p=p,
+        zhat=zhat,
+        qbar=obs.qbar,
+        ybar=obs.ybar,
+        u=obs.u,
+        estimates=obs.estimates,
+        lyapunov=obs.lyapunov,
+        dissipation=obs.dissipation,
+        energy_residual=obs.lyapunov_rate + obs.dissipation,
+        ise=integrals[:, 0],
+        ybar_l2_squared=integrals[:, 1],
+        control_effort=integrals[:, 2],
+        lambda_min=jnp.min(obs.lambda_min),
+        status=_status_code(result, xs),
+        num_steps=jnp.asarray(num_steps),
+        parameter_names=system.parameter_names,
+    )
+
+
+def initial_state(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    q0=None,
+    p0=None,
+    zhat0=None,
+) -> Float[Array, " n"]:
+    """The flat initial state ``[q0, p0, zhat0, 0, 0, 0]``; defaults are zeros."""
+    layout = _layout(system, controller)
+    dtype = system.nominal.dtype
+    parts = []
+    for name, value, size in (
+        ("q0", q0, system.dof),
+        ("p0", p0, system.dof),
+        ("zhat0", zhat0, layout.num_adaptive),
+    ):
+        value = jnp.zeros(size, dtype) if value is None else jnp.asarray(value, dtype)
+        if value.shape != (size,):
+            raise ValueError(f"`{name}` must have shape ({size},), got {value.shape}.")
+        if is_concrete(value) and not bool(jnp.all(jnp.isfinite(value))):
+            raise ValueError(f"`{name}` contains NaN or inf: {np.asarray(value)}.")
+        parts.append(value)
+    return jnp.concatenate([*parts, jnp.zeros(NUM_INTEGRALS, dtype)])

@@ -1,0 +1,125 @@
+"""How a closed loop is integrated: one `SolverOptions`, passed as ``options=``.
+
+The defaults of each job are named once, in `JOB_DEFAULTS`, and differ for a reason:
+
+- ``"simulate"``: one trajectory whose certificates (the balance (38), the bound (45)) are
+  read to ~1e-10, so tight tolerances, and diffrax chooses the first step.
+- ``"batch"`` (Monte Carlo, comparisons, sweeps): statistics over many members need each
+  final state only to ~1e-6 (benchmarks/README.md checks it against DOP853), and a fixed
+  first step keeps the initial step-size probe out of the vmapped solve.
+- ``"tuning"``: gradients through the solve, between the two, so that the gradient of the
+  discrete solve matches central differences of the cost.
+"""
+
+import math
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._misc import is_concrete
+
+
+class JobDefaults(eqx.Module):
+    """Tolerances, first step and step budget of one kind of job."""
+
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    dt0: float | None = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+
+JOB_DEFAULTS = {
+    "simulate": JobDefaults(rtol=1e-8, atol=1e-10, dt0=None, max_steps=200_000),
+    "batch": JobDefaults(rtol=1e-6, atol=1e-8, dt0=0.01, max_steps=16_384),
+    "tuning": JobDefaults(rtol=1e-7, atol=1e-9, dt0=0.01, max_steps=20_000),
+}
+
+
+class SolverOptions(eqx.Module):
+    """Solver, step-size controller, first step, step budget and adjoint of a solve.
+
+    Build one with `solver_options` (the job's defaults plus your changes) or directly.
+    Every solve entry point (`simulate`, `solve`, `monte_carlo`, `compare`, `tune`) takes
+    it as the keyword ``options=``. The save times are not part of it: each entry point
+    takes its own ``ts`` (or ``t1`` and ``num_save``).
+
+    - `solver`: a diffrax solver (Tsit5 by default; Tsit5 and Dopri5 steps are unrolled).
+    - `stepsize_controller`: ``diffrax.PIDController(rtol, atol)`` or
+      ``diffrax.ConstantStepSize()``.
+    - `dt0`: the first step (``None``: diffrax picks it; required for constant steps).
+    - `max_steps`: the step budget of each solve; a member that needs more fails with
+      `Status.MAX_STEPS_REACHED`.
+    - `adjoint`: how reverse mode differentiates the solve (default
+      ``RecursiveCheckpointAdjoint``: exact gradients of the discrete solve).
+    """
+
+    solver: diffrax.AbstractSolver
+    stepsize_controller: diffrax.AbstractStepSizeController
+    dt0: Any
+    max_steps: int = eqx.field(static=True)
+    adjoint: diffrax.AbstractAdjoint
+
+    def __check_init__(self):
+        if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise ValueError(f"`max_steps` must be a positive integer, got {self.max_steps!r}.")
+        if self.dt0 is not None and is_concrete(self.dt0):
+            dt0 = float(self.dt0)
+            if not (math.isfinite(dt0) and dt0 > 0):
+                raise ValueError(
+                    f"The first step `dt0` must be positive and finite, got {dt0}."
+                )
+        if self.dt0 is None and isinstance(self.stepsize_controller, diffrax.ConstantStepSize):
+            raise ValueError("Constant steps need `dt0` (use solver_options(fixed_step=h)).")
+
+
+_UNSET: Any = object()
+
+
+def _positive(name: str, value) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"`{name}` must be positive and finite, got {value}.")
+    return value
+
+
+def solver_options(
+    job: str = "batch",
+    *,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    dt0=_UNSET,
+    fixed_step: float | None = None,
+    max_steps: int | None = None,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+) -> SolverOptions:
+    """The `SolverOptions` of `job` (``"simulate"``, ``"batch"`` or ``"tuning"``, see
+    `JOB_DEFAULTS`), with any argument given here replacing its default.
+
+    Tsit5 with a PID step-size controller at `rtol`, `atol`; ``fixed_step=h`` selects a
+    constant step ``h`` (no error control) instead.
+
+    **Raises** `ValueError` for an unknown job or a tolerance, step or budget that is not
+    positive.
+    """
+    if job not in JOB_DEFAULTS:
+        raise ValueError(f"`job` must be one of {sorted(JOB_DEFAULTS)}, got {job!r}.")
+    defaults = JOB_DEFAULTS[job]
+    solver = diffrax.Tsit5() if solver is None else solver
+    if not isinstance(solver, diffrax.AbstractSolver):
+        raise ValueError(f"`solver` must be a diffrax solver, got {type(solver).__name__}.")
+    max_steps = defaults.max_steps if max_steps is None else max_steps
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}.")
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if fixed_step is not None:
+        step = jnp.asarray(_positive("fixed_step", fixed_step), float)
+        return SolverOptions(solver, diffrax.ConstantStepSize(), step, max_steps, adjoint)
+    rtol = _positive("rtol", defaults.rtol if rtol is None else rtol)
+    atol = _positive("atol", defaults.atol if atol is None else atol)
+    dt0 = defaults.dt0 if dt0 is _UNSET else dt0
+    dt0 = None if dt0 is None else jnp.asarray(_positive("dt0", dt0), float)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    return SolverOptions(solver, controller, dt0, max_steps, adjoint)

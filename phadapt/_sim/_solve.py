@@ -1,0 +1,128 @@
+"""Solving the closed loop: `solve` (pure, for vmap and grad), `solve_on_lanes` (its
+batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._controllers import AbstractController
+from .._custom_types import Array, Float, ScalarLike
+from .._misc import is_concrete
+from .._systems import MechanicalSystem
+from ._closed_loop import (
+    ClosedLoopSolution,
+    Status,
+    initial_state,
+    observe,
+    solution_from_states,
+    vector_field,
+)
+from ._lanes import lane_batched
+from ._options import SolverOptions, solver_options
+from ._solvers import integrate
+
+
+def solve(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    x0: Float[Array, " n"],
+    ts: Float[Array, " t"],
+    *,
+    options: SolverOptions,
+) -> ClosedLoopSolution:
+    """Solve the closed loop of `system` (the plant, real parameters) and `controller`
+    from the flat state `x0` (`initial_state`) and save at `ts`.
+
+    Pure and traceable: ``jax.vmap``, ``jax.grad`` and ``jax.jvp`` work through it. Failures
+    are reported in the solution's `status`, never raised.
+    """
+    return _solve(system, controller, x0, ts, options, vector_field, observe)
+
+
+#: The right-hand side and the observation evaluated on batch-last lanes when vmapped
+#: over members (`phadapt._sim._lanes.lane_batched`).
+_lane_vector_field = lane_batched(vector_field)
+_lane_observe = lane_batched(observe)
+
+
+def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> ClosedLoopSolution:
+    """`solve`, for batches that are vmapped over members (Monte Carlo, comparisons,
+    tuning): equal to it, but under ``jax.vmap`` the right-hand side and the
+    observations run on batch-last lanes, elementwise over the members. Reverse mode works
+    (on lanes too); forward mode (``jax.jvp``) through it does not: use `solve` for that."""
+    return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
+
+
+def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
+    sol = integrate(field, x0, ts, (system, controller), options)
+    obs = jax.vmap(lambda t, x: observation(t, x, system, controller))(ts, sol.ys)
+    return solution_from_states(
+        system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
+    )
+
+
+# Trace counting lets the tests prove that new gains or states do not recompile.
+_traced_solve = eqx.debug.assert_max_traces(solve, max_traces=None)
+_solve_jit = eqx.filter_jit(_traced_solve)
+
+
+def simulate(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    *,
+    q0=None,
+    p0=None,
+    zhat0=None,
+    t0: ScalarLike = 0.0,
+    t1: ScalarLike = 40.0,
+    ts=None,
+    num_save: int = 801,
+    options: SolverOptions | None = None,
+    throw: bool = True,
+) -> ClosedLoopSolution:
+    """Simulate the closed loop of `system` (the plant, with its real parameters) and
+    `controller` from ``(q0, p0, zhat0)``.
+
+    **Main arguments:**
+
+    - `system`: the plant, a `MechanicalSystem` (its `real` parameters drive it).
+    - `controller`: any `AbstractController` built for that system.
+    - `q0`, `p0`, `zhat0`: the initial position, momentum and estimate error (zeros by
+      default).
+
+    **Other arguments:**
+
+    - `t0`, `t1`, `num_save` or `ts`: save at `ts`, or at `num_save` equally spaced times
+      on ``[t0, t1]``.
+    - `options`: a `SolverOptions`; default ``solver_options("simulate")`` (Tsit5 + PID at
+      rtol 1e-8, atol 1e-10).
+    - `throw`: raise on a failed solve (default) or return it with its `status` set.
+
+    **Returns** a `ClosedLoopSolution`. The solve is jit-compiled once per system,
+    controller type, solver and `num_save`: new gains, parameters, initial states or
+    horizons reuse the compiled code.
+
+    **Raises** `ValueError` for inputs of the wrong shape or with NaN, `RuntimeError` for
+    a failed solve when ``throw=True``.
+    """
+    x0 = initial_state(system, controller, q0, p0, zhat0)
+    if ts is None:
+        if not int(num_save) >= 2:
+            raise ValueError(f"`num_save` must be at least 2, got {num_save}.")
+        ts = jnp.linspace(t0, t1, int(num_save))
+    ts = jnp.asarray(ts, x0.dtype)
+    if ts.ndim != 1 or ts.shape[0] < 2:
+        raise ValueError(f"`ts` must be a 1-D array of at least 2 times, got {ts.shape}.")
+    if is_concrete(ts) and not bool(jnp.all(jnp.diff(ts) > 0)):
+        raise ValueError("`ts` must be strictly increasing (and t1 > t0).")
+    options = solver_options("simulate") if options is None else options
+    if not isinstance(options, SolverOptions):
+        raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
+    sol = _solve_jit(system, controller, x0, ts, options=options)
+    if throw and is_concrete(sol.status) and int(sol.status) != Status.SUCCESS:
+        raise RuntimeError(
+            f"The closed-loop solve failed: {Status(int(sol.status)).name} after "
+            f"{int(sol.num_steps)} steps. Raise `max_steps`, loosen the tolerances or "
+            "check the model; pass throw=False to get the partial solution."
+        )
+    return sol

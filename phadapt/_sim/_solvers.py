@@ -1,0 +1,142 @@
+"""Explicit Runge-Kutta steps with their stages unrolled in Python.
+
+diffrax runs the stages of an ERK step in an inner ``while_loop`` over a stage buffer;
+under ``vmap`` on CPU that bookkeeping costs more than the closed loop's own right-hand
+side (benchmarks/README.md). `UnrolledERK` wraps a user's FSAL ERK solver (Tsit5, Dopri5)
+and takes the same step with the stages written out: same tableau, FSAL, error estimate
+and dense output, so the solution is the solver's own to rounding. `ClassicalRK4` is the
+fixed-step method of the hand-written numba baseline.
+"""
+
+from typing import ClassVar
+
+import diffrax
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+
+
+def _combine(y0, coeffs, ks):
+    """``y0 + sum_j coeffs[j] ks[j]``, skipping zero coefficients (unrolled at trace time)."""
+    pairs = [(float(a), k) for a, k in zip(coeffs, ks, strict=False) if a != 0]
+
+    def leaf(y, *k_leaves):
+        for (a, _), k in zip(pairs, k_leaves, strict=True):
+            y = y + a * k
+        return y
+
+    return jtu.tree_map(leaf, y0, *[k for _, k in pairs])
+
+
+class UnrolledERK(diffrax.AbstractAdaptiveSolver):
+    """The step of the wrapped FSAL explicit Runge-Kutta `solver`, stages unrolled.
+
+    A wrapper (as ``diffrax.HalfSolver`` is), so the user's solver and its fields are
+    kept; only ``step`` is written anew.
+    """
+
+    solver: diffrax.AbstractERK
+
+    @property
+    def term_structure(self):
+        return self.solver.term_structure
+
+    @property
+    def interpolation_cls(self):  # the wrapped solver's dense output
+        return self.solver.interpolation_cls
+
+    @property
+    def term_compatible_contr_kwargs(self):
+        return self.solver.term_compatible_contr_kwargs
+
+    def order(self, terms):
+        return self.solver.order(terms)
+
+    def error_order(self, terms):
+        return self.solver.error_order(terms)
+
+    def strong_order(self, terms):
+        return self.solver.strong_order(terms)
+
+    def init(self, terms, t0, t1, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        tableau = self.solver.tableau
+        control = terms.contr(t0, t1)
+        # Trace the vector field once and call it per stage (the stages still compile
+        # into one fused program; tracing it per stage would multiply the trace time).
+        vf = jax.jit(lambda t, y: terms.vf(t, y, args))
+        f0 = jax.lax.cond(eqxi.unvmap_any(made_jump), lambda: vf(t0, y0), lambda: solver_state)
+        ks = [terms.prod(f0, control)]
+        y_stage, f_stage = y0, f0
+        for a_row, c in zip(tableau.a_lower, tableau.c, strict=True):
+            y_stage = _combine(y0, a_row, ks)
+            f_stage = vf(t0 + float(c) * (t1 - t0), y_stage)
+            ks.append(terms.prod(f_stage, control))
+        y1 = y_stage if tableau.ssal else _combine(y0, tableau.b_sol, ks)
+        y_error = _combine(jtu.tree_map(jnp.zeros_like, y0), tableau.b_error, ks)
+        dense_info = dict(y0=y0, y1=y1, k=jtu.tree_map(lambda *k: jnp.stack(k), *ks))
+        return y1, y_error, dense_info, f_stage, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+
+#: Solvers whose steps `fast_solver` unrolls: FSAL ERKs with Tsit5's or Dopri5's layout.
+_UNROLLABLE = (diffrax.Tsit5, diffrax.Dopri5)
+
+
+def fast_solver(solver: diffrax.AbstractSolver) -> diffrax.AbstractSolver:
+    """`solver` wrapped in `UnrolledERK` if it is Tsit5 or Dopri5; others as they are."""
+    return UnrolledERK(solver) if type(solver) in _UNROLLABLE else solver
+
+
+def integrate(field, y0, ts, args, options, stepsize_controller=None):
+    """``diffeqsolve`` of ``y' = field(t, y, args)`` over ``[ts[0], ts[-1]]``, saved at
+    `ts`, with `options` (a `SolverOptions`; `stepsize_controller` replaces its own).
+    Failures are returned in ``result``, never raised."""
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        fast_solver(options.solver),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=options.dt0,
+        y0=y0,
+        args=args,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=stepsize_controller or options.stepsize_controller,
+        max_steps=options.max_steps,
+        adjoint=options.adjoint,
+        throw=False,
+    )
+
+
+class ClassicalRK4(diffrax.AbstractSolver):
+    """Classical 4th-order Runge-Kutta, fixed steps only (diffrax has no RK4); stages
+    unrolled. Linear interpolation between steps: save at step boundaries (``ts`` on
+    multiples of the step) for 4th-order saved states. The numba baseline's method."""
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def order(self, terms):
+        return 4
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        vf = jax.jit(lambda t, y: terms.vf_prod(t, y, args, terms.contr(t0, t1)))
+        half = 0.5 * (t1 - t0)
+        k1 = vf(t0, y0)
+        k2 = vf(t0 + half, y0 + 0.5 * k1)
+        k3 = vf(t0 + half, y0 + 0.5 * k2)
+        k4 = vf(t1, y0 + k3)
+        y1 = y0 + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)

@@ -1,0 +1,27 @@
+"""Terms of the Euler-Lagrange form of the mechanics, by autodiff of the user's M(q)."""
+
+import jax
+
+from .._custom_types import ParamVector, Vector
+from ._system import MechanicalSystem
+
+
+def coriolis(
+    system: MechanicalSystem, theta: ParamVector, q: Vector, qdot: Vector, v: Vector
+) -> Vector:
+    """``C(q, q') v`` with the Christoffel symbols of ``M(q)`` for parameters ``theta``::
+
+        C(q, q') v = 1/2 M'[q'] v + 1/2 M'[v] q' - 1/2 d/dq (q'^T M(q) v),
+
+    ``M'[w]`` being the directional derivative of ``M`` along ``w`` (one JVP each). With
+    this ``C``, ``M' - 2 C`` is skew-symmetric and ``M q'' + C(q, q') q' = p' + dT/dq``.
+    """
+    params = system.params(theta)
+
+    def mass_of(q_):
+        return system.mass_matrix(q_, params)
+
+    _, rate_along_qdot = jax.jvp(mass_of, (q,), (qdot,))
+    _, rate_along_v = jax.jvp(mass_of, (q,), (v,))
+    grad_cross = jax.grad(lambda q_: qdot @ mass_of(q_) @ v)(q)
+    return 0.5 * (rate_along_qdot @ v + rate_along_v @ qdot - grad_cross)

@@ -1,0 +1,231 @@
+"""Fully actuated port-Hamiltonian mechanical systems, eq. (12)-(13)."""
+
+from collections.abc import Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._custom_types import (
+    DampingFn,
+    MassMatrixFn,
+    Matrix,
+    Params,
+    ParamVector,
+    PotentialFn,
+    Scalar,
+    Vector,
+)
+from .._misc import is_concrete
+from ._linalg import matvec, quadratic, solve_spd
+
+
+def _zero_potential(q, params):
+    del params
+    return jnp.zeros((), q.dtype)
+
+
+def _zero_damping(q, qdot, params):
+    del qdot, params
+    return jnp.zeros((q.shape[0], q.shape[0]), q.dtype)
+
+
+class MechanicalSystem(eqx.Module):
+    """A fully actuated PH mechanical system with uncertain parameters.
+
+    The Hamiltonian is ``H(q, p) = 1/2 p^T M(q)^{-1} p + V(q)`` and the dynamics are
+    eq. (12)-(13) with ``G = I``::
+
+        q' = dH/dp,   p' = -dH/dq - D(q, q') dH/dp + u,   y = dH/dp = q'.
+
+    The user supplies plain JAX functions; every derivative comes from autodiff.
+
+    **Arguments:**
+
+    - `mass_matrix`: ``M(q, params) -> (k, k)``, symmetric positive definite.
+    - `dof`: the number of joints ``k``.
+    - `uncertain`: ``{name: (nominal, real)}`` for each uncertain parameter ``z_i`` of
+      assumption A.4. The controller only knows the nominal values; the plant uses the
+      real ones. Order is kept: it is the column order of the regressor ``Delta``.
+    - `constants`: ``{name: value}`` for the known parameters.
+    - `potential`: ``V(q, params) -> ()``; zero if omitted (so ``rho = dV/dq = 0``).
+    - `damping`: ``D(q, q', params) -> (k, k)``, positive semidefinite; zero if omitted.
+
+    ``params`` handed to the functions is a dict holding both the constants and the
+    uncertain parameters (nominal, estimated or real, depending on who calls).
+    """
+
+    mass_matrix: MassMatrixFn = eqx.field(static=True)
+    potential: PotentialFn = eqx.field(static=True)
+    damping: DampingFn = eqx.field(static=True)
+    dof: int = eqx.field(static=True)
+    parameter_names: tuple[str, ...] = eqx.field(static=True)
+    nominal: ParamVector
+    real: ParamVector
+    constants: dict[str, Scalar]
+
+    def __init__(
+        self,
+        mass_matrix: MassMatrixFn,
+        dof: int,
+        uncertain: Mapping[str, tuple[float, float]],
+        constants: Mapping[str, float] | None = None,
+        potential: PotentialFn | None = None,
+        damping: DampingFn | None = None,
+    ):
+        if not callable(mass_matrix):
+            raise ValueError("`mass_matrix` must be a function M(q, params) -> (k, k).")
+        if not isinstance(dof, int) or dof < 1:
+            raise ValueError(f"`dof` must be a positive int, got {dof!r}.")
+        constants = dict(constants or {})
+        uncertain = dict(uncertain)
+        clash = set(constants) & set(uncertain)
+        if clash:
+            raise ValueError(f"Parameters {sorted(clash)} are both constant and uncertain.")
+        for name, pair in uncertain.items():
+            if not (isinstance(pair, tuple | list) and len(pair) == 2):
+                raise ValueError(
+                    f"`uncertain[{name!r}]` must be a (nominal, real) pair, got {pair!r}."
+                )
+        self.mass_matrix = mass_matrix
+        self.potential = _zero_potential if potential is None else potential
+        self.damping = _zero_damping if damping is None else damping
+        self.dof = dof
+        self.parameter_names = tuple(uncertain)
+        dtype = jnp.result_type(float)
+        self.nominal = jnp.asarray([v[0] for v in uncertain.values()], dtype).reshape(-1)
+        self.real = jnp.asarray([v[1] for v in uncertain.values()], dtype).reshape(-1)
+        self.constants = {k: jnp.asarray(v, dtype) for k, v in constants.items()}
+        if is_concrete(self.nominal, self.real, self.constants):
+            _validate(self)
+
+    # -- parameters -----------------------------------------------------------------
+    @property
+    def num_parameters(self) -> int:
+        return len(self.parameter_names)
+
+    def params(self, theta: ParamVector) -> Params:
+        """The dict handed to the user's functions, with uncertain values ``theta``."""
+        named = {n: theta[i] for i, n in enumerate(self.parameter_names)}
+        return {**self.constants, **named}
+
+    @property
+    def parameter_error(self) -> ParamVector:
+        """``z = real - nominal``: what the adaptive law must learn, eq. (25)."""
+        return self.real - self.nominal
+
+    def with_real(self, real: ParamVector) -> "MechanicalSystem":
+        """The same system with other real (plant) parameter values."""
+        return eqx.tree_at(lambda s: s.real, self, jnp.asarray(real, self.real.dtype))
+
+    def with_nominal(self, nominal: ParamVector) -> "MechanicalSystem":
+        """The same system with other nominal (believed) parameter values."""
+        return eqx.tree_at(lambda s: s.nominal, self, jnp.asarray(nominal, self.nominal.dtype))
+
+    # -- model terms for parameter vector theta --------------------------------------
+    def mass(self, q: Vector, theta: ParamVector) -> Matrix:
+        return self.mass_matrix(q, self.params(theta))
+
+    def rho(self, q: Vector, theta: ParamVector) -> Vector:
+        """``rho(q) = dV/dq``, by autodiff."""
+        params = self.params(theta)
+        return jax.grad(lambda q_: self.potential(q_, params))(q)
+
+    def damping_matrix(self, q: Vector, qdot: Vector, theta: ParamVector) -> Matrix:
+        return self.damping(q, qdot, self.params(theta))
+
+    def hamiltonian(self, q: Vector, p: Vector, theta: ParamVector) -> Scalar:
+        """``H(q, p) = 1/2 p^T M(q)^{-1} p + V(q)``."""
+        params = self.params(theta)
+        mass = self.mass_matrix(q, params)
+        return 0.5 * p @ solve_spd(mass, p) + self.potential(q, params)
+
+    def velocity(self, q: Vector, p: Vector, theta: ParamVector) -> Vector:
+        """``q' = dH/dp = M(q)^{-1} p``."""
+        return solve_spd(self.mass(q, theta), p)
+
+    def hamiltonian_gradient_q(self, q: Vector, qdot: Vector, theta: ParamVector) -> Vector:
+        """``dH/dq`` at momentum ``p = M(q) q'``.
+
+        Uses the identity ``dH/dq = dV/dq - 1/2 d/dq [v^T M(q) v]`` with ``v = M^{-1} p``
+        held fixed, which is what autodiff of ``H`` gives, without differentiating
+        through the linear solve.
+        """
+        params = self.params(theta)
+
+        def kinetic_at_fixed_velocity(q_):
+            return 0.5 * quadratic(qdot, self.mass_matrix(q_, params), qdot)
+
+        return self.rho(q, theta) - jax.grad(kinetic_at_fixed_velocity)(q)
+
+    def momentum_rate(self, q: Vector, qdot: Vector, u: Vector, theta: ParamVector) -> Vector:
+        """``p' = -dH/dq - D(q, q') q' + u``, eq. (12), at velocity ``q' = dH/dp``."""
+        return (
+            -self.hamiltonian_gradient_q(q, qdot, theta)
+            - matvec(self.damping_matrix(q, qdot, theta), qdot)
+            + u
+        )
+
+    def dynamics(self, q: Vector, p: Vector, u: Vector, theta: ParamVector):
+        """Eq. (12)-(13): returns ``(q', p')`` for input ``u`` and parameters ``theta``."""
+        qdot = self.velocity(q, p, theta)
+        return qdot, self.momentum_rate(q, qdot, u, theta)
+
+
+# -- eager validation (tier one: shapes and structure) ---------------------------------
+
+
+def sample_points(system: MechanicalSystem, n: int = 6, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    k = system.dof
+    qs = rng.uniform(-np.pi, np.pi, size=(n, k))
+    qs[0] = 0.0
+    qdots = rng.normal(size=(n, k))
+    return jnp.asarray(qs), jnp.asarray(qdots)
+
+
+def _validate(system: MechanicalSystem) -> None:
+    k = system.dof
+    for label, theta in (("nominal", system.nominal), ("real", system.real)):
+        if not bool(jnp.all(jnp.isfinite(theta))):
+            raise ValueError(f"The {label} parameter values contain NaN or inf: {theta}.")
+    qs, qdots = sample_points(system)
+    for q, qdot in zip(qs, qdots, strict=True):
+        for label, theta in (("nominal", system.nominal), ("real", system.real)):
+            mass = jnp.asarray(system.mass(q, theta))
+            if mass.shape != (k, k):
+                raise ValueError(
+                    f"`mass_matrix` must return a ({k}, {k}) array for dof={k}, "
+                    f"got shape {mass.shape}."
+                )
+            scale = float(jnp.max(jnp.abs(mass))) + 1e-300
+            if float(jnp.max(jnp.abs(mass - mass.T))) > 1e-10 * scale:
+                raise ValueError(
+                    f"`mass_matrix` is not symmetric at q={np.asarray(q).round(3)} with the "
+                    f"{label} parameters."
+                )
+            smallest = float(jnp.linalg.eigvalsh(mass)[0])
+            if not smallest > 1e-12 * scale:
+                raise ValueError(
+                    f"`mass_matrix` is not positive definite at q={np.asarray(q).round(3)} "
+                    f"with the {label} parameters (smallest eigenvalue {smallest:.3g}). "
+                    "Check the parameter values and the formula."
+                )
+            damping = jnp.asarray(system.damping_matrix(q, qdot, theta))
+            if damping.shape != (k, k):
+                raise ValueError(
+                    f"`damping` must return a ({k}, {k}) array, got shape {damping.shape}."
+                )
+            sym = 0.5 * (damping + damping.T)
+            dscale = float(jnp.max(jnp.abs(sym))) + 1.0
+            if float(jnp.linalg.eigvalsh(sym)[0]) < -1e-10 * dscale:
+                raise ValueError(
+                    f"`damping` is not positive semidefinite at q={np.asarray(q).round(3)} "
+                    f"with the {label} parameters: it would inject energy."
+                )
+            potential = jnp.asarray(system.potential(q, system.params(theta)))
+            if potential.shape != ():
+                raise ValueError(
+                    f"`potential` must return a scalar, got shape {potential.shape}."
+                )

@@ -1,0 +1,27 @@
+"""The tracking-error envelope of a set of initial states under given gains."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._gradient import TuningCost, solve_for_cost
+
+
+def error_envelope(system, controller, gains, x0s, horizon, num=201):
+    """Median and 5-95 % band of ``||qbar(t)||`` over the initial states ``x0s``."""
+    controller = eqx.tree_at(lambda c: c.gains, controller, gains)
+    cost = TuningCost(horizon=horizon)
+    ts = jnp.linspace(0.0, horizon, num)
+
+    @jax.jit
+    def norms(x0s):
+        def one(x0):
+            return jnp.linalg.norm(
+                solve_for_cost(system, controller, x0, ts, cost).qbar, axis=1
+            )
+
+        return jax.vmap(one)(x0s)
+
+    qbar = np.asarray(norms(x0s))
+    return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)

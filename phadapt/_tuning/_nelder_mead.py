@@ -1,0 +1,40 @@
+"""A gradient-free baseline for gain tuning: Nelder-Mead in log-gain space (scipy)."""
+
+import time
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+
+from ._gradient import PositiveGains, batch_cost
+
+
+def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_evals: int):
+    """Minimize the same batch cost with Nelder-Mead over the flattened raw gains.
+
+    Returns ``(params, history)``: `history` has one ``(evaluations, seconds, best J)``
+    row per cost evaluation, for plotting against the gradient method. Each
+    evaluation simulates the whole batch once, as one forward pass of a gradient step.
+    """
+    flat0, unravel = jax.flatten_util.ravel_pytree(params0)
+    history, best, start = [], np.inf, time.perf_counter()
+
+    def objective(flat):
+        nonlocal best
+        value, status = batch_cost(unravel(jnp.asarray(flat)), system, controller, x0s, cost)
+        value = float(value)
+        if not np.isfinite(value) or np.any(np.asarray(status) != 0):
+            value = np.inf  # a failed solve is a bad point, not a crash
+        best = min(best, value)
+        history.append((len(history) + 1, time.perf_counter() - start, best))
+        return value
+
+    result = scipy.optimize.minimize(
+        objective,
+        np.asarray(flat0),
+        method="Nelder-Mead",
+        options={"maxfev": max_evals, "xatol": 1e-6, "fatol": 1e-12, "adaptive": True},
+    )
+    return unravel(jnp.asarray(result.x)), history

@@ -1,0 +1,65 @@
+"""``phadapt compare``: the controllers on one shared Monte Carlo set, table and figure."""
+
+import time
+
+from ._args import (
+    add_solver_arguments,
+    positive,
+    positive_int,
+    relative_spread,
+    solver_options_from,
+)
+
+
+def add_parser(sub) -> None:
+    from .._batch import CONTROLLERS
+
+    cmp = sub.add_parser(
+        "compare",
+        help="run nominal, PH adaptive, Slotine-Li, computed torque and PD+ on one "
+        "shared Monte Carlo set (the paper's 2R case by default)",
+    )
+    cmp.add_argument("--out", required=True, help="output folder")
+    cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), default="planar_2r")
+    cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
+    cmp.add_argument("--seed", type=int, default=0)
+    cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
+    cmp.add_argument("--num-save", type=positive_int, default=401)
+    cmp.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
+    cmp.add_argument("--q0-spread", type=positive, default=0.5, metavar="RAD")
+    cmp.add_argument("--param-spread", type=relative_spread, default=0.2, metavar="FRACTION")
+    cmp.add_argument("--chunk", type=positive_int, default=64)
+    cmp.add_argument(
+        "--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS)
+    )
+    add_solver_arguments(cmp, "batch")
+    cmp.set_defaults(handler=run)
+
+
+def run(args) -> int:
+    from .. import UniformSampler, compare, format_table, planar_2r, vertical_2r
+    from .._batch import write_comparison
+    from ..plot import plot_comparison, save
+
+    start = time.perf_counter()
+    system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    comparison = compare(
+        system,
+        controllers=tuple(args.controllers),
+        n=args.n,
+        seed=args.seed,
+        sampler=UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread),
+        t1=args.t1,
+        num_save=args.num_save,
+        settle_tol=args.settle_tol,
+        chunk=args.chunk,
+        options=solver_options_from(args),
+    )
+    out = write_comparison(comparison, args.out)
+    save(plot_comparison(comparison), out / "compare.png")
+    print(format_table(comparison))
+    print(
+        f"wrote {args.out}/compare.json compare.md compare.png "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0

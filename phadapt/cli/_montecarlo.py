@@ -1,0 +1,238 @@
+"""``phadapt montecarlo``: a batch over initial errors and real parameters (the paper's 2R
+case)."""
+
+import pathlib
+
+from ._args import (
+    add_solver_arguments,
+    non_negative,
+    positive,
+    positive_int,
+    relative_spread,
+    solver_options_from,
+)
+
+
+def add_parser(sub) -> None:
+    mc = sub.add_parser(
+        "montecarlo",
+        help="Monte Carlo over initial errors and real parameters (results.npz, figures)",
+        description="Closed loops of the paper's 2R arm over random initial errors and real "
+        "parameters; writes results.npz, summary.json and figures into --out.",
+    )
+    mc.add_argument("--out", required=True, help="output folder")
+    mc.add_argument("--n", type=positive_int, default=4096, help="members (default 4096)")
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument(
+        "--q0-spread",
+        type=non_negative,
+        default=0.5,
+        metavar="RAD",
+        help="qbar(0)_i uniform in [-RAD, RAD] (default 0.5)",
+    )
+    vel = mc.add_mutually_exclusive_group()
+    vel.add_argument(
+        "--p0-spread",
+        type=non_negative,
+        default=None,
+        metavar="P",
+        help="p(0)_i uniform in [-P, P] (default 0: the paper's p(0) = 0)",
+    )
+    vel.add_argument(
+        "--ybar0-spread",
+        type=non_negative,
+        default=None,
+        metavar="V",
+        help="instead: ybar(0)_i uniform in [-V, V], p(0) = M(q0) (qd'(0) + ybar(0))",
+    )
+    mc.add_argument(
+        "--param-spread",
+        type=relative_spread,
+        default=0.2,
+        metavar="REL",
+        help="real parameters uniform within +-REL relative (default 0.2)",
+    )
+    mc.add_argument(
+        "--param-center",
+        choices=("real", "nominal"),
+        default="real",
+        help="centre of the parameter spread (default: Table I real values)",
+    )
+    mc.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
+    mc.add_argument(
+        "--num-save",
+        type=positive_int,
+        default=401,
+        help="grid for max/settling/envelope (default 401)",
+    )
+    mc.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
+    mc.add_argument(
+        "--chunk", type=positive_int, default=1024, help="members per compiled call"
+    )
+    mc.add_argument(
+        "--nominal",
+        action="store_true",
+        help="run the nominal law (30) instead of the adaptive law (33)-(34)",
+    )
+    mc.add_argument(
+        "--compare-n",
+        type=int,
+        default=1024,
+        metavar="M",
+        help="also run the other law on the first M members for the envelope "
+        "figure (0: skip; default 1024)",
+    )
+    add_solver_arguments(mc, "batch")
+    mc.add_argument(
+        "--trajectories",
+        type=int,
+        default=0,
+        metavar="K",
+        help="keep full trajectories of the first K members (trajectories.npz)",
+    )
+    mc.add_argument(
+        "--sweep",
+        action="store_true",
+        help="also run the Sec. V sweep of ||qbar(0)|| (sweep.png, sweep.json)",
+    )
+    mc.add_argument(
+        "--batching",
+        choices=("per-member", "shared-step"),
+        default="per-member",
+        help="per-member: each member its own adaptive solve (default); shared-step: one "
+        "batch-last solve per device, faster on CPU, members share the step count",
+    )
+    mc.add_argument("--no-progress", action="store_true")
+    mc.set_defaults(handler=run)
+
+
+def _setup(args):
+    from .. import (
+        AdaptivePH,
+        NominalTracking,
+        UniformSampler,
+        paper_gains,
+        paper_trajectory,
+        planar_2r,
+    )
+
+    system = planar_2r()
+    trajectory, gains = paper_trajectory(), paper_gains()
+    laws = {
+        "adaptive": AdaptivePH(system, trajectory, gains),
+        "nominal": NominalTracking(system, trajectory, gains),
+    }
+    ybar = args.ybar0_spread is not None
+    sampler = UniformSampler(
+        args.q0_spread,
+        args.param_spread,
+        (args.ybar0_spread if ybar else args.p0_spread) or 0.0,
+        velocity="ybar" if ybar else "p",
+        center=args.param_center,
+    )
+    return system, laws, sampler, solver_options_from(args)
+
+
+def run(args) -> int:
+    from .. import monte_carlo, summarize
+    from .._io import write_json
+    from ..plot import plot_envelope, plot_final_estimates, plot_settling_histogram, save
+
+    if args.compare_n < 0 or args.trajectories < 0:
+        raise ValueError("--compare-n and --trajectories must be >= 0.")
+    out = pathlib.Path(args.out)
+    system, laws, sampler, options = _setup(args)
+    main_law = "nominal" if args.nominal else "adaptive"
+    other_law = "adaptive" if args.nominal else "nominal"
+    common = dict(
+        seed=args.seed,
+        sampler=sampler,
+        t1=args.t1,
+        num_save=args.num_save,
+        settle_tol=args.settle_tol,
+        options=options,
+        chunk=args.chunk,
+        progress=not args.no_progress,
+        batching=args.batching,
+    )
+    result = monte_carlo(
+        system,
+        laws[main_law],
+        args.n,
+        trajectories=range(min(args.trajectories, args.n)),
+        **common,
+    )
+    result.save(out)
+    summary = summarize(result)
+    envelopes = {f"{main_law}": result}
+    if args.compare_n:
+        other = monte_carlo(system, laws[other_law], min(args.compare_n, args.n), **common)
+        envelopes[f"{other_law} (first {other.n} members)"] = other
+        summary["comparison"] = {
+            k: v for k, v in summarize(other).items() if k != "failed_members"
+        }
+        summary["comparison"]["controller_law"] = other_law
+    summary["controller_law"] = main_law
+    write_json(out / "summary.json", summary)
+    save(plot_envelope(envelopes), out / "envelope.png")
+    save(plot_settling_histogram(result), out / "settling_time.png")
+    save(plot_final_estimates(result, system.nominal), out / "estimates.png")
+    if result.trajectories is not None:
+        _save_trajectories(result, out / "trajectories.npz")
+    if args.sweep:
+        _sweep(system, laws["adaptive"], args, out)
+    _report(summary, out)
+    return 0
+
+
+def _save_trajectories(result, path) -> None:
+    import numpy as np
+
+    from .._io import write_atomic
+
+    sols = result.trajectories
+    fields = ("q", "p", "zhat", "qbar", "ybar", "u", "estimates", "lyapunov")
+    arrays = {f: np.asarray(getattr(sols, f)) for f in fields}
+    arrays |= dict(index=result.trajectory_indices, ts=np.asarray(sols.ts[0]))
+    write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
+def _sweep(system, controller, args, out) -> None:
+    from .._io import write_json
+    from ..paper import initial_error_sweep, sec5_finding
+    from ..plot import plot_sweep, save
+
+    kwargs = dict(t1=args.t1, num_save=args.num_save, settle_tol=args.settle_tol)
+    kwargs["options"] = solver_options_from(args)
+    sweeps = {
+        "p(0) = 0 (paper)": initial_error_sweep(system, controller, velocity="p", **kwargs),
+        "ybar(0) = 0": initial_error_sweep(system, controller, velocity="ybar", **kwargs),
+    }
+    findings = [sec5_finding(s) for s in sweeps.values()]
+    write_json(out / "sweep.json", findings)
+    save(plot_sweep(sweeps), out / "sweep.png")
+    for f in findings:
+        print(
+            f"Sec. V sweep ({f['velocity']}): {f['verdict']}; median settling time "
+            f"{f['settling_time_median']} s at ||qbar(0)|| = {f['radii']}"
+        )
+
+
+def _report(summary: dict, out) -> None:
+    pct = summary["percentiles"]
+
+    def med(name):
+        value = pct.get(name, {}).get("p50")
+        return "n/a" if value is None else f"{value:.4g}"
+
+    print(
+        f"{summary['controller_law']}: n={summary['n']} failed={summary['n_failed']} "
+        f"not settled={summary['n_not_settled']} "
+        f"L2-bound violations={summary['l2_bound_violations']}\n"
+        f"  median ise={med('ise')} settling={med('settling_time')} s "
+        f"final |qbar|={med('qbar_final_norm')} param err={med('parameter_error_final_norm')}\n"
+        f"  wall {summary['wall_time_s']:.1f} s, "
+        f"{summary['trajectories_per_second']:.1f} trajectories/s on "
+        f"{summary['devices']} {summary['backend']} device(s)\n"
+        f"wrote {out}/results.npz summary.json envelope.png settling_time.png estimates.png"
+    )

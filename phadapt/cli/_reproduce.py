@@ -1,0 +1,37 @@
+"""``phadapt reproduce``: the paper's Figures 2-4 and summary.json."""
+
+import time
+
+from .._controllers._paper import PAPER_KA, PAPER_KD, PAPER_KP
+from ._args import finite, positive
+
+
+def add_parser(sub) -> None:
+    rep = sub.add_parser(
+        "reproduce", help="reproduce the paper's Figures 2-4 and write summary.json"
+    )
+    rep.add_argument("--out", required=True, help="output folder")
+    rep.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
+    rep.add_argument("--q0", type=finite, nargs=2, default=[0.0, 0.0], metavar=("Q1", "Q2"))
+    rep.add_argument("--p0", type=finite, nargs=2, default=[0.0, 0.0], metavar=("P1", "P2"))
+    rep.add_argument("--kp", type=positive, nargs=2, default=list(PAPER_KP), metavar=("A", "B"))
+    rep.add_argument("--kd", type=positive, nargs=2, default=list(PAPER_KD), metavar=("A", "B"))
+    rep.add_argument(
+        "--ka", type=positive, nargs=4, default=list(PAPER_KA), metavar=("A", "B", "C", "D")
+    )
+    rep.set_defaults(handler=run)
+
+
+def run(args) -> int:
+    from ..paper import format_summary, reproduce
+
+    start = time.perf_counter()
+    summary = reproduce(
+        args.out, t1=args.t1, q0=args.q0, p0=args.p0, kp=args.kp, kd=args.kd, ka=args.ka
+    )
+    print(format_summary(summary))
+    print(
+        f"wrote {args.out}/fig2.png fig3.png fig4.png summary.json "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0

@@ -1,0 +1,132 @@
+"""``phadapt tune``: gradient tuning of the paper's case, the gradient-free baseline,
+tuning.json and figures."""
+
+import pathlib
+import time
+
+from ._args import positive, positive_int
+
+
+def run_tuning(args) -> dict:
+    """The paper's 2R case: tune from the paper's gains and write DIR/tuning.json etc."""
+    import jax
+    import numpy as np
+
+    from .. import (
+        AdaptivePH,
+        PositiveGains,
+        TuningCost,
+        batch_cost,
+        error_envelope,
+        nelder_mead_tune,
+        paper_gains,
+        paper_trajectory,
+        planar_2r,
+        sample_initial_states,
+        tune,
+    )
+    from .._io import write_json
+    from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
+
+    out, steps, batch, heldout, seed = args.out, args.steps, args.batch, args.heldout, args.seed
+    horizon, resume, baseline = args.t1, args.resume, not args.no_baseline
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    system, trajectory = planar_2r(), paper_trajectory()
+    controller = AdaptivePH(system, trajectory, paper_gains())
+    cost = TuningCost(horizon=horizon)
+    times, start = [], time.perf_counter()
+    checkpoint_dir = out if resume is None else pathlib.Path(resume)
+    result = tune(
+        system,
+        controller,
+        steps=steps,
+        train_batch=batch,
+        heldout_batch=heldout,
+        seed=seed,
+        cost=cost,
+        learning_rate=args.lr,
+        checkpoint_dir=checkpoint_dir,
+        resume=resume is not None,
+        progress=not args.no_progress,
+        callback=lambda step, value: times.append(time.perf_counter() - start),
+    )
+    report = result.to_json()
+    key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
+    x_heldout = sample_initial_states(system, controller, cost, heldout, key_heldout)
+    nm_history = []
+    if baseline:
+        x_train = sample_initial_states(system, controller, cost, batch, key_train)
+        params0 = PositiveGains.from_gains(controller.gains)
+        nm_params, nm_history = nelder_mead_tune(
+            params0, system, controller, x_train, cost, max_evals=max(steps, 1)
+        )
+        nm_heldout, _ = batch_cost(nm_params, system, controller, x_heldout, cost)
+        report["baseline"] = {
+            "method": "Nelder-Mead (scipy, adaptive) in log-gain space, same training batch",
+            "evaluations": len(nm_history),
+            "simulations": len(nm_history) * batch,
+            "wall_time_s": nm_history[-1][1] if nm_history else 0.0,
+            "train_best": nm_history[-1][2] if nm_history else None,
+            "heldout_final": float(nm_heldout),
+            "final_gains": nm_params.to_gains().diagonals(),
+        }
+    report["gradient"] = {
+        "method": "Adam on log-gains, gradient by RecursiveCheckpointAdjoint",
+        "simulations": steps * batch,
+        "wall_time_s": result.wall_time_s,
+        "train_best": float(np.min(result.loss_history)) if result.loss_history else None,
+    }
+    write_json(out / "tuning.json", report)
+    if result.loss_history:
+        grad_times = (
+            np.asarray(times)
+            if len(times) == len(result.loss_history)
+            else (np.linspace(0, result.wall_time_s, len(result.loss_history)))
+        )
+        loss = np.asarray(result.loss_history)
+        save(plot_tuning_loss(loss, grad_times, nm_history, batch), out / "loss.png")
+    before = error_envelope(system, controller, controller.gains, x_heldout, horizon)
+    after = error_envelope(system, controller, result.params.to_gains(), x_heldout, horizon)
+    save(plot_tuning_envelopes(before, after), out / "envelope.png")
+    return report
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("tune", help="tune Kp, Kd, Ka by gradient descent through the solve")
+    p.add_argument("--steps", type=positive_int, default=200, help="optimizer steps")
+    p.add_argument("--batch", type=positive_int, default=64, help="training batch size")
+    p.add_argument("--heldout", type=positive_int, default=256, help="held-out batch size")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=positive, default=0.05, help="Adam learning rate")
+    p.add_argument("--t1", type=positive, default=20.0, metavar="SECONDS", help="horizon T")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--resume", metavar="DIR", help="continue from the checkpoint in DIR")
+    p.add_argument("--no-baseline", action="store_true", help="skip Nelder-Mead")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(handler=_run)
+
+
+def _run(args) -> int:
+    import numpy as np
+
+    start = time.perf_counter()
+    report = run_tuning(args)
+    j0, j1 = report["heldout"]["initial"], report["heldout"]["final"]
+    print(f"held-out J: {j0:.5g} -> {j1:.5g} ({100 * (1 - j1 / j0):.1f} % lower)")
+    for name in ("kp", "kd", "ka"):
+        print(
+            f"  {name}: {np.round(report['initial_gains'][name], 3).tolist()} -> "
+            f"{np.round(report['final_gains'][name], 3).tolist()}"
+        )
+    if "baseline" in report:
+        b = report["baseline"]
+        print(
+            f"Nelder-Mead, {b['simulations']} simulations: held-out J {b['heldout_final']:.5g}"
+            f" in {b['wall_time_s']:.1f} s (Adam: {report['gradient']['wall_time_s']:.1f} s)"
+        )
+    print(
+        f"wrote {args.out}/tuning.json loss.png envelope.png "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0

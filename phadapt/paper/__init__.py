@@ -1,0 +1,45 @@
+"""The paper's studies (Dirksz & Scherpen, CCA 2010): the Sec. IV example (Figures 2-4),
+the Sec. V initial-error sweep and the excitation study of the 2R arm.
+
+    import phadapt.paper
+    summary = phadapt.paper.reproduce("results")
+"""
+
+from .._analysis import excitation_study as excitation_study
+from .._batch import (
+    RadialSampler as RadialSampler,
+    SweepResult as SweepResult,
+    initial_error_sweep as initial_error_sweep,
+    sec5_finding as sec5_finding,
+)
+from .._controllers import (
+    PAPER_KA as PAPER_KA,
+    PAPER_KD as PAPER_KD,
+    PAPER_KP as PAPER_KP,
+    paper_gains as paper_gains,
+    paper_trajectory as paper_trajectory,
+)
+from .._systems import PAPER_CONSTANTS as PAPER_CONSTANTS, PAPER_PARAMETERS as PAPER_PARAMETERS
+from ._reproduce import (
+    format_summary as format_summary,
+    reproduce as reproduce,
+    summarize as summarize,
+)
+
+__all__ = [
+    "PAPER_CONSTANTS",
+    "PAPER_KA",
+    "PAPER_KD",
+    "PAPER_KP",
+    "PAPER_PARAMETERS",
+    "RadialSampler",
+    "SweepResult",
+    "excitation_study",
+    "format_summary",
+    "initial_error_sweep",
+    "paper_gains",
+    "paper_trajectory",
+    "reproduce",
+    "sec5_finding",
+    "summarize",
+]

@@ -1,0 +1,104 @@
+"""Reproduce the paper's Sec. IV example: Figures 2-4 and a numeric summary."""
+
+import pathlib
+
+import numpy as np
+
+from .._controllers import (
+    PAPER_KA,
+    PAPER_KD,
+    PAPER_KP,
+    AdaptivePH,
+    Gains,
+    NominalTracking,
+    paper_trajectory,
+)
+from .._io import save_figure, write_json
+from .._sim import ClosedLoopSolution, simulate
+from .._systems import planar_2r
+from ..plot import plot_estimates, plot_tracking_errors
+
+
+def _errors_summary(sol: ClosedLoopSolution) -> dict:
+    qbar = np.asarray(sol.qbar)
+    return {
+        "qbar_min": qbar.min(axis=0).tolist(),
+        "qbar_max": qbar.max(axis=0).tolist(),
+        "qbar_final": qbar[-1].tolist(),
+    }
+
+
+def summarize(nominal: ClosedLoopSolution, adaptive: ClosedLoopSolution) -> dict:
+    """The summary.json content: see the README for each field."""
+    est = np.asarray(adaptive.estimates[-1])
+    return {
+        "nominal": _errors_summary(nominal),
+        "adaptive": {
+            **_errors_summary(adaptive),
+            "estimates_final": dict(zip(adaptive.parameter_names, est.tolist(), strict=True)),
+            "lyapunov_initial": float(adaptive.lyapunov[0]),
+            "lyapunov_final": float(adaptive.lyapunov[-1]),
+            "energy_balance_residual": float(np.max(np.abs(adaptive.energy_residual))),
+            "ybar_l2_squared": float(adaptive.ybar_l2_squared[-1]),
+            "l2_bound": float(adaptive.l2_bound),
+        },
+    }
+
+
+def reproduce(
+    out,
+    *,
+    t1: float = 40.0,
+    q0=(0.0, 0.0),
+    p0=(0.0, 0.0),
+    kp=PAPER_KP,
+    kd=PAPER_KD,
+    ka=PAPER_KA,
+    num_save: int = 2001,
+) -> dict:
+    """Run the nominal and adaptive closed loops of Sec. IV and write fig2-4 and summary.json."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    system = planar_2r()
+    trajectory = paper_trajectory()
+    gains = Gains.diagonal(kp, kd, ka)
+    kwargs = dict(q0=q0, p0=p0, t1=t1, num_save=num_save)
+    nominal = simulate(system, NominalTracking(system, trajectory, gains), **kwargs)
+    adaptive = simulate(system, AdaptivePH(system, trajectory, gains), **kwargs)
+    save_figure(
+        plot_tracking_errors(nominal, "Fig. 2: tracking errors without adaptation"),
+        out / "fig2.png",
+    )
+    save_figure(
+        plot_tracking_errors(adaptive, "Fig. 3: tracking errors with adaptation"),
+        out / "fig3.png",
+    )
+    save_figure(
+        plot_estimates(adaptive, system.real, "Fig. 4: parameter estimates"), out / "fig4.png"
+    )
+    summary = summarize(nominal, adaptive)
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """A short plain-text table of the summary."""
+
+    def vec(v):
+        return "[" + ", ".join(f"{x:+.3e}" for x in v) + "]"
+
+    lines = [f"{'':22s}{'nominal':>32s}  {'adaptive':>32s}"]
+    for key in ("qbar_min", "qbar_max", "qbar_final"):
+        lines.append(
+            f"{key + ' [rad]':22s}{vec(summary['nominal'][key]):>32s}  "
+            f"{vec(summary['adaptive'][key]):>32s}"
+        )
+    a = summary["adaptive"]
+    est = ", ".join(f"{k}={v:.4f}" for k, v in a["estimates_final"].items())
+    lines += [
+        f"estimates_final       {est}",
+        f"lyapunov H(0) -> H(T) {a['lyapunov_initial']:.4e} -> {a['lyapunov_final']:.4e}",
+        f"energy residual (38)  {a['energy_balance_residual']:.3e}",
+        f"int ||ybar||^2        {a['ybar_l2_squared']:.6f}  <=  bound (45) {a['l2_bound']:.6f}",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,18 @@
+"""Figure helpers shared by the plots (headless-safe: nothing here opens a window)."""
+
+import matplotlib.pyplot as plt
+
+from .._io import save_figure
+
+
+def figure(ax=None, figsize=(7, 3.8)):
+    """``(fig, ax)``: a new figure, or the figure of the given `ax`."""
+    if ax is None:
+        fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+        return fig, ax
+    return ax.figure, ax
+
+
+def save(fig, path) -> None:
+    """Save `fig` to `path` atomically and close it."""
+    save_figure(fig, path)

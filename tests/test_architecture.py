@@ -1,0 +1,144 @@
+"""The folders are the architecture: data flows one way, from systems up to the CLI.
+
+Every import inside ``phadapt/`` is read from the source (module level and inside
+functions) and checked against the layer order below; module-level imports must also be
+free of cycles.
+"""
+
+import ast
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1] / "phadapt"
+
+#: Lower layers first; a module may import its own package and any layer before its own.
+LAYERS = [
+    {"_custom_types", "_misc", "_io"},
+    {"_systems"},
+    {"_controllers"},
+    {"_sim"},
+    {"_analysis", "_batch", "_tuning"},
+    {"plot"},
+    {"paper"},
+    {"cli"},
+]
+
+
+def _layer(package: str) -> int:
+    for i, names in enumerate(LAYERS):
+        if package in names:
+            return i
+    raise AssertionError(f"phadapt/{package} is in no layer of tests/test_architecture.py")
+
+
+def _module_name(path: pathlib.Path) -> str:
+    rel = path.relative_to(ROOT.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: pathlib.Path):
+    """``(target module, at module level)`` for every import of a phadapt module."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    tree = ast.parse(path.read_text())
+    top_level = {id(node) for node in tree.body}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.startswith("phadapt"):
+                for alias in node.names:
+                    sub = f"{target}.{alias.name}"
+                    full = (
+                        sub
+                        if (ROOT.parent / sub.replace(".", "/")).exists()
+                        or (ROOT.parent / (sub.replace(".", "/") + ".py")).exists()
+                        else target
+                    )
+                    yield full, id(node) in top_level
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("phadapt"):
+                    yield alias.name, id(node) in top_level
+
+
+def _package_of(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else None
+
+
+MODULES = sorted(ROOT.rglob("*.py"))
+
+
+def test_every_module_is_in_a_layer():
+    for path in MODULES:
+        package = _package_of(_module_name(path))
+        if package is not None and package != "__main__":
+            _layer(package)
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_import_from_a_higher_layer(path):
+    source = _package_of(_module_name(path))
+    if source in (None, "__main__"):
+        return  # phadapt/__init__.py re-exports everything
+    for target, _ in _imports(path):
+        package = _package_of(target)
+        if package is None:
+            # `from .. import X` (the top level): only the command line may, lazily.
+            assert source == "cli", f"{path.relative_to(ROOT)} imports phadapt's top level"
+            continue
+        if package == source:
+            continue
+        assert _layer(package) < _layer(source), (
+            f"{path.relative_to(ROOT)} ({source}) imports {target} ({package}): "
+            "a lower layer must not import a higher one"
+        )
+
+
+def _import_graph() -> dict[str, set[str]]:
+    graph = {_module_name(p): set() for p in MODULES}
+    for path in MODULES:
+        for target, top_level in _imports(path):
+            if top_level and target in graph and target != _module_name(path):
+                graph[_module_name(path)].add(target)
+    return graph
+
+
+def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "active"
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == "active":
+                return stack[stack.index(nxt) :] + [nxt]
+            if nxt not in state and (cycle := visit(nxt)):
+                return cycle
+        stack.pop()
+        state[node] = "done"
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)):
+            return cycle
+    return None
+
+
+def test_no_import_cycles():
+    cycle = _find_cycle(_import_graph())
+    assert cycle is None, f"import cycle: {' -> '.join(cycle)}"
+
+
+def test_the_checks_can_fail():
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _layer("cli") > _layer("_batch") > _layer("_sim") > _layer("_systems")
