@@ -1,0 +1,273 @@
+"""`from_urdf`: a `MechanicalSystem` from a URDF serial chain, parameters in robot units.
+
+Parameter names (all of them live in ``params``; the ones in `uncertain` are the ``z`` of
+A.4, eq. (25), the rest are constants at their URDF values):
+
+- ``"<link>.m", "<link>.mcx", ..., "<link>.izz"``: the 10 inertial parameters of every URDF
+  link on a moving body, about the LINK frame (`_parameters`, Pinocchio's
+  ``toDynamicParameters`` order). Links merged by fixed or locked joints keep their own
+  names; the body sums them through constant linear maps.
+- ``"<payload>.m", ...``: the same 10 for each `Payload`, about the payload frame.
+- ``"d1".."dk"``: viscous friction of joint j (chain order, 1-based), always present
+  (default 0); ``"fc1".."fck"``: Coulomb friction, only when `Friction.coulomb` is given.
+"""
+
+import dataclasses
+import difflib
+import time
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._system import MechanicalSystem
+from ._kinematics import frame_pose, mass_matrix, potential
+from ._parameters import Friction, Payload, parameter_names, transform_matrix
+from ._urdf import Chain, load_urdf, parse_chain
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotModel:
+    """What `load_robot` builds: the `system` and the static `chain` beside it.
+
+    - `body_parameters(params) -> (k, 10)`: each body's parameters in its body frame
+      (links merged and payloads added), comparable with Pinocchio's
+      ``model.inertias[j].toDynamicParameters()`` for the same reduced model.
+    - `frame_pose(q, frame) -> (4, 4)`: forward kinematics of any link frame.
+    - `build_seconds`: parsing plus building, wall clock.
+    """
+
+    system: MechanicalSystem
+    chain: Chain
+    payloads: tuple[Payload, ...]
+    body_parameters: object
+    build_seconds: float
+
+    def frame_pose(self, q, frame: str):
+        return frame_pose(self.chain, q, frame)
+
+
+def from_urdf(path, **options) -> MechanicalSystem:
+    """A `MechanicalSystem` (eq. (12)-(13)) for the serial chain of the URDF at `path`.
+
+    ``M(q)`` by the composite-rigid-body algorithm, ``V(q)`` the gravity potential of all
+    moving links (``rho = dV/dq`` by autodiff), ``D(q, q')`` the joint friction of
+    `Friction`; all linear in the inertial and friction parameters, so A.4 holds by
+    construction. Keyword arguments as `load_robot`, which also returns the chain.
+    """
+    return load_robot(path, **options).system
+
+
+def load_robot(
+    path,
+    *,
+    base_link: str | None = None,
+    tip_link: str | None = None,
+    locked_joints: Mapping[str, float] | None = None,
+    uncertain: Mapping[str, tuple] | None = None,
+    payload: Payload | Sequence[Payload] | None = None,
+    friction: Friction | float | Sequence[float] | Mapping[str, float] | None = None,
+    gravity: Sequence[float] = (0.0, 0.0, -9.81),
+) -> RobotModel:
+    """Parse a URDF and build the robot's `MechanicalSystem` and `Chain`.
+
+    **Main arguments:**
+
+    - `path`: the URDF file (meshes are not loaded).
+    - `base_link`: the fixed base (default: the URDF root); the joints above it must be
+      fixed. `tip_link`: the end of the chain, e.g. the Panda flange ``"panda_link8"``
+      (default: the child of the last movable joint); it names the tool frame only, all
+      links fixed below the chain's last joint still count.
+    - `locked_joints`: ``{joint: position}`` held fixed (rad or m), e.g. the Panda fingers
+      ``{"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02}``.
+
+    **Other arguments:**
+
+    - `uncertain`: ``{name: (nominal, real)}`` over the names of the module docstring;
+      ``None`` for either value means the URDF (or payload) value. A link or payload name
+      as key (``"panda_link7"``) makes all its 10 parameters uncertain, with 10-vectors
+      (or ``None``) as values.
+    - `payload`: one `Payload` or several (distinct names).
+    - `friction`: a `Friction`, or its `viscous` argument alone.
+    - `gravity`: in the URDF root frame (m/s^2).
+
+    **Raises** `ValueError` for unknown link, joint or parameter names, non-serial chains
+    and unsupported joints (see `parse_chain`).
+    """
+    start = time.perf_counter()
+    chain = parse_chain(
+        load_urdf(path),
+        base_link=base_link,
+        tip_link=tip_link,
+        locked_joints=locked_joints,
+        gravity=gravity,
+    )
+    payloads = _as_payloads(payload)
+    friction = friction if isinstance(friction, Friction) else Friction(viscous=friction or 0.0)
+    defaults = _default_values(chain, payloads, friction)
+    uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
+    constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
+    body_parameters = _body_parameters_fn(chain, payloads)
+
+    @jax.jit
+    def mass(q, params):
+        return mass_matrix(chain, q, body_parameters(params))
+
+    @jax.jit
+    def energy(q, params):
+        return potential(chain, q, body_parameters(params))
+
+    damping = jax.jit(_damping_fn(chain.dof, friction))
+    system = MechanicalSystem(
+        mass_matrix=mass,
+        potential=energy,
+        damping=damping,
+        dof=chain.dof,
+        uncertain=uncertain_pairs,
+        constants=constants,
+    )
+    return RobotModel(system, chain, payloads, body_parameters, time.perf_counter() - start)
+
+
+def _as_payloads(payload) -> tuple[Payload, ...]:
+    if payload is None:
+        return ()
+    payloads = (payload,) if isinstance(payload, Payload) else tuple(payload)
+    names = [p.name for p in payloads]
+    if len(set(names)) != len(names):
+        raise ValueError(f"Payload names must be distinct, got {names}.")
+    return payloads
+
+
+def _per_joint(value, chain: Chain, label: str) -> np.ndarray:
+    k = chain.dof
+    if isinstance(value, Mapping):
+        out = np.zeros(k)
+        for name, v in value.items():
+            if name not in chain.joint_names:
+                close = difflib.get_close_matches(name, chain.joint_names, n=3)
+                raise ValueError(
+                    f"`{label}`: {name!r} is not a movable joint of the chain "
+                    f"{list(chain.joint_names)}" + (f"; did you mean {close}?" if close else ".")
+                )
+            out[chain.joint_names.index(name)] = float(v)
+        return out
+    if np.ndim(value) == 0:
+        return np.full(k, float(value))
+    out = np.asarray(value, float)
+    if out.shape != (k,):
+        raise ValueError(f"`{label}` needs {k} values (one per joint), got {out.shape}.")
+    return out
+
+
+def _default_values(chain: Chain, payloads, friction: Friction) -> dict[str, float]:
+    values = {}
+    for link, pi in zip(chain.link_names, chain.link_parameters, strict=True):
+        values |= dict(zip(parameter_names(link), pi.tolist(), strict=True))
+    taken = set(chain.frames)
+    for p in payloads:
+        if p.name in taken:
+            raise ValueError(f"Payload name {p.name!r} clashes with a link name; rename it.")
+        if p.frame not in chain.frames:
+            close = difflib.get_close_matches(p.frame, list(chain.frames), n=3)
+            raise ValueError(
+                f"Payload frame {p.frame!r} is not a link of the chain"
+                + (f"; did you mean {close}?" if close else ".")
+            )
+        if chain.frames[p.frame][0] < 0:
+            raise ValueError(
+                f"Payload frame {p.frame!r} is fixed to the base: the payload would not move."
+            )
+        values |= dict(zip(parameter_names(p.name), p.parameters().tolist(), strict=True))
+    viscous = _per_joint(friction.viscous, chain, "friction.viscous")
+    values |= {f"d{j + 1}": float(v) for j, v in enumerate(viscous)}
+    if friction.coulomb is not None:
+        coulomb = _per_joint(friction.coulomb, chain, "friction.coulomb")
+        values |= {f"fc{j + 1}": float(v) for j, v in enumerate(coulomb)}
+    if any(v < 0 for n, v in values.items() if n[0] in "df" and "." not in n):
+        raise ValueError("Friction coefficients must be non-negative (D >= 0).")
+    return values
+
+
+def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str, tuple]:
+    groups = {link: parameter_names(link) for link in chain.link_names}
+    groups |= {p.name: parameter_names(p.name) for p in payloads}
+    pairs = {}
+    for key, pair in uncertain.items():
+        if not (isinstance(pair, tuple | list) and len(pair) == 2):
+            raise ValueError(f"`uncertain[{key!r}]` must be a (nominal, real) pair, got {pair!r}.")
+        if key in defaults:
+            names, nominal, real = (key,), [pair[0]], [pair[1]]
+        elif key in groups:
+            names = groups[key]
+            nominal, real = ([None] * 10 if v is None else list(np.ravel(v)) for v in pair)
+            if len(nominal) != 10 or len(real) != 10:
+                raise ValueError(f"`uncertain[{key!r}]` needs two 10-vectors (or None).")
+        else:
+            link = key.rsplit(".", 1)[0]
+            if link in chain.frames and chain.frames[link][0] < 0:
+                raise ValueError(
+                    f"Link {link!r} is fixed to the base: its inertia does not enter the "
+                    "dynamics, so it cannot be an uncertain parameter."
+                )
+            close = difflib.get_close_matches(key, list(defaults) + list(groups), n=3)
+            raise ValueError(
+                f"Unknown parameter {key!r} in `uncertain`"
+                + (f"; did you mean {close}?" if close else ".")
+                + " Names: '<link>.m', '<link>.mcx', ..., '<link>.izz', '<payload>.m', ..."
+                " 'd1'..'dk', 'fc1'..'fck'."
+            )
+        for name, nom, re in zip(names, nominal, real, strict=True):
+            pairs[name] = (
+                defaults[name] if nom is None else float(nom),
+                defaults[name] if re is None else float(re),
+            )
+    return pairs
+
+
+def _body_parameters_fn(chain: Chain, payloads):
+    """``params -> (k, 10)`` body parameters: links through their constant maps, plus
+    payloads through ``T_body,frame T_frame,payload``."""
+    names = [parameter_names(link) for link in chain.link_names]
+    maps, bodies = list(chain.link_maps), list(chain.link_body)
+    for p in payloads:
+        body, offset = chain.frames[p.frame]
+        names.append(parameter_names(p.name))
+        maps.append(transform_matrix(offset @ p.pose()))
+        bodies.append(body)
+    maps = np.stack(maps)
+    assign = (np.asarray(bodies)[None, :] == np.arange(chain.dof)[:, None]).astype(float)
+    combined = np.einsum("bl,lij->blij", assign, maps)  # (k, L, 10, 10)
+
+    def body_parameters(params):
+        values = jnp.stack([jnp.stack([params[n] for n in group]) for group in names])
+        return jnp.einsum("blij,lj->bi", combined, values)
+
+    return body_parameters
+
+
+def _smoothed_sign_over_speed(v, eps):
+    """``tanh(v / eps) / v``, smooth and even, ``1 / eps`` at ``v = 0`` (series there)."""
+    x = v / eps
+    small = jnp.abs(x) < 1e-4
+    safe = jnp.where(small, 1.0, x)
+    return jnp.where(small, 1.0 - x**2 / 3.0, jnp.tanh(safe) / safe) / eps
+
+
+def _damping_fn(k: int, friction: Friction):
+    """``D(q, q', params) = diag(d_j + fc_j tanh(q'_j / eps) / q'_j)`` (`Friction`)."""
+    coulomb = friction.coulomb is not None
+    eps = float(friction.smoothing)
+    if not eps > 0:
+        raise ValueError(f"`Friction.smoothing` must be positive, got {eps!r}.")
+
+    def damping(q, qdot, params):
+        del q
+        diagonal = jnp.stack([params[f"d{j + 1}"] for j in range(k)])
+        if coulomb:
+            fc = jnp.stack([params[f"fc{j + 1}"] for j in range(k)])
+            diagonal = diagonal + fc * _smoothed_sign_over_speed(qdot, eps)
+        return jnp.diag(diagonal).astype(qdot.dtype)
+
+    return damping

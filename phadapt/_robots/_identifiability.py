@@ -1,0 +1,245 @@
+"""Which uncertain parameters a trajectory can identify: rank, null space, base parameters.
+
+With a regressor ``Y`` stacked over samples (the joint-torque regressor `torque_regressor`,
+or the paper's ``Delta`` of eq. (31) along a closed-loop solution), ``Y z`` is all the data
+can see of ``z``. The Gramian ``W = sum_s Y_s^T Y_s`` is singular exactly when some
+combination of parameters leaves every sample unchanged; the adaptive law (34) can then
+not make ``zbar -> 0`` along those directions (persistency of excitation, Theorem 3).
+
+Base parameters (Gautier, "Numerical calculation of the base inertial parameters of
+robots", J. Robotic Systems 8(4), 1991; Gautier & Khalil 1990): choose ``r = rank Y``
+independent columns ``Y_I``; every other column is ``Y_D = Y_I K``, so
+
+    Y z = Y_I (z_I + K z_D) = Y_I beta,
+
+and ``beta = z_I + K z_D`` are the identifiable combinations. Gautier chooses ``I`` by QR
+with column pivoting (``method="pivoted"``); ``method="ordered"`` (default) takes columns
+in the order given, keeping each one that adds to the rank, so listing a link's parameters
+before a payload's expresses the payload through the link.
+
+`check_affine_fast` is assumption A.4 (eq. (25)) as `check_affine` states it, with all
+Hessians of one jitted, vmapped function.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from .._slotine_li import coriolis
+from .._system import MechanicalSystem
+
+
+def inverse_dynamics(system: MechanicalSystem, theta, q, qdot, qddot):
+    """``tau = M(q) q'' + C(q, q') q' + D(q, q') q' + rho(q)``: the input that produces
+    ``q''`` (eq. (12)-(13) with ``p = M q'``; ``C`` the Christoffel matrix of `coriolis`)."""
+    params = system.params(theta)
+    return (
+        system.mass_matrix(q, params) @ qddot
+        + coriolis(system, theta, q, qdot, qdot)
+        + system.damping(q, qdot, params) @ qdot
+        + system.rho(q, theta)
+    )
+
+
+def torque_regressor(system: MechanicalSystem, q, qdot, qddot, theta=None):
+    """``Y(q, q', q'') = d tau / d theta`` (k x m), ``tau`` of `inverse_dynamics`: constant
+    in ``theta`` under A.4, so ``tau = tau(0) + Y theta``."""
+    theta = system.nominal if theta is None else theta
+    return jax.jacfwd(lambda th: inverse_dynamics(system, th, q, qdot, qddot))(theta)
+
+
+@dataclasses.dataclass(frozen=True)
+class Identifiability:
+    """What a stacked regressor says about the parameters (module docstring).
+
+    - `rank`: of ``Y`` (equivalently of ``W``).
+    - `singular_values`: of ``Y`` with unit-norm columns (scale free; the rank test),
+      largest first. `gramian`: ``W = sum Y_s^T Y_s`` in the parameters' own units.
+    - `null_space`: ``(m, m - rank)`` orthonormal (in the scaled coordinates mapped back,
+      then orthonormalised): ``Y n = 0`` for each column ``n``.
+    - `independent`: the names of ``z_I``; `dependent`: ``{name: {independent: K}}``, each
+      dependent column ``Y_d = sum_i K_id Y_i`` (an empty dict: a column of zeros, a
+      parameter that has no effect at all).
+    """
+
+    parameter_names: tuple[str, ...]
+    rank: int
+    singular_values: np.ndarray
+    gramian: np.ndarray
+    null_space: np.ndarray
+    independent: tuple[str, ...]
+    dependent: dict
+
+    def base_parameters(self, theta) -> np.ndarray:
+        """``beta = z_I + K z_D`` for a parameter vector in `parameter_names` order."""
+        value = dict(zip(self.parameter_names, np.asarray(theta, float), strict=True))
+        beta = {n: value[n] for n in self.independent}
+        for d, combination in self.dependent.items():
+            for i, coefficient in combination.items():
+                beta[i] += coefficient * value[d]
+        return np.asarray([beta[n] for n in self.independent])
+
+    def groups(self, tol: float = 1e-9) -> list[str]:
+        """The base parameters as readable sums, e.g. ``"panda_link7.m + 1 payload.m"``."""
+        out = []
+        for i in self.independent:
+            terms = [i] + [
+                f"{c:+.6g} {d}"
+                for d, combination in self.dependent.items()
+                for n, c in combination.items()
+                if n == i and abs(c) > tol
+            ]
+            out.append(" ".join(terms))
+        return out
+
+
+def identifiability(
+    regressors, parameter_names, *, rtol: float = 1e-8, method: str = "ordered"
+) -> Identifiability:
+    """Rank, null space and base parameters of a regressor stack ``(n, k, m)`` or
+    ``(n k, m)`` (module docstring). `rtol`: a scaled singular value (or, for
+    ``"ordered"``, the part of a unit column not explained by the columns before it)
+    below this counts as zero.
+
+    **Raises** `ValueError` for a shape that does not match `parameter_names` or an
+    unknown `method`.
+    """
+    names = tuple(parameter_names)
+    y = np.asarray(regressors, float)
+    y = y.reshape(-1, y.shape[-1])
+    m = len(names)
+    if y.shape[1] != m:
+        raise ValueError(f"The regressor has {y.shape[1]} columns for {m} parameter names.")
+    if method not in ("ordered", "pivoted"):
+        raise ValueError(f"`method` must be 'ordered' or 'pivoted', got {method!r}.")
+    norms = np.linalg.norm(y, axis=0)
+    active = norms > 0
+    scaled = y / np.where(active, norms, 1.0)
+    singular = np.linalg.svd(scaled, compute_uv=False)
+    rank = int(np.sum(singular > rtol * max(singular[0], 1e-300)))
+    if method == "pivoted":
+        _, _, pivots = scipy.linalg.qr(scaled, mode="economic", pivoting=True)
+        chosen = sorted(int(p) for p in pivots[:rank])
+    else:
+        chosen = _ordered_columns(scaled, active, rtol)
+    others = [j for j in range(m) if j not in chosen]
+    coefficients = np.linalg.lstsq(y[:, chosen], y[:, others], rcond=None)[0] if chosen else None
+    dependent = {}
+    for col, j in enumerate(others):
+        if not active[j]:
+            dependent[names[j]] = {}
+            continue
+        dependent[names[j]] = {
+            names[i]: float(coefficients[row, col])
+            for row, i in enumerate(chosen)
+            if abs(coefficients[row, col]) > 1e-12 * (norms[j] / norms[i])
+        }
+    null = np.zeros((m, len(others)))
+    for col, j in enumerate(others):
+        null[j, col] = -1.0
+        for row, i in enumerate(chosen):
+            null[i, col] = coefficients[row, col] if active[j] else 0.0
+    null = scipy.linalg.orth(null) if others else null
+    return Identifiability(
+        parameter_names=names,
+        rank=rank if method == "pivoted" else len(chosen),
+        singular_values=singular,
+        gramian=y.T @ y,
+        null_space=null,
+        independent=tuple(names[i] for i in chosen),
+        dependent=dependent,
+    )
+
+
+def _ordered_columns(scaled, active, rtol):
+    basis = np.zeros((scaled.shape[0], 0))
+    chosen = []
+    for j in range(scaled.shape[1]):
+        if not active[j]:
+            continue
+        residual = scaled[:, j]
+        for _ in range(2):  # Gram-Schmidt twice: orthogonal to working precision
+            residual = residual - basis @ (basis.T @ residual)
+        size = np.linalg.norm(residual)
+        if size > rtol:
+            chosen.append(j)
+            basis = np.concatenate([basis, (residual / size)[:, None]], axis=1)
+    return chosen
+
+
+def identifiable_parameters(
+    system: MechanicalSystem, q, qdot, qddot, *, rtol: float = 1e-8, method: str = "ordered"
+) -> Identifiability:
+    """`identifiability` of the joint-torque regressor (`torque_regressor`) at samples
+    ``q, q', q''`` of shape ``(n, k)`` (one jitted, vmapped evaluation).
+
+    For the paper's regressor (31) along a closed-loop solution, stack
+    ``jax.vmap(lambda t, q, y: phadapt.regressor(system, trajectory, gains, t, q, y))``
+    over the solution and call `identifiability` with ``system.parameter_names``.
+    """
+    q, qdot, qddot = (jnp.asarray(a, float) for a in (q, qdot, qddot))
+    for label, a in (("q", q), ("qdot", qdot), ("qddot", qddot)):
+        if a.ndim != 2 or a.shape[1] != system.dof:
+            raise ValueError(f"`{label}` must have shape (n, {system.dof}), got {a.shape}.")
+    stack = jax.jit(jax.vmap(lambda a, b, c: torque_regressor(system, a, b, c)))(q, qdot, qddot)
+    return identifiability(stack, system.parameter_names, rtol=rtol, method=method)
+
+
+def _sample_points(dof: int, n: int = 6, seed: int = 1):
+    """The sample points `check_affine` uses (same generator and seed)."""
+    rng = np.random.default_rng(seed)
+    qs = rng.uniform(-np.pi, np.pi, size=(n, dof))
+    qs[0] = 0.0
+    return jnp.asarray(qs), jnp.asarray(rng.normal(size=(n, dof)))
+
+
+def check_affine_fast(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
+    """Assumption A.4, eq. (25), as `check_affine` checks it (same samples, parameter point
+    and tolerance: a Hessian entry above ``rtol (max|term| + 1)``), with the Hessians of
+    ``M``, ``D`` and ``rho`` of all samples in one jitted, vmapped function (forward over
+    forward mode) instead of eager loops.
+
+    **Raises** `ValueError` naming the offending term, parameter and sample.
+    """
+    m = system.num_parameters
+    if m == 0:
+        return
+    qs, qdots = _sample_points(system.dof)
+    theta = 0.5 * (system.nominal + system.real) + 0.1
+    terms = {
+        "mass_matrix M(q)": lambda q, qdot, th: system.mass(q, th),
+        "damping D(q, q')": lambda q, qdot, th: system.damping_matrix(q, qdot, th),
+        "potential gradient rho(q) = dV/dq": lambda q, qdot, th: system.rho(q, th),
+    }
+
+    def relative_curvature(q, qdot):
+        rows = []
+        for term in terms.values():
+
+            def of_theta(th, term=term):
+                return term(q, qdot, th)
+
+            scale = jnp.max(jnp.abs(of_theta(theta))) + 1.0
+            hess = jnp.abs(jax.jacfwd(jax.jacfwd(of_theta))(theta)).reshape(-1, m, m)
+            rows.append(jnp.max(hess, axis=(0, 2)) / scale)
+        return jnp.stack(rows)  # (terms, m)
+
+    curvature = np.asarray(jax.jit(jax.vmap(relative_curvature))(qs, qdots))
+    for t, label in enumerate(terms):
+        for s in range(qs.shape[0]):
+            bad = [
+                n
+                for n, c in zip(system.parameter_names, curvature[s, t], strict=True)
+                if c > rtol
+            ]
+            if bad:
+                raise ValueError(
+                    f"Assumption A.4 fails: the {label} is not affine in the uncertain "
+                    f"parameter(s) {bad} (relative second derivative up to "
+                    f"{curvature[s, t].max():.3g} at q={np.asarray(qs[s]).round(3)}). The "
+                    "adaptive law (33)-(34) needs M, D and rho affine in the uncertain "
+                    "parameters: make those parameters constants, or reparameterize."
+                )

@@ -1,0 +1,201 @@
+"""The 10 standard inertial parameters of a rigid body, and payloads stated in them.
+
+A body with mass ``m``, centre of mass ``c`` and rotational inertia ``I_o`` about its frame
+origin (in its own axes) is described by
+
+    pi = (m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz)
+
+in Pinocchio's ``Inertia.toDynamicParameters()`` order (METHOD.md, "Inertial parameters").
+The spatial inertia, the kinetic energy and the potential energy are linear in ``pi``, so
+``M(q)`` and ``rho(q)`` are affine in every such parameter (assumption A.4, eq. (25)).
+
+Moving ``pi`` to another frame is linear too: with ``T_BL = (R, p)`` the pose of frame L in
+frame B and ``h = m c`` the first moment,
+
+    m_B = m,   h_B = R h + m p,
+    I_B = R I_o R^T + m S(p)^T S(p) + S(p)^T S(R h) + S(R h)^T S(p)
+
+(parallel-axis theorem; ``S(a)^T S(b) = (a . b) 1 - b a^T``). `transform` implements it; the
+same function maps a link's parameters into its body frame at build time (a constant
+10 x 10 matrix) and a body's parameters into the base frame at run time (with the pose).
+"""
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+#: Suffixes of the 10 parameters, in ``toDynamicParameters()`` order.
+INERTIAL_NAMES = ("m", "mcx", "mcy", "mcz", "ixx", "ixy", "iyy", "ixz", "iyz", "izz")
+
+
+def parameter_names(body: str) -> tuple[str, ...]:
+    """``("<body>.m", "<body>.mcx", ..., "<body>.izz")``: the 10 names of one body."""
+    return tuple(f"{body}.{n}" for n in INERTIAL_NAMES)
+
+
+def _xp(*arrays):
+    """numpy for numpy inputs (build time, no dispatch cost), jax.numpy otherwise."""
+    return np if all(isinstance(a, np.ndarray | float | int) for a in arrays) else jnp
+
+
+def _gram(a, b):
+    """``S(a)^T S(b) = (a . b) 1 - b a^T``."""
+    xp = _xp(a, b)
+    return xp.dot(a, b) * xp.eye(3, dtype=xp.result_type(a, b)) - xp.outer(b, a)
+
+
+def rotational_inertia(pi):
+    """The symmetric 3 x 3 ``I_o`` held in entries 4..9 of ``pi``."""
+    ixx, ixy, iyy, ixz, iyz, izz = (pi[i] for i in range(4, 10))
+    xp = _xp(pi)
+    return xp.stack(
+        [xp.stack([ixx, ixy, ixz]), xp.stack([ixy, iyy, iyz]), xp.stack([ixz, iyz, izz])]
+    )
+
+
+def pack(mass, first_moment, inertia):
+    """``(m, h, I_o) -> pi``, the inverse of ``(pi[0], pi[1:4], rotational_inertia(pi))``."""
+    xp = _xp(mass, first_moment, inertia)
+    return xp.stack(
+        [
+            mass,
+            first_moment[0],
+            first_moment[1],
+            first_moment[2],
+            inertia[0, 0],
+            inertia[0, 1],
+            inertia[1, 1],
+            inertia[0, 2],
+            inertia[1, 2],
+            inertia[2, 2],
+        ]
+    )
+
+
+def transform(pi, rotation, translation):
+    """The parameters of the same body about the origin and in the axes of frame B, given
+    ``pi`` about frame L and the pose ``(rotation, translation)`` of L in B (module
+    docstring). Linear in ``pi``; works on numpy (build time) and JAX arrays."""
+    mass, h = pi[0], pi[1:4]
+    rh = rotation @ h
+    inertia = (
+        rotation @ rotational_inertia(pi) @ rotation.T
+        + mass * _gram(translation, translation)
+        + _gram(translation, rh)
+        + _gram(rh, translation)
+    )
+    return pack(mass, rh + mass * translation, inertia)
+
+
+def transform_matrix(pose: np.ndarray) -> np.ndarray:
+    """The constant 10 x 10 matrix of `transform` for a 4 x 4 pose (build time, numpy)."""
+    pose = np.asarray(pose, float)
+    basis = np.eye(10)
+    return np.stack([transform(e, pose[:3, :3], pose[:3, 3]) for e in basis], axis=1)
+
+
+def from_com(
+    mass: float, com: Sequence[float], inertia_com=None, rotation=None
+) -> np.ndarray:
+    """``pi`` of a body given its mass, centre of mass ``com`` (in the body frame) and its
+    rotational inertia about the centre of mass (3 x 3, or the six values
+    ``(ixx, ixy, iyy, ixz, iyz, izz)``; zero for a point mass) in axes ``rotation``
+    relative to the body frame (URDF ``<inertial><origin rpy>``; identity by default)."""
+    com = np.asarray(com, float).reshape(3)
+    if inertia_com is None:
+        inertia_com = np.zeros((3, 3))
+    inertia_com = np.asarray(inertia_com, float)
+    if inertia_com.shape == (6,):
+        ixx, ixy, iyy, ixz, iyz, izz = inertia_com
+        inertia_com = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    if inertia_com.shape != (3, 3):
+        raise ValueError(
+            f"`inertia` must be a 3 x 3 matrix or (ixx, ixy, iyy, ixz, iyz, izz), got shape "
+            f"{inertia_com.shape}."
+        )
+    if not mass >= 0:
+        raise ValueError(f"`mass` must be non-negative, got {mass!r}.")
+    pose = np.eye(4)
+    pose[:3, :3] = np.eye(3) if rotation is None else np.asarray(rotation, float)
+    pose[:3, 3] = com
+    at_com = pack(float(mass), np.zeros(3), inertia_com)
+    return transform_matrix(pose) @ at_com
+
+
+def pose_from_xyz_rpy(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The 4 x 4 pose of URDF ``<origin xyz rpy>``: ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rot_x = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    rot_y = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rot_z = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, :3] = rot_z @ rot_y @ rot_x
+    pose[:3, 3] = xyz
+    return pose
+
+
+@dataclasses.dataclass(frozen=True)
+class Payload:
+    """A rigid payload attached to a link (a tool, a grasped object), stated in the 10
+    inertial parameters of its own frame.
+
+    **Arguments:**
+
+    - `frame`: the URDF link it is fixed to (e.g. the Panda flange ``"panda_link8"``).
+    - `mass`: kg.
+    - `com`: its centre of mass in the payload frame (m).
+    - `inertia`: rotational inertia about its centre of mass, payload axes (3 x 3 or
+      ``(ixx, ixy, iyy, ixz, iyz, izz)``); ``None``: a point mass.
+    - `origin`: the 4 x 4 pose of the payload frame in `frame` (identity by default); see
+      `pose_from_xyz_rpy`.
+    - `name`: the prefix of its parameter names, ``"<name>.m"``, ``"<name>.mcx"``, ...
+
+    Its parameters are its own (``payload.m`` ...), added to the body of `frame` through a
+    constant linear map, so they stay affine (A.4); a payload on the last body is then
+    collinear with that body's own parameters (see `identifiability`).
+    """
+
+    frame: str
+    mass: float
+    com: Sequence[float] = (0.0, 0.0, 0.0)
+    inertia: Sequence[float] | np.ndarray | None = None
+    origin: np.ndarray | None = None
+    name: str = "payload"
+
+    def parameters(self) -> np.ndarray:
+        """``pi`` about the payload frame (the values its names default to)."""
+        return from_com(self.mass, self.com, self.inertia)
+
+    def pose(self) -> np.ndarray:
+        return np.eye(4) if self.origin is None else np.asarray(self.origin, float)
+
+
+@dataclasses.dataclass(frozen=True)
+class Friction:
+    """Joint friction, per joint ``j`` (in chain order, 1-based parameter names)::
+
+        tau_friction_j = d_j q'_j + fc_j tanh(q'_j / smoothing)
+
+    written in the PH form ``D(q, q') q'`` with the diagonal, positive semidefinite
+
+        D(q, q') = diag(d_j + fc_j phi(q'_j)),   phi(v) = tanh(v / eps) / v,
+
+    ``phi`` being even, smooth and positive (``phi(0) = 1 / eps``), so ``D >= 0`` when
+    ``d_j, fc_j >= 0``: the friction only dissipates, and (38) holds with this ``D``. It is
+    linear in ``d_j`` (names ``d1..dk``) and ``fc_j`` (``fc1..fck``), so A.4 holds. The
+    tanh is a smoothed Coulomb law: exact Coulomb friction (a sign function) has no
+    ``D(q, q')`` that is finite at ``q' = 0``.
+
+    - `viscous`: ``d_j`` (N m s/rad or N s/m): one value for all joints, a sequence, or a
+      ``{joint_name: value}`` mapping (others 0).
+    - `coulomb`: ``fc_j`` (N m or N), same forms; ``None``: no Coulomb term (and no ``fc``
+      parameters).
+    - `smoothing`: ``eps`` (rad/s or m/s).
+    """
+
+    viscous: float | Sequence[float] | dict = 0.0
+    coulomb: float | Sequence[float] | dict | None = None
+    smoothing: float = 1e-2

@@ -1,0 +1,326 @@
+"""Robots from URDF (issue 12) against Pinocchio: mass matrix, gravity, Coriolis, inverse
+dynamics, inertial-parameter order, with and without a payload; phadapt's own chains
+against Pinocchio models built by hand; bad input."""
+
+import importlib.metadata
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio", reason="the robot tests compare against Pinocchio")
+
+import phadapt  # noqa: E402
+from phadapt._robots import (  # noqa: E402
+    Friction,
+    Payload,
+    check_affine_fast,
+    from_com,
+    load_robot,
+    parameter_names,
+    pose_from_xyz_rpy,
+    transform,
+)
+
+N_SAMPLES = 50
+TOL = 1e-10
+
+
+def robot_path(relative: str) -> str:
+    """A URDF shipped by the example-robot-data wheel (share/example-robot-data/robots)."""
+    dist = importlib.metadata.distribution("example-robot-data")
+    for f in dist.files:
+        if str(f).endswith("example-robot-data/robots/" + relative):
+            return str(dist.locate_file(f))
+    raise FileNotFoundError(relative)
+
+
+ROBOTS = {
+    "panda": dict(
+        path="panda_description/urdf/panda.urdf",
+        locked={"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.035},
+        tip="panda_link8",
+        payload=Payload(
+            "panda_link8",
+            mass=0.8,
+            com=(0.01, -0.02, 0.06),
+            inertia=(2e-3, 1e-4, 3e-3, -2e-4, 5e-5, 1.5e-3),
+            origin=pose_from_xyz_rpy((0.0, 0.0, 0.01), (0.0, 0.0, -np.pi / 4)),
+        ),
+    ),
+    "ur5": dict(
+        path="ur_description/urdf/ur5_robot.urdf",
+        locked={},
+        tip="tool0",
+        payload=Payload("tool0", mass=1.5, com=(0.0, 0.03, 0.08)),
+    ),
+    "kinova": dict(
+        path="kinova_description/robots/kinova.urdf",
+        locked={},
+        tip="j2s6s200_end_effector",
+        payload=Payload(
+            "j2s6s200_end_effector", mass=0.4, com=(0.02, 0.0, 0.03), inertia=np.eye(3) * 1e-3
+        ),
+    ),
+}
+
+
+def _pin_models(spec):
+    """Pinocchio's reduced model without and with the payload (same URDF, same locks)."""
+    full = pin.buildModelFromUrdf(robot_path(spec["path"]))
+    reference = pin.neutral(full)
+    ids = [full.getJointId(n) for n in spec["locked"]]
+    for name, value in spec["locked"].items():
+        reference[full.idx_qs[full.getJointId(name)]] = value
+    bare = pin.buildReducedModel(full, ids, reference) if ids else full
+    loaded = bare.copy()
+    p = spec["payload"]
+    frame = loaded.frames[loaded.getFrameId(p.frame)]
+    pose = p.pose()
+    inertia = pin.Inertia(p.mass, np.asarray(p.com, float), _com_inertia(p))
+    loaded.appendBodyToJoint(
+        frame.parentJoint, inertia, frame.placement * pin.SE3(pose[:3, :3], pose[:3, 3])
+    )
+    return bare, loaded
+
+
+def _com_inertia(p: Payload) -> np.ndarray:
+    if p.inertia is None:
+        return np.zeros((3, 3))
+    a = np.asarray(p.inertia, float)
+    if a.shape == (3, 3):
+        return a
+    ixx, ixy, iyy, ixz, iyz, izz = a
+    return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+
+
+def _pin_reference(model, qs, vs, accs):
+    data = model.createData()
+    out = {"M": [], "g": [], "c": [], "tau": []}
+    for q, v, a in zip(qs, vs, accs, strict=True):
+        qp = pin.integrate(model, pin.neutral(model), q)  # continuous joints: (cos, sin)
+        mass = pin.crba(model, data, qp)
+        out["M"].append(np.triu(mass) + np.triu(mass, 1).T)
+        g = pin.computeGeneralizedGravity(model, data, qp).copy()
+        out["g"].append(g)
+        out["c"].append(pin.rnea(model, data, qp, v, np.zeros_like(v)) - g)
+        out["tau"].append(pin.rnea(model, data, qp, v, a).copy())
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _relative_error(a, b) -> float:
+    """Max over samples of ``max|a - b| / max|b|``."""
+    axes = tuple(range(1, b.ndim))
+    return float(np.max(np.max(np.abs(a - b), axis=axes) / np.max(np.abs(b), axis=axes)))
+
+
+def _batched_dynamics(system):
+    """M, rho, C q', M q'' + C q' + rho at a batch of samples, parameters traced."""
+
+    def one(theta, q, v, a):
+        mass = system.mass(q, theta)
+        g = system.rho(q, theta)
+        c = phadapt.coriolis(system, theta, q, v, v)
+        return {"M": mass, "g": g, "c": c, "tau": mass @ a + c + g}
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+
+
+@pytest.fixture(scope="module", params=sorted(ROBOTS))
+def robot(request):
+    spec = ROBOTS[request.param]
+    model = load_robot(
+        robot_path(spec["path"]),
+        locked_joints=spec["locked"],
+        tip_link=spec["tip"],
+        payload=spec["payload"],
+        # nominal: no payload; real: the payload as stated.
+        uncertain={"payload": (np.zeros(10), None)},
+    )
+    return request.param, spec, model
+
+
+def test_against_pinocchio(robot):
+    name, spec, model = robot
+    bare, loaded = _pin_models(spec)
+    system = model.system
+    k = system.dof
+    assert k == bare.nv
+    assert model.chain.joint_names == tuple(bare.names[1:])
+    rng = np.random.default_rng(12)
+    qs = rng.uniform(-np.pi, np.pi, (N_SAMPLES, k))
+    vs, accs = rng.normal(size=(2, N_SAMPLES, k))
+    evaluate = _batched_dynamics(system)
+    errors = {}
+    for label, theta, reference_model in (
+        ("bare", system.nominal, bare),
+        ("payload", system.real, loaded),
+    ):
+        ours = jax.tree.map(np.asarray, evaluate(theta, *map(jnp.asarray, (qs, vs, accs))))
+        reference = _pin_reference(reference_model, qs, vs, accs)
+        for quantity in ours:
+            errors[label, quantity] = _relative_error(ours[quantity], reference[quantity])
+    print("\n", name, {f"{a}/{b}": f"{e:.1e}" for (a, b), e in errors.items()})
+    assert max(errors.values()) < TOL, errors
+
+
+def test_inertial_parameter_order(robot):
+    """Body parameters (links merged, payload added) are Pinocchio's body inertias, in
+    ``toDynamicParameters()`` order."""
+    _, spec, model = robot
+    bare, loaded = _pin_models(spec)
+    system = model.system
+    for theta, reference in ((system.nominal, bare), (system.real, loaded)):
+        ours = np.asarray(model.body_parameters(system.params(theta)))
+        theirs = np.stack([reference.inertias[j].toDynamicParameters() for j in range(1, reference.njoints)])
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
+
+
+def test_tool_frame(robot):
+    _, spec, model = robot
+    bare, _ = _pin_models(spec)
+    data = bare.createData()
+    q = np.random.default_rng(3).uniform(-2, 2, bare.nv)
+    pin.framesForwardKinematics(bare, data, pin.integrate(bare, pin.neutral(bare), q))
+    theirs = data.oMf[bare.getFrameId(spec["tip"])].homogeneous
+    ours = np.asarray(model.frame_pose(jnp.asarray(q), spec["tip"]))
+    np.testing.assert_allclose(ours, theirs, atol=1e-12)
+    assert model.chain.tip_link == spec["tip"]
+
+
+def test_parameters_match_pinocchio_inertia():
+    rng = np.random.default_rng(0)
+    mass, com = 1.7, rng.normal(size=3)
+    a = rng.normal(size=(3, 3))
+    inertia = a @ a.T + np.eye(3)
+    expected = pin.Inertia(mass, com, inertia)
+    np.testing.assert_allclose(from_com(mass, com, inertia), expected.toDynamicParameters(), atol=1e-14)
+    rotation = pin.utils.rotate("x", 0.4) @ pin.utils.rotate("z", -1.1)
+    translation = rng.normal(size=3)
+    moved = pin.SE3(rotation, translation).act(expected).toDynamicParameters()
+    ours = transform(from_com(mass, com, inertia), rotation, translation)
+    np.testing.assert_allclose(ours, moved, atol=1e-13)
+    assert parameter_names("panda_link7")[:2] == ("panda_link7.m", "panda_link7.mcx")
+
+
+# -- phadapt's own chains against Pinocchio models built by hand --------------------------
+
+
+def _pin_planar_chain(k, params, gravity):
+    """Joints about z, link i along x (length l_i), COM at r_i, inertia I_i about z."""
+    model = pin.Model()
+    model.gravity.linear = np.array([0.0, -gravity, 0.0])
+    parent = 0
+    for i in range(k):
+        offset = np.array([params[f"l{i}"] if i else 0.0, 0.0, 0.0])
+        parent = model.addJoint(parent, pin.JointModelRZ(), pin.SE3(np.eye(3), offset), f"j{i + 1}")
+        inertia = np.diag([0.1, 0.1, params[f"I{i + 1}"]])
+        body = pin.Inertia(params[f"m{i + 1}"], np.array([params[f"r{i + 1}"], 0.0, 0.0]), inertia)
+        model.appendBodyToJoint(parent, body, pin.SE3.Identity())
+    return model
+
+
+@pytest.mark.parametrize(
+    "system, gravity",
+    [
+        (phadapt.planar_chain(2), 0.0),
+        (phadapt.planar_chain(3, constants={"l1": 0.7, "l2": 0.5, "r3": 0.3}, gravity=9.81), 9.81),
+        (phadapt.vertical_2r(), 9.81),
+    ],
+    ids=["planar_chain2", "planar_chain3", "vertical_2r"],
+)
+def test_builtin_chains_match_pinocchio(system, gravity):
+    k = system.dof
+    params = {n: float(v) for n, v in system.params(system.real).items()}
+    model = _pin_planar_chain(k, params, gravity)
+    rng = np.random.default_rng(5)
+    qs, vs, accs = rng.normal(size=(3, 5, k))
+    ours = _batched_dynamics(system)(system.real, *map(jnp.asarray, (qs, vs, accs)))
+    reference = _pin_reference(model, qs, vs, accs)
+    for quantity, value in ours.items():
+        np.testing.assert_allclose(value, reference[quantity], rtol=0, atol=1e-12)
+
+
+# -- assumption A.4 ------------------------------------------------------------------------
+
+
+def test_affine_check_on_panda_payload():
+    spec = ROBOTS["panda"]
+    system = load_robot(
+        robot_path(spec["path"]),
+        locked_joints=spec["locked"],
+        payload=spec["payload"],
+        friction=Friction(viscous=0.1, coulomb=0.2),
+        uncertain={"panda_link7": (None, None), "payload": (np.zeros(10), None), "d3": (0.0, 0.5), "fc2": (0.0, 0.3)},
+    ).system
+    assert system.num_parameters == 22
+    check_affine_fast(system)
+
+
+def test_affine_check_catches_nonlinearity():
+    system = phadapt.planar_chain(
+        2, uncertain={"m1": (1.2, 1.0), "l1": (1.0, 1.1)}, constants={"m2": 1.0, "d1": 0.0, "d2": 0.0}
+    )
+    with pytest.raises(ValueError, match=r"not affine.*'l1'"):
+        check_affine_fast(system)
+    check_affine_fast(phadapt.vertical_2r())
+
+
+# -- friction ------------------------------------------------------------------------------
+
+
+def test_friction_is_dissipative_smoothed_coulomb():
+    spec = ROBOTS["ur5"]
+    system = load_robot(
+        robot_path(spec["path"]),
+        friction=Friction(viscous={"elbow_joint": 0.4}, coulomb=(0.1, 0.2, 0.3, 0.0, 0.0, 0.5), smoothing=0.05),
+    ).system
+    qdot = jnp.asarray([0.0, 1e-7, -0.3, 2.0, 0.0, -1e-3])
+    damping = np.asarray(system.damping_matrix(jnp.zeros(6), qdot, system.nominal))
+    fc = np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.5])
+    d = np.array([0.0, 0.0, 0.4, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(damping @ qdot, d * qdot + fc * np.tanh(qdot / 0.05), atol=1e-15)
+    assert np.all(np.diag(damping) >= 0) and np.allclose(damping, np.diag(np.diag(damping)))
+    grad = jax.grad(lambda v: jnp.sum(system.damping_matrix(jnp.zeros(6), v, system.nominal) @ v))(qdot)
+    assert np.all(np.isfinite(grad))
+
+
+# -- bad input ------------------------------------------------------------------------------
+
+
+def test_bad_input():
+    panda = robot_path(ROBOTS["panda"]["path"])
+    with pytest.raises(ValueError, match="Not a serial chain.*panda_finger_joint1"):
+        load_robot(panda)
+    locked = ROBOTS["panda"]["locked"]
+    with pytest.raises(ValueError, match="Unknown joint.*panda_finger_joint3"):
+        load_robot(panda, locked_joints={"panda_finger_joint3": 0.0})
+    with pytest.raises(ValueError, match="Unknown `tip_link`.*panda_link9"):
+        load_robot(panda, locked_joints=locked, tip_link="panda_link9")
+    with pytest.raises(ValueError, match="Unknown parameter 'panda_link7.mass'"):
+        load_robot(panda, locked_joints=locked, uncertain={"panda_link7.mass": (1.0, 1.1)})
+    with pytest.raises(ValueError, match="fixed to the base"):
+        load_robot(panda, locked_joints=locked, uncertain={"panda_link0.m": (1.0, 1.1)})
+    with pytest.raises(ValueError, match="Payload frame 'panda_link88'"):
+        load_robot(panda, locked_joints=locked, payload=Payload("panda_link88", 1.0))
+    with pytest.raises(ValueError, match="cannot be locked"):
+        load_robot(panda, locked_joints={**locked, "panda_joint8": 0.0})
+
+
+URDF_FLOATING = """<robot name="r">
+  <link name="a"/><link name="b"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
+  <link name="c"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
+  <joint name="free" type="floating"><parent link="a"/><child link="b"/></joint>
+  <joint name="hinge" type="continuous"><parent link="b"/><child link="c"/><axis xyz="0 1 0"/></joint>
+</robot>"""
+
+
+def test_floating_joint_and_base_link(tmp_path: pathlib.Path):
+    path = tmp_path / "floating.urdf"
+    path.write_text(URDF_FLOATING)
+    with pytest.raises(ValueError, match="'free' is floating"):
+        load_robot(path)
+    with pytest.raises(ValueError, match="between the URDF root and `base_link`"):
+        load_robot(path, base_link="b")
