@@ -174,7 +174,9 @@ def test_inertial_parameter_order(robot):
     system = model.system
     for theta, reference in ((system.nominal, bare), (system.real, loaded)):
         ours = np.asarray(model.body_parameters(system.params(theta)))
-        theirs = np.stack([reference.inertias[j].toDynamicParameters() for j in range(1, reference.njoints)])
+        theirs = np.stack(
+            [reference.inertias[j].toDynamicParameters() for j in range(1, reference.njoints)]
+        )
         np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
 
 
@@ -196,7 +198,9 @@ def test_parameters_match_pinocchio_inertia():
     a = rng.normal(size=(3, 3))
     inertia = a @ a.T + np.eye(3)
     expected = pin.Inertia(mass, com, inertia)
-    np.testing.assert_allclose(from_com(mass, com, inertia), expected.toDynamicParameters(), atol=1e-14)
+    np.testing.assert_allclose(
+        from_com(mass, com, inertia), expected.toDynamicParameters(), atol=1e-14
+    )
     rotation = pin.utils.rotate("x", 0.4) @ pin.utils.rotate("z", -1.1)
     translation = rng.normal(size=3)
     moved = pin.SE3(rotation, translation).act(expected).toDynamicParameters()
@@ -215,9 +219,13 @@ def _pin_planar_chain(k, params, gravity):
     parent = 0
     for i in range(k):
         offset = np.array([params[f"l{i}"] if i else 0.0, 0.0, 0.0])
-        parent = model.addJoint(parent, pin.JointModelRZ(), pin.SE3(np.eye(3), offset), f"j{i + 1}")
+        parent = model.addJoint(
+            parent, pin.JointModelRZ(), pin.SE3(np.eye(3), offset), f"j{i + 1}"
+        )
         inertia = np.diag([0.1, 0.1, params[f"I{i + 1}"]])
-        body = pin.Inertia(params[f"m{i + 1}"], np.array([params[f"r{i + 1}"], 0.0, 0.0]), inertia)
+        body = pin.Inertia(
+            params[f"m{i + 1}"], np.array([params[f"r{i + 1}"], 0.0, 0.0]), inertia
+        )
         model.appendBodyToJoint(parent, body, pin.SE3.Identity())
     return model
 
@@ -226,7 +234,10 @@ def _pin_planar_chain(k, params, gravity):
     "system, gravity",
     [
         (phadapt.planar_chain(2), 0.0),
-        (phadapt.planar_chain(3, constants={"l1": 0.7, "l2": 0.5, "r3": 0.3}, gravity=9.81), 9.81),
+        (
+            phadapt.planar_chain(3, constants={"l1": 0.7, "l2": 0.5, "r3": 0.3}, gravity=9.81),
+            9.81,
+        ),
         (phadapt.vertical_2r(), 9.81),
     ],
     ids=["planar_chain2", "planar_chain3", "vertical_2r"],
@@ -253,7 +264,12 @@ def test_affine_check_on_panda_payload():
         locked_joints=spec["locked"],
         payload=spec["payload"],
         friction=Friction(viscous=0.1, coulomb=0.2),
-        uncertain={"panda_link7": (None, None), "payload": (np.zeros(10), None), "d3": (0.0, 0.5), "fc2": (0.0, 0.3)},
+        uncertain={
+            "panda_link7": (None, None),
+            "payload": (np.zeros(10), None),
+            "d3": (0.0, 0.5),
+            "fc2": (0.0, 0.3),
+        },
     ).system
     assert system.num_parameters == 22
     check_affine_fast(system)
@@ -261,7 +277,9 @@ def test_affine_check_on_panda_payload():
 
 def test_affine_check_catches_nonlinearity():
     system = phadapt.planar_chain(
-        2, uncertain={"m1": (1.2, 1.0), "l1": (1.0, 1.1)}, constants={"m2": 1.0, "d1": 0.0, "d2": 0.0}
+        2,
+        uncertain={"m1": (1.2, 1.0), "l1": (1.0, 1.1)},
+        constants={"m2": 1.0, "d1": 0.0, "d2": 0.0},
     )
     with pytest.raises(ValueError, match=r"not affine.*'l1'"):
         check_affine_fast(system)
@@ -275,7 +293,9 @@ def test_friction_is_dissipative_smoothed_coulomb():
     spec = ROBOTS["ur5"]
     system = load_robot(
         robot_path(spec["path"]),
-        friction=Friction(viscous={"elbow_joint": 0.4}, coulomb=(0.1, 0.2, 0.3, 0.0, 0.0, 0.5), smoothing=0.05),
+        friction=Friction(
+            viscous={"elbow_joint": 0.4}, coulomb=(0.1, 0.2, 0.3, 0.0, 0.0, 0.5), smoothing=0.05
+        ),
     ).system
     qdot = jnp.asarray([0.0, 1e-7, -0.3, 2.0, 0.0, -1e-3])
     damping = np.asarray(system.damping_matrix(jnp.zeros(6), qdot, system.nominal))
@@ -283,7 +303,9 @@ def test_friction_is_dissipative_smoothed_coulomb():
     d = np.array([0.0, 0.0, 0.4, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(damping @ qdot, d * qdot + fc * np.tanh(qdot / 0.05), atol=1e-15)
     assert np.all(np.diag(damping) >= 0) and np.allclose(damping, np.diag(np.diag(damping)))
-    grad = jax.grad(lambda v: jnp.sum(system.damping_matrix(jnp.zeros(6), v, system.nominal) @ v))(qdot)
+    grad = jax.grad(
+        lambda v: jnp.sum(system.damping_matrix(jnp.zeros(6), v, system.nominal) @ v)
+    )(qdot)
     assert np.all(np.isfinite(grad))
 
 

@@ -4,6 +4,14 @@ Private subpackage; the names below are its interface.
 """
 
 from ._build import RobotModel as RobotModel, from_urdf as from_urdf, load_robot as load_robot
+from ._identifiability import (
+    Identifiability as Identifiability,
+    check_affine_fast as check_affine_fast,
+    identifiability as identifiability,
+    identifiable_parameters as identifiable_parameters,
+    inverse_dynamics as inverse_dynamics,
+    torque_regressor as torque_regressor,
+)
 from ._parameters import (
     INERTIAL_NAMES as INERTIAL_NAMES,
     Friction as Friction,
@@ -14,11 +22,3 @@ from ._parameters import (
     transform as transform,
 )
 from ._urdf import Chain as Chain, parse_chain as parse_chain
-from ._identifiability import (
-    Identifiability as Identifiability,
-    check_affine_fast as check_affine_fast,
-    identifiability as identifiability,
-    identifiable_parameters as identifiable_parameters,
-    inverse_dynamics as inverse_dynamics,
-    torque_regressor as torque_regressor,
-)

@@ -149,7 +149,8 @@ def _per_joint(value, chain: Chain, label: str) -> np.ndarray:
                 close = difflib.get_close_matches(name, chain.joint_names, n=3)
                 raise ValueError(
                     f"`{label}`: {name!r} is not a movable joint of the chain "
-                    f"{list(chain.joint_names)}" + (f"; did you mean {close}?" if close else ".")
+                    f"{list(chain.joint_names)}"
+                    + (f"; did you mean {close}?" if close else ".")
                 )
             out[chain.joint_names.index(name)] = float(v)
         return out
@@ -196,7 +197,9 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
     pairs = {}
     for key, pair in uncertain.items():
         if not (isinstance(pair, tuple | list) and len(pair) == 2):
-            raise ValueError(f"`uncertain[{key!r}]` must be a (nominal, real) pair, got {pair!r}.")
+            raise ValueError(
+                f"`uncertain[{key!r}]` must be a (nominal, real) pair, got {pair!r}."
+            )
         if key in defaults:
             names, nominal, real = (key,), [pair[0]], [pair[1]]
         elif key in groups:

@@ -126,7 +126,9 @@ def identifiability(
     else:
         chosen = _ordered_columns(scaled, active, rtol)
     others = [j for j in range(m) if j not in chosen]
-    coefficients = np.linalg.lstsq(y[:, chosen], y[:, others], rcond=None)[0] if chosen else None
+    coefficients = (
+        np.linalg.lstsq(y[:, chosen], y[:, others], rcond=None)[0] if chosen else None
+    )
     dependent = {}
     for col, j in enumerate(others):
         if not active[j]:

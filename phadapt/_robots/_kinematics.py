@@ -42,9 +42,10 @@ def _skew(a):
 
 
 def _rotation(axis: np.ndarray, angle):
-    """Rodrigues' formula about the constant unit `axis`."""
-    s = _skew(jnp.asarray(axis))
-    return jnp.eye(3, dtype=s.dtype) + jnp.sin(angle) * s + (1 - jnp.cos(angle)) * (s @ s)
+    """Rodrigues' formula about the constant unit `axis` (``S``, ``S^2`` are numpy)."""
+    a = np.asarray(axis, float)
+    s = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + jnp.sin(angle) * s + (1 - jnp.cos(angle)) * (s @ s)
 
 
 def body_poses(chain: Chain, q):
@@ -114,5 +115,7 @@ def mass_matrix(chain: Chain, q, bodies):
 def potential(chain: Chain, q, bodies):
     """``V(q) = -g^T sum_b (m_b p_b + R_b (m c)_b)``: gravity on every moving body."""
     rotations, positions = body_poses(chain, q)
-    first_moments = bodies[:, 0:1] * positions + jnp.einsum("bij,bj->bi", rotations, bodies[:, 1:4])
+    first_moments = bodies[:, 0:1] * positions + jnp.einsum(
+        "bij,bj->bi", rotations, bodies[:, 1:4]
+    )
     return -jnp.sum(first_moments @ jnp.asarray(chain.gravity, q.dtype))

@@ -96,9 +96,7 @@ def transform_matrix(pose: np.ndarray) -> np.ndarray:
     return np.stack([transform(e, pose[:3, :3], pose[:3, 3]) for e in basis], axis=1)
 
 
-def from_com(
-    mass: float, com: Sequence[float], inertia_com=None, rotation=None
-) -> np.ndarray:
+def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None) -> np.ndarray:
     """``pi`` of a body given its mass, centre of mass ``com`` (in the body frame) and its
     rotational inertia about the centre of mass (3 x 3, or the six values
     ``(ixx, ixy, iyy, ixz, iyz, izz)``; zero for a point mass) in axes ``rotation``

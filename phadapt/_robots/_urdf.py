@@ -238,7 +238,9 @@ def _serial_path(movable, tip_link, base_link, links, parent_joint, order):
         path, link = [], tip_link
         while link != base_link:
             if link not in parent_joint:
-                raise ValueError(f"`tip_link` {tip_link!r} is not below `base_link` {base_link!r}.")
+                raise ValueError(
+                    f"`tip_link` {tip_link!r} is not below `base_link` {base_link!r}."
+                )
             path.append(parent_joint[link])
             link = parent_joint[link].parent
         on_path = [j for j in reversed(path) if j in movable]
