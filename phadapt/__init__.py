@@ -11,7 +11,7 @@ import jax as _jax
 # Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
 _jax.config.update("jax_enable_x64", True)
 
-from . import cli as cli, paper as paper, plot as plot
+from . import cli as cli, paper as paper, plot as plot, robots as robots
 from ._analysis import (
     Excitation as Excitation,
     desired_excitation as desired_excitation,
@@ -51,6 +51,13 @@ from ._controllers import (
     regressor as regressor,
     slotine_li_regressor as slotine_li_regressor,
     tracking_input as tracking_input,
+)
+from ._robots import (
+    Friction as Friction,
+    Payload as Payload,
+    from_urdf as from_urdf,
+    identifiability as identifiability,
+    load_robot as load_robot,
 )
 from ._sim import (
     JOB_DEFAULTS as JOB_DEFAULTS,
@@ -105,6 +112,12 @@ __all__ = [
     "planar_2r",
     "planar_chain",
     "vertical_2r",
+    # robots from URDF (all robot names: phadapt.robots)
+    "Friction",
+    "Payload",
+    "from_urdf",
+    "identifiability",
+    "load_robot",
     # controllers: gains, desired motions, the laws (30), (33)-(34) and classical ones
     "AbstractAdaptiveLaw",
     "AbstractController",
@@ -174,4 +187,5 @@ __all__ = [
     "cli",
     "paper",
     "plot",
+    "robots",
 ]

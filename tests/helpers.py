@@ -4,6 +4,8 @@ Everything here is written out by hand with numpy and no autodiff, as an indepen
 reference for phadapt's autodiff-based terms. Link constants are all one.
 """
 
+import importlib.metadata
+
 import numpy as np
 
 
@@ -70,3 +72,12 @@ def closed_loop_rhs_2r(t, x, theta_nominal, theta_real, kp, kd, ka, adaptive=Tru
     pdot = -dhdq - np.diag([d1, d2]) @ qdot + u
     zdot = -ka @ delta.T @ (qdot - w) if adaptive else np.zeros(4)
     return np.concatenate([qdot, pdot, zdot])
+
+
+def robot_path(relative: str) -> str:
+    """A URDF shipped by the example-robot-data wheel (share/example-robot-data/robots)."""
+    dist = importlib.metadata.distribution("example-robot-data")
+    for f in dist.files:
+        if str(f).endswith("example-robot-data/robots/" + relative):
+            return str(dist.locate_file(f))
+    raise FileNotFoundError(relative)

@@ -16,10 +16,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "phadapt"
 LAYERS = [
     {"_custom_types", "_misc", "_io"},
     {"_systems"},
-    {"_controllers"},
+    {"_controllers", "_robots"},
     {"_sim"},
     {"_analysis", "_batch", "_tuning"},
-    {"plot"},
+    {"plot", "robots"},
     {"paper"},
     {"cli"},
 ]

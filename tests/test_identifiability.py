@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._robots import (
+from phadapt._robots._parameters import transform_matrix
+from phadapt.robots import (
     Payload,
     identifiability,
     identifiable_parameters,
     load_robot,
     parameter_names,
 )
-from phadapt._robots._parameters import transform_matrix
 
 
 def _sine_samples(k, n=80):
@@ -103,6 +103,6 @@ def test_bad_shapes():
 @pytest.fixture(scope="module")
 def panda_path():
     pytest.importorskip("pinocchio", reason="example-robot-data comes with the robot tests")
-    from test_robots import robot_path
+    from helpers import robot_path
 
     return robot_path("panda_description/urdf/panda.urdf")

@@ -2,7 +2,6 @@
 dynamics, inertial-parameter order, with and without a payload; phadapt's own chains
 against Pinocchio models built by hand; bad input."""
 
-import importlib.metadata
 import pathlib
 
 import jax
@@ -12,11 +11,12 @@ import pytest
 
 pin = pytest.importorskip("pinocchio", reason="the robot tests compare against Pinocchio")
 
+from helpers import robot_path  # noqa: E402
+
 import phadapt  # noqa: E402
-from phadapt._robots import (  # noqa: E402
+from phadapt.robots import (  # noqa: E402
     Friction,
     Payload,
-    check_affine_fast,
     from_com,
     load_robot,
     parameter_names,
@@ -26,15 +26,6 @@ from phadapt._robots import (  # noqa: E402
 
 N_SAMPLES = 50
 TOL = 1e-10
-
-
-def robot_path(relative: str) -> str:
-    """A URDF shipped by the example-robot-data wheel (share/example-robot-data/robots)."""
-    dist = importlib.metadata.distribution("example-robot-data")
-    for f in dist.files:
-        if str(f).endswith("example-robot-data/robots/" + relative):
-            return str(dist.locate_file(f))
-    raise FileNotFoundError(relative)
 
 
 ROBOTS = {
@@ -272,7 +263,7 @@ def test_affine_check_on_panda_payload():
         },
     ).system
     assert system.num_parameters == 22
-    check_affine_fast(system)
+    phadapt.check_affine(system)
 
 
 def test_affine_check_catches_nonlinearity():
@@ -282,8 +273,8 @@ def test_affine_check_catches_nonlinearity():
         constants={"m2": 1.0, "d1": 0.0, "d2": 0.0},
     )
     with pytest.raises(ValueError, match=r"not affine.*'l1'"):
-        check_affine_fast(system)
-    check_affine_fast(phadapt.vertical_2r())
+        phadapt.check_affine(system)
+    phadapt.check_affine(phadapt.vertical_2r())
 
 
 # -- friction ------------------------------------------------------------------------------

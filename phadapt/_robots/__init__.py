@@ -1,4 +1,4 @@
-"""Robots from URDF: serial chains with inertial parameters in robot units (issue 12).
+"""Robots from URDF: serial chains with inertial parameters in robot units.
 
 Private subpackage; the names below are its interface.
 """
@@ -6,7 +6,6 @@ Private subpackage; the names below are its interface.
 from ._build import RobotModel as RobotModel, from_urdf as from_urdf, load_robot as load_robot
 from ._identifiability import (
     Identifiability as Identifiability,
-    check_affine_fast as check_affine_fast,
     identifiability as identifiability,
     identifiable_parameters as identifiable_parameters,
     inverse_dynamics as inverse_dynamics,

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._system import MechanicalSystem
+from .._systems import MechanicalSystem
 from ._kinematics import frame_pose, mass_matrix, potential
 from ._parameters import Friction, Payload, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain

@@ -16,9 +16,6 @@ and ``beta = z_I + K z_D`` are the identifiable combinations. Gautier chooses ``
 with column pivoting (``method="pivoted"``); ``method="ordered"`` (default) takes columns
 in the order given, keeping each one that adds to the rank, so listing a link's parameters
 before a payload's expresses the payload through the link.
-
-`check_affine_fast` is assumption A.4 (eq. (25)) as `check_affine` states it, with all
-Hessians of one jitted, vmapped function.
 """
 
 import dataclasses
@@ -28,8 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from .._slotine_li import coriolis
-from .._system import MechanicalSystem
+from .._systems import MechanicalSystem, coriolis
 
 
 def inverse_dynamics(system: MechanicalSystem, theta, q, qdot, qddot):
@@ -188,60 +184,3 @@ def identifiable_parameters(
             raise ValueError(f"`{label}` must have shape (n, {system.dof}), got {a.shape}.")
     stack = jax.jit(jax.vmap(lambda a, b, c: torque_regressor(system, a, b, c)))(q, qdot, qddot)
     return identifiability(stack, system.parameter_names, rtol=rtol, method=method)
-
-
-def _sample_points(dof: int, n: int = 6, seed: int = 1):
-    """The sample points `check_affine` uses (same generator and seed)."""
-    rng = np.random.default_rng(seed)
-    qs = rng.uniform(-np.pi, np.pi, size=(n, dof))
-    qs[0] = 0.0
-    return jnp.asarray(qs), jnp.asarray(rng.normal(size=(n, dof)))
-
-
-def check_affine_fast(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
-    """Assumption A.4, eq. (25), as `check_affine` checks it (same samples, parameter point
-    and tolerance: a Hessian entry above ``rtol (max|term| + 1)``), with the Hessians of
-    ``M``, ``D`` and ``rho`` of all samples in one jitted, vmapped function (forward over
-    forward mode) instead of eager loops.
-
-    **Raises** `ValueError` naming the offending term, parameter and sample.
-    """
-    m = system.num_parameters
-    if m == 0:
-        return
-    qs, qdots = _sample_points(system.dof)
-    theta = 0.5 * (system.nominal + system.real) + 0.1
-    terms = {
-        "mass_matrix M(q)": lambda q, qdot, th: system.mass(q, th),
-        "damping D(q, q')": lambda q, qdot, th: system.damping_matrix(q, qdot, th),
-        "potential gradient rho(q) = dV/dq": lambda q, qdot, th: system.rho(q, th),
-    }
-
-    def relative_curvature(q, qdot):
-        rows = []
-        for term in terms.values():
-
-            def of_theta(th, term=term):
-                return term(q, qdot, th)
-
-            scale = jnp.max(jnp.abs(of_theta(theta))) + 1.0
-            hess = jnp.abs(jax.jacfwd(jax.jacfwd(of_theta))(theta)).reshape(-1, m, m)
-            rows.append(jnp.max(hess, axis=(0, 2)) / scale)
-        return jnp.stack(rows)  # (terms, m)
-
-    curvature = np.asarray(jax.jit(jax.vmap(relative_curvature))(qs, qdots))
-    for t, label in enumerate(terms):
-        for s in range(qs.shape[0]):
-            bad = [
-                n
-                for n, c in zip(system.parameter_names, curvature[s, t], strict=True)
-                if c > rtol
-            ]
-            if bad:
-                raise ValueError(
-                    f"Assumption A.4 fails: the {label} is not affine in the uncertain "
-                    f"parameter(s) {bad} (relative second derivative up to "
-                    f"{curvature[s, t].max():.3g} at q={np.asarray(qs[s]).round(3)}). The "
-                    "adaptive law (33)-(34) needs M, D and rho affine in the uncertain "
-                    "parameters: make those parameters constants, or reparameterize."
-                )

@@ -1,0 +1,53 @@
+"""Robot arms from their URDF: serial chains of revolute and prismatic joints whose link
+inertias, payload and joint friction are uncertain parameters in robot units, and which
+parameter combinations a motion can identify.
+
+    import phadapt
+    arm = phadapt.robots.load_robot("panda.urdf", tip_link="panda_link8",
+                                    locked_joints={"panda_finger_joint1": 0.0,
+                                                   "panda_finger_joint2": 0.0},
+                                    payload=phadapt.robots.Payload("panda_link8", mass=1.0))
+    system = arm.system   # a MechanicalSystem: simulate, Monte Carlo, tune as any other
+
+Parsing needs the ``[robots]`` extra (``pip install "phadapt[robots]"``).
+"""
+
+from .._robots import (
+    INERTIAL_NAMES as INERTIAL_NAMES,
+    Chain as Chain,
+    Friction as Friction,
+    Identifiability as Identifiability,
+    Payload as Payload,
+    RobotModel as RobotModel,
+    from_com as from_com,
+    from_urdf as from_urdf,
+    identifiability as identifiability,
+    identifiable_parameters as identifiable_parameters,
+    inverse_dynamics as inverse_dynamics,
+    load_robot as load_robot,
+    parameter_names as parameter_names,
+    parse_chain as parse_chain,
+    pose_from_xyz_rpy as pose_from_xyz_rpy,
+    torque_regressor as torque_regressor,
+    transform as transform,
+)
+
+__all__ = [
+    "INERTIAL_NAMES",
+    "Chain",
+    "Friction",
+    "Identifiability",
+    "Payload",
+    "RobotModel",
+    "from_com",
+    "from_urdf",
+    "identifiability",
+    "identifiable_parameters",
+    "inverse_dynamics",
+    "load_robot",
+    "parameter_names",
+    "parse_chain",
+    "pose_from_xyz_rpy",
+    "torque_regressor",
+    "transform",
+]
