@@ -1,4 +1,11 @@
 import os
+import pathlib
+
+# Subprocesses and notebook kernels import the same phadapt as the tests (this checkout).
+_ROOT = str(pathlib.Path(__file__).resolve().parents[1])
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    p for p in (_ROOT, os.environ.get("PYTHONPATH", "")) if p
+)
 
 # Twice, on an oversubscribed 2-core machine, XLA:CPU stalled for good on a freshly
 # compiled batch (README, Monte Carlo); these flags avoided it in every later run. They
