@@ -11,6 +11,11 @@ import jax as _jax
 # Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
 _jax.config.update("jax_enable_x64", True)
 
+from ._devices import configure_at_import as _configure_devices, use_cpu_devices  # noqa: E402
+
+# One XLA host device per core (batches split over them); see phadapt/_devices.py.
+_configure_devices()
+
 from . import cli as cli, paper as paper, plot as plot, robots as robots
 from ._analysis import (
     Excitation as Excitation,
@@ -183,6 +188,8 @@ __all__ = [
     "plot_energy",
     "plot_estimates",
     "plot_tracking_errors",
+    # machine
+    "use_cpu_devices",
     # namespaces
     "cli",
     "paper",

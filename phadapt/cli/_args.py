@@ -70,3 +70,14 @@ def solver_options_from(args):
         fixed_step=args.fixed_step,
         max_steps=args.max_steps,
     )
+
+
+def add_device_argument(parser) -> None:
+    """``--devices N``: XLA host devices to split batches over (default: one per core)."""
+    parser.add_argument(
+        "--devices",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="host devices to split each batch over (default: one per CPU core)",
+    )

@@ -3,6 +3,7 @@
 import time
 
 from ._args import (
+    add_device_argument,
     add_solver_arguments,
     positive,
     positive_int,
@@ -33,6 +34,7 @@ def add_parser(sub) -> None:
         "--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS)
     )
     add_solver_arguments(cmp, "batch")
+    add_device_argument(cmp)
     cmp.set_defaults(handler=run)
 
 

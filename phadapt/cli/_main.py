@@ -32,9 +32,10 @@ def _avoid_xla_cpu_stalls() -> None:
     """Turn off XLA:CPU's multithreaded Eigen pool unless the user chose otherwise.
 
     That pool has been seen to stall for good on these batches (every thread idle; see
-    benchmarks/README.md); the closed loops are elementwise loops that do not use it. XLA reads the flag when the
-    backend starts, which importing phadapt does not do, so setting it here works for
-    the command line (a Python session must set ``XLA_FLAGS`` before its first jax call).
+    benchmarks/README.md); the closed loops are elementwise loops that do not use it. XLA
+    reads the flag when the backend starts, which importing phadapt does not do, so
+    setting it here works for the command line (a Python session must set ``XLA_FLAGS``
+    before its first jax call).
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
@@ -45,6 +46,10 @@ def main(argv=None) -> int:
     _avoid_xla_cpu_stalls()
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "devices", None) is not None:
+            from .._devices import use_cpu_devices
+
+            use_cpu_devices(args.devices)
         return args.handler(args)
     except (ValueError, RuntimeError, OSError) as err:
         print(f"phadapt: error: {err}", file=sys.stderr)

@@ -4,6 +4,7 @@ case)."""
 import pathlib
 
 from ._args import (
+    add_device_argument,
     add_solver_arguments,
     non_negative,
     positive,
@@ -103,6 +104,7 @@ def add_parser(sub) -> None:
         "batch-last solve per device, faster on CPU, members share the step count",
     )
     mc.add_argument("--no-progress", action="store_true")
+    add_device_argument(mc)
     mc.set_defaults(handler=run)
 
 
@@ -166,6 +168,10 @@ def run(args) -> int:
     summary = summarize(result)
     envelopes = {f"{main_law}": result}
     if args.compare_n:
+        print(
+            f"also solving the {other_law} law on the first {min(args.compare_n, args.n)} "
+            "members for the envelope figure (--compare-n 0 skips it)"
+        )
         other = monte_carlo(system, laws[other_law], min(args.compare_n, args.n), **common)
         envelopes[f"{other_law} (first {other.n} members)"] = other
         summary["comparison"] = {

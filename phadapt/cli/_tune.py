@@ -4,7 +4,7 @@ tuning.json and figures."""
 import pathlib
 import time
 
-from ._args import positive, positive_int
+from ._args import add_device_argument, positive, positive_int
 
 
 def run_tuning(args) -> dict:
@@ -104,6 +104,7 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue from the checkpoint in DIR")
     p.add_argument("--no-baseline", action="store_true", help="skip Nelder-Mead")
     p.add_argument("--no-progress", action="store_true")
+    add_device_argument(p)
     p.set_defaults(handler=_run)
 
 

@@ -1,0 +1,58 @@
+"""One XLA host device per core by default, unless the user chose (phadapt/_devices.py).
+
+Each case runs in a fresh interpreter: the device count is fixed when JAX's backend starts.
+"""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from phadapt._devices import cpu_cores
+
+SCRIPT = "import phadapt, jax; print(len(jax.devices()))"
+
+
+def _devices(env_changes: dict, script: str = SCRIPT) -> str:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PHADAPT_CPU_DEVICES")}
+    env.update(env_changes)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def test_default_is_one_device_per_core():
+    assert _devices({}) == str(cpu_cores())
+
+
+def test_the_users_choice_wins():
+    assert _devices({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}) == "3"
+    assert _devices({"PHADAPT_CPU_DEVICES": "3"}) == "3"
+    assert _devices({"PHADAPT_CPU_DEVICES": "0"}) == "1"  # JAX's own default
+    chosen = "import jax; jax.config.update('jax_num_cpu_devices', 3); " + SCRIPT
+    assert _devices({}, chosen) == "3"
+
+
+def test_too_late_is_a_warning_not_a_silent_change():
+    script = (
+        "import jax, warnings; jax.devices()\n"
+        "import phadapt\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    print(phadapt.use_cpu_devices(len(jax.devices()) + 1), len(w))"
+    )
+    assert _devices({"PHADAPT_CPU_DEVICES": "0"}, script) == "None 1"
+
+
+def test_bad_counts_are_refused(monkeypatch):
+    import phadapt
+    from phadapt import _devices
+
+    with pytest.raises(ValueError, match="positive integer"):
+        phadapt.use_cpu_devices(0)
+    monkeypatch.setenv(_devices.ENV_VAR, "many")
+    with pytest.raises(ValueError, match="must be an integer"):
+        _devices.configure_at_import()
