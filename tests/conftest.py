@@ -14,6 +14,9 @@ os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_cpu_parallel_codegen_split_count=1"
 )
 
+# The command line keeps compiled programs in a persistent cache; the tests do not.
+os.environ.setdefault("PHADAPT_CACHE_DIR", "")
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

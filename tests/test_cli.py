@@ -1,6 +1,7 @@
 """`phadapt reproduce` end to end, and its handling of bad arguments."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -37,3 +38,23 @@ def test_bad_arguments_give_one_line(tmp_path):
         assert proc.returncode != 0
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and re.match(r"phadapt( \w+)?: error: ", lines[0]), proc.stderr
+
+
+def test_command_line_keeps_compiled_programs(tmp_path):
+    """The persistent compilation cache: a run leaves compiled programs in the cache
+    folder, and a second run from them writes the same summary."""
+    env = {**os.environ, "PHADAPT_CACHE_DIR": str(tmp_path / "cache")}
+    summaries = []
+    for run in ("first", "second"):
+        out = tmp_path / run
+        proc = subprocess.run(
+            [sys.executable, "-m", "phadapt", "reproduce", "--out", str(out), "--t1", "2"],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env=env,
+        )
+        assert proc.returncode == 0, proc.stderr
+        summaries.append(json.loads((out / "summary.json").read_text()))
+        assert any((tmp_path / "cache").iterdir())
+    assert summaries[0] == summaries[1]

@@ -42,10 +42,30 @@ def _avoid_xla_cpu_stalls() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
 
 
+def _compilation_cache() -> str | None:
+    """Keep compiled programs between invocations (JAX's persistent compilation cache), in
+    ``$PHADAPT_CACHE_DIR`` or the user's cache folder; ``PHADAPT_CACHE_DIR=""`` turns it
+    off. A second run of the same command then skips most of its compile time."""
+    folder = os.environ.get("PHADAPT_CACHE_DIR")
+    if folder is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(
+            os.path.expanduser("~"), ".cache"
+        )
+        folder = os.path.join(base, "phadapt", "jax")
+    if not folder:
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return folder
+
+
 def main(argv=None) -> int:
     _avoid_xla_cpu_stalls()
     args = build_parser().parse_args(argv)
     try:
+        _compilation_cache()
         if getattr(args, "devices", None) is not None:
             from .._devices import use_cpu_devices
 
