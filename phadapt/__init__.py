@@ -2,14 +2,23 @@
 for fully actuated port-Hamiltonian mechanical systems (Dirksz & Scherpen, CCA 2010).
 
 The top level holds what a user needs to model, simulate, batch, compare and tune; the
-figures are in `phadapt.plot`, the paper's studies in `phadapt.paper` and the command
-line in `phadapt.cli`.
+figures are in `phadapt.plot`, the paper's studies in `phadapt.paper`, URDF robots in
+`phadapt.robots` and the command line in `phadapt.cli`.
+
+Importing phadapt turns on JAX's float64 (``jax_enable_x64``) for the whole process,
+because the certificates (the energy balance (38), the bound (45)) are read to ~1e-10.
+To opt out, set the environment variable ``PHADAPT_ENABLE_X64=0`` before the import (or
+call ``jax.config.update("jax_enable_x64", False)`` after it); `simulate` then warns that
+its certificates are only as good as float32.
 """
+
+import os as _os
 
 import jax as _jax
 
 # Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
-_jax.config.update("jax_enable_x64", True)
+if _os.environ.get("PHADAPT_ENABLE_X64", "1").strip().lower() not in ("0", "false", "no"):
+    _jax.config.update("jax_enable_x64", True)
 
 from . import cli as cli, paper as paper, plot as plot, robots as robots
 from ._analysis import (
@@ -100,7 +109,9 @@ from .plot import (
     plot_tracking_errors as plot_tracking_errors,
 )
 
-__version__ = "0.1.0"
+from ._misc import package_version as _package_version
+
+__version__ = _package_version()
 
 #: The public API, by job (every name is also documented in the API reference).
 __all__ = [

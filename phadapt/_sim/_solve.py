@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
-from .._misc import is_concrete
+from .._misc import is_concrete, warn_if_float32
 from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
@@ -105,6 +105,7 @@ def simulate(
     **Raises** `ValueError` for inputs of the wrong shape or with NaN, `RuntimeError` for
     a failed solve when ``throw=True``.
     """
+    warn_if_float32("phadapt.simulate")
     x0 = initial_state(system, controller, q0, p0, zhat0)
     if ts is None:
         if not int(num_save) >= 2:
