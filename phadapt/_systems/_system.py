@@ -125,6 +125,7 @@ class MechanicalSystem(eqx.Module):
 
     # -- model terms for parameter vector theta --------------------------------------
     def mass(self, q: Vector, theta: ParamVector) -> Matrix:
+        """``M(q)`` for the uncertain parameter values ``theta``, eq. (12)-(13)."""
         return self.mass_matrix(q, self.params(theta))
 
     def rho(self, q: Vector, theta: ParamVector) -> Vector:
@@ -133,6 +134,7 @@ class MechanicalSystem(eqx.Module):
         return jax.grad(lambda q_: self.potential(q_, params))(q)
 
     def damping_matrix(self, q: Vector, qdot: Vector, theta: ParamVector) -> Matrix:
+        """``D(q, q')`` for the uncertain parameter values ``theta``, eq. (12)."""
         return self.damping(q, qdot, self.params(theta))
 
     def hamiltonian(self, q: Vector, p: Vector, theta: ParamVector) -> Scalar:
