@@ -61,6 +61,7 @@ from ._controllers import (
     slotine_li_regressor as slotine_li_regressor,
     tracking_input as tracking_input,
 )
+from ._misc import package_version as _package_version
 from ._robots import (
     Friction as Friction,
     Payload as Payload,
@@ -108,8 +109,6 @@ from .plot import (
     plot_estimates as plot_estimates,
     plot_tracking_errors as plot_tracking_errors,
 )
-
-from ._misc import package_version as _package_version
 
 __version__ = _package_version()
 

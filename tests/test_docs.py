@@ -14,6 +14,7 @@
 ``mkdocs build --strict`` itself runs in .ci/run, after the tests.
 """
 
+import enum
 import importlib
 import importlib.util
 import inspect
@@ -74,7 +75,9 @@ def _unique_callables():
 def test_every_public_name_is_in_the_reference():
     documented = _reference_entries()
     by_id = {id(obj) for obj in documented.values()}
-    missing = [path for path, obj in _public() if path not in documented and id(obj) not in by_id]
+    missing = [
+        path for path, obj in _public() if path not in documented and id(obj) not in by_id
+    ]
     assert not missing, f"add `::: name` entries to docs/api/*.md for {missing}"
     assert len(documented) >= 100  # 116 public names, 101 distinct objects
 
@@ -96,7 +99,9 @@ def _has_parameters(obj) -> bool:
     )
 
 
-@pytest.mark.parametrize("path,obj", _unique_callables(), ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "path,obj", _unique_callables(), ids=lambda x: x if isinstance(x, str) else ""
+)
 def test_docstring_style(path, obj):
     doc = obj.__dict__.get("__doc__") if inspect.isclass(obj) else obj.__doc__
     assert doc and doc.strip(), f"{path} has no docstring"
@@ -106,7 +111,7 @@ def test_docstring_style(path, obj):
     )
     has_args = "**Arguments:**" in doc or "**Main arguments:**" in doc
     if inspect.isclass(obj):
-        if _has_parameters(obj) and not issubclass(obj, BaseException):
+        if _has_parameters(obj) and not issubclass(obj, (BaseException, enum.Enum)):
             assert has_args or "**Fields:**" in doc, f"{path}: document its arguments"
         return
     if _has_parameters(obj):

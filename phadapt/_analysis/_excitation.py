@@ -38,8 +38,16 @@ RegressorFn = Callable[[Array, Array, Array], Array]
 
 
 class Excitation(eqx.Module):
-    """``lambda_min`` and ``lambda_max`` of ``W(t) = int_{t-T}^t Delta^T Delta`` at the
-    window end times `ts` (``ts[0] = t0 + window``); `gram` is ``W`` at the last time."""
+    """Persistent excitation of a regressor over a sliding window of length ``T``.
+
+    **Fields:**
+
+    - `ts`: the window end times (``ts[0] = t0 + window``).
+    - `lambda_min`, `lambda_max`: the extreme eigenvalues of
+      ``W(t) = int_{t-T}^t Delta^T Delta`` at `ts`.
+    - `gram`: ``W`` at the last time.
+    - `window`: ``T``.
+    """
 
     ts: Float[Array, " n"]
     lambda_min: Float[Array, " n"]
@@ -78,8 +86,16 @@ def excitation(
 ) -> Excitation:
     """Sliding-window excitation of the regressor along samples ``(ts, q, y)``.
 
-    ``ts`` must be uniform; ``q``, ``y`` have shape ``(len(ts), k)``. The regressor is
-    the paper's (31) unless `regressor_fn` is given (e.g. the Slotine-Li ``Y``).
+    **Arguments:**
+
+    - `system`, `trajectory`, `gains`: as `regressor`.
+    - `ts`: uniform sample times.
+    - `q`, `y`: configuration and velocity samples, shape ``(len(ts), k)``.
+    - `window`: the window length ``T`` [s].
+    - `regressor_fn`: ``(t, q, y) -> (k, m)``; default the paper's (31) (e.g. pass the
+      Slotine-Li ``Y`` instead).
+
+    **Returns:** an `Excitation`.
     """
     ts_np = np.asarray(ts, float)
     steps = _window_steps(ts_np, float(window))
@@ -119,7 +135,17 @@ def desired_excitation(
     regressor_fn: RegressorFn | None = None,
 ) -> Excitation:
     """Excitation on the desired motion itself (``q = q_d``, ``y = q_d'``), where the
-    closed loop ends up: the condition that decides parameter convergence."""
+    closed loop ends up: the condition that decides parameter convergence.
+
+    **Arguments:**
+
+    - `system`, `trajectory`, `gains`: as `regressor`.
+    - `window`: the window length ``T`` [s].
+    - `t1`: the end time; `dt`: the sample spacing.
+    - `regressor_fn`: as `excitation`.
+
+    **Returns:** an `Excitation`.
+    """
     ts = jnp.asarray(np.arange(int(round(t1 / dt)) + 1) * dt)
     qd, qd1, _ = jax.vmap(trajectory.derivatives)(ts)
     return excitation(system, trajectory, gains, ts, qd, qd1, window, regressor_fn)
@@ -128,7 +154,16 @@ def desired_excitation(
 def solution_excitation(
     system: MechanicalSystem, controller, sol: ClosedLoopSolution, window: float
 ) -> Excitation:
-    """Excitation of the paper's Delta along a closed-loop solution (uniform ``sol.ts``)."""
+    """Excitation of the paper's Delta (31) along a closed-loop solution.
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop that produced `sol`.
+    - `sol`: a `ClosedLoopSolution` with uniform ``sol.ts``.
+    - `window`: the window length ``T`` [s].
+
+    **Returns:** an `Excitation`.
+    """
     qd1 = jax.vmap(lambda t: controller.trajectory.derivatives(t)[1])(sol.ts)
     return excitation(
         system, controller.trajectory, controller.gains, sol.ts, sol.q, sol.ybar + qd1, window
@@ -147,11 +182,17 @@ def study_references() -> dict:
 
 
 def excitation_study(t1: float = 40.0, window: float = 10.0, num_save: int = 801) -> dict:
-    """The paper's 2R case under three references: the PE level on the desired motion
-    and along the adaptive closed loop, and the final parameter error.
+    """The paper's 2R case under three references (the paper's sinusoid, a slow sinusoid, a
+    constant): the PE level on the desired motion and along the adaptive closed loop, and
+    the final parameter error.
 
-    Returns ``{reference: {"level_desired", "level_closed_loop", "parameter_error_final",
-    "qbar_final_norm"}}`` (``parameter_error_final``: ``||estimates(t1) - real||``).
+    **Arguments:**
+
+    - `t1`: the horizon [s]; `window`: the excitation window [s]; `num_save`: samples.
+
+    **Returns:** ``{reference: {"level_desired", "level_closed_loop",
+    "parameter_error_final", "qbar_final_norm"}}`` (``parameter_error_final``:
+    ``||estimates(t1) - real||``).
     """
     system, gains = planar_2r(), paper_gains()
     out = {}

@@ -83,8 +83,18 @@ def _comparison_metrics(result: MonteCarloResult, nominal) -> dict:
 
 
 class Comparison(eqx.Module):
-    """Results of `compare`: `metrics[name][field]` per member (`COMPARISON_FIELDS`),
-    the shared inputs `q0`, `p0`, `params_real`, the save times `ts` and `info`."""
+    """Results of `compare`: per controller and member, the comparison metrics;
+    `rows()` gives one summary row per controller (`format_table`).
+
+    **Fields:**
+
+    - `metrics`: ``metrics[name][field]``, one array per member.
+    - `ts`: the save times.
+    - `q0`, `p0`, `params_real`: the shared inputs of every member.
+    - `names`: the controllers, in order.
+    - `settle_tol`: the settling tolerance [rad].
+    - `info`: configuration and timings.
+    """
 
     metrics: dict
     ts: np.ndarray
@@ -149,13 +159,32 @@ def compare(
     options: SolverOptions | None = None,
     chunk: int = 64,
 ) -> Comparison:
-    """Run `controllers` (names of `CONTROLLERS`) on one shared Monte Carlo set.
+    """Run several controllers on one shared Monte Carlo set.
 
-    Defaults: the paper's 2R arm, sinusoid and gains; ``n = 64`` members from
-    `UniformSampler()` (``qbar(0)`` within +-0.5 rad, ``p0 = 0``, real parameters within
-    +-20 % of Table I); 40 s saved at 401 points; Tsit5 at rtol 1e-6 (``solver_options("batch")``).
-    Settling time: when ``||qbar||`` last drops below `settle_tol` [rad] (``inf`` if it
-    does not by ``t1``). Each controller is one `monte_carlo` run (one compile).
+    Each controller is one `monte_carlo` run (one compile) on the same members.
+    Settling time: when ``||qbar||`` last drops below `settle_tol` (``inf`` if it does
+    not by ``t1``).
+
+    **Main arguments:**
+
+    - `system`, `trajectory`, `gains`: default the paper's 2R arm, sinusoid and gains.
+    - `controllers`: names of ``CONTROLLERS`` (``"nominal"``, ``"ph_adaptive"``,
+      ``"slotine_li"``, ``"computed_torque"``, ``"pd_plus"``; all by default).
+    - `n`: the number of members (64).
+
+    **Other arguments:**
+
+    - `seed`, `sampler`: the draws (default `UniformSampler()`: ``qbar(0)`` within +-0.5
+      rad, ``p0 = 0``, real parameters within +-20 % of Table I).
+    - `t1`, `num_save`: 40 s saved at 401 points.
+    - `settle_tol`: [rad] (0.01).
+    - `options`: a `SolverOptions` (default ``solver_options("batch")``).
+    - `chunk`: members per compiled call.
+
+    **Returns:** a `Comparison`.
+
+    **Raises:** `ValueError` for an unknown controller name, an empty `controllers` or a
+    non-positive `n`.
     """
     system = planar_2r() if system is None else system
     trajectory = paper_trajectory() if trajectory is None else trajectory
@@ -210,7 +239,15 @@ _COLUMNS = (
 
 
 def format_table(comparison: Comparison, markdown: bool = False) -> str:
-    """The comparison table (statistics over each controller's successful members)."""
+    """The comparison table (statistics over each controller's successful members).
+
+    **Arguments:**
+
+    - `comparison`: a `Comparison`.
+    - `markdown`: a Markdown table (for compare.md) instead of plain text.
+
+    **Returns:** the table, a string.
+    """
     head = ["controller", *(c[0] for c in _COLUMNS)]
     body = [
         [LABELS.get(r["controller"], r["controller"])]

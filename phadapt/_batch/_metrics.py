@@ -11,18 +11,23 @@ from ._samplers import Sample
 class Metrics(eqx.Module):
     """Per-member results, computed inside the compiled chunk (leading axis: members).
 
-    Inputs: `q0`, `p0`, `params_real` (columns: the system's `parameter_names`). Outputs:
-    `status` (a `phadapt.Status` code), `num_steps`, `qbar_final` (k), `qbar_final_norm`,
-    `qbar_max` (max of ``||qbar||`` over the save times), `settling_time`
-    (`settling_time`), `ise` (``int ||qbar||^2``), `ybar_l2_squared` (``int ||ybar||^2``),
-    `control_effort` (``int ||u||^2``; the integrals come from in-ODE accumulators),
-    `lyapunov_initial` (H(0), eq. (36)), `l2_bound` (``H(0) / lambda_min(D + Kd)``,
-    eq. (45)), `energy_residual` (max over the save times of ``|dH/dt + ybar^T (D + Kd)
-    ybar|``, eq. (38)), `estimates_final`, `parameter_error_final` (estimate - real),
-    `peak_torque` (``max_t max_i |u_i|`` over the save times), `lyapunov_max_increase`
-    (the largest rise of the controller's Lyapunov function between save times, relative
-    to its initial value), `qbar_norm` (``||qbar||`` at the save times; float32 on the
-    host, for envelopes only).
+    **Fields:**
+
+    - inputs: `q0`, `p0`, `params_real` (columns: the system's `parameter_names`);
+    - `status` (a `phadapt.Status` code), `num_steps`;
+    - `qbar_final` (k), `qbar_final_norm`, `qbar_max` (max of ``||qbar||`` over the save
+      times), `settling_time` (`settling_time`);
+    - `ise` (``int ||qbar||^2``), `ybar_l2_squared` (``int ||ybar||^2``),
+      `control_effort` (``int ||u||^2``; the integrals come from in-ODE accumulators);
+    - `lyapunov_initial` (H(0), eq. (36)), `l2_bound` (``H(0) / lambda_min(D + Kd)``,
+      eq. (45)), `energy_residual` (max over the save times of ``|dH/dt + ybar^T (D + Kd)
+      ybar|``, eq. (38));
+    - `estimates_final`, `parameter_error_final` (estimate - real);
+    - `peak_torque` (``max_t max_i |u_i|`` over the save times), `lyapunov_max_increase`
+      (the largest rise of the controller's Lyapunov function between save times, relative
+      to its initial value);
+    - `qbar_norm` (``||qbar||`` at the save times; float32 on the host, for envelopes
+      only).
     """
 
     q0: Vector
@@ -51,7 +56,15 @@ def settling_time(ts, error_norm, tol):
     """The time after which ``error_norm`` stays at or below `tol`, from samples at `ts`.
 
     The last up-crossing is located by linear interpolation between the last sample above
-    `tol` and the next one; ``ts[0]`` if no sample exceeds `tol`, ``inf`` if the last does.
+    `tol` and the next one.
+
+    **Arguments:**
+
+    - `ts`: the sample times, shape ``(t,)``.
+    - `error_norm`: ``||qbar||`` at `ts`, shape ``(t,)``.
+    - `tol`: the tolerance [rad].
+
+    **Returns:** a scalar: ``ts[0]`` if no sample exceeds `tol`, ``inf`` if the last does.
     """
     above = error_norm > tol
     num = ts.shape[0]

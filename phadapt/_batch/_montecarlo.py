@@ -29,10 +29,20 @@ from ._summary import save_results, summarize
 class MonteCarloResult(eqx.Module):
     """Per-member results of `monte_carlo` (numpy arrays, leading axis: member index).
 
-    `metrics` is a `Metrics` of numpy arrays; each of its fields is also an attribute of
-    the result (``result.settling_time`` is ``result.metrics.settling_time``).
-    `trajectories` holds full solutions (leading axis: `trajectory_indices`) or None;
-    `info`: configuration and timings.
+    Each field of `metrics` is also an attribute of the result (``result.settling_time``
+    is ``result.metrics.settling_time``); `summary()` gives the statistics of
+    summary.json (`summarize`) and `save(out)` writes ``results.npz`` and
+    ``summary.json``.
+
+    **Fields:**
+
+    - `ts`: the save times of ``||qbar||``.
+    - `metrics`: a `Metrics` of numpy arrays.
+    - `trajectory_indices`, `trajectories`: the members whose full `ClosedLoopSolution`
+      was kept (leading axis: `trajectory_indices`), or None.
+    - `parameter_names`: the columns of the parameter arrays.
+    - `settle_tol`: the settling tolerance used [rad].
+    - `info`: configuration and timings.
     """
 
     ts: np.ndarray
@@ -114,7 +124,7 @@ def monte_carlo(
 ) -> MonteCarloResult:
     """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
 
-    **Arguments:**
+    **Main arguments:**
 
     - `system`: any `MechanicalSystem`; its nominal values are what the controller knows,
       each member's plant is ``system.with_real(theta)`` with ``theta`` from the sampler.
@@ -125,6 +135,9 @@ def monte_carlo(
     - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``, a
       traceable function for one member; default ``UniformSampler()`` (qbar(0) within
       +-0.5 rad, p0 = 0, real parameters within +-20 % of ``system.real``).
+
+    **Other arguments:**
+
     - `t1`, `num_save` or `ts`: the horizon from 0 and the grid on which ``||qbar||`` is
       saved for `qbar_max`, `settling_time` and envelopes (integrals are exact, in-ODE).
     - `settle_tol`: the settling tolerance on ``||qbar||`` [rad].
@@ -143,14 +156,20 @@ def monte_carlo(
       ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
       state and the step set by the worst finite member's error
       (`phadapt.solve_batch`, the right-hand side unrolled on batch-last lanes; faster on
-      CPU, see benchmarks/README.md; no member less accurate). A member whose state becomes non-finite is flagged on its own,
-      but the members of a shard share the step count: one very stiff member slows its
-      shard, and reaching `max_steps` fails the whole shard. `num_steps` is the shared
-      count; kept `trajectories` come from their own solve (equal within tolerance).
+      CPU, see benchmarks/README.md; no member less accurate). A member whose state
+      becomes non-finite is flagged on its own, but the members of a shard share the step
+      count: one very stiff member slows its shard, and reaching `max_steps` fails the
+      whole shard. `num_steps` is the shared count; kept `trajectories` come from their
+      own solve (equal within tolerance).
 
-    **Returns** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
+    **Returns:** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
     solver failure, non-finite input or state) are kept with their status and excluded
     from `MonteCarloResult.summary` statistics, which counts and lists them.
+
+    **Raises:** `ValueError` for a `system` or `controller` of the wrong type, a
+    non-positive `n` or `chunk`, save times that do not start at 0 and increase, a
+    non-positive `settle_tol`, an unknown `batching`, `options` that are not a
+    `SolverOptions` or `trajectories` indices outside ``[0, n)``.
     """
     start = time.perf_counter()
     ts = np.linspace(0.0, float(t1), int(num_save)) if ts is None else np.asarray(ts, float)

@@ -13,15 +13,25 @@ from .._systems import MechanicalSystem
 
 
 class Sample(eqx.Module):
-    """The inputs of one member: initial state ``(q0, p0)`` and the plant's real parameters."""
+    """The inputs of one member: initial state ``(q0, p0)`` and the plant's real parameters.
+
+    **Fields:**
+
+    - `q0`, `p0`: shape ``(k,)``.
+    - `theta`: the member's real parameters, shape ``(m,)`` (``system.parameter_names``).
+    """
 
     q0: Vector
     p0: Vector
     theta: ParamVector
 
 
-#: ``sampler(key, index, system, controller) -> Sample``, traceable, for one member.
 Sampler = Callable[[Array, Int[Array, ""], MechanicalSystem, AbstractController], Sample]
+"""The type of a sampler: ``sampler(key, index, system, controller) -> Sample``, a
+traceable function that draws member ``index`` from its own ``key``
+(``jax.random.fold_in(seed_key, index)``). `UniformSampler` and
+`phadapt.paper.RadialSampler` are samplers; any function of this form is one.
+"""
 
 
 class UniformSampler(eqx.Module):
@@ -36,6 +46,17 @@ class UniformSampler(eqx.Module):
       values (``center="nominal"``; a parameter whose nominal is 0 then stays 0).
 
     Spreads are array fields: changing them does not recompile.
+
+    **Arguments:**
+
+    - `q0_spread`: half-width of ``qbar(0)`` [rad] (0.5).
+    - `param_spread`: relative half-width of the real parameters (0.2).
+    - `velocity_spread`: half-width ``s`` of ``p0`` or ``ybar(0)`` (0).
+    - `velocity`: ``"p"`` or ``"ybar"``: which of the two is drawn.
+    - `center`: ``"real"`` or ``"nominal"``: the centre of the parameter draws.
+    - `p0_center`: the centre of ``p0`` (zeros).
+
+    **Raises:** `ValueError` for an unknown `velocity` or `center`.
     """
 
     q0_spread: Float[Array, ""]
@@ -94,12 +115,17 @@ class UniformSampler(eqx.Module):
 
 
 class RadialSampler(eqx.Module):
-    """Member ``i`` starts at ``qbar(0) = radii[i // D] * direction_i`` with ``D`` =
-    `num_directions`, the real parameters of the system (no parameter spread) and either
-    ``p0 = 0`` (``velocity="p"``, the paper's start) or ``ybar(0) = 0`` (``"ybar"``:
-    on the desired velocity, so only the position error differs from zero).
+    """The Sec. V sampler: member ``i`` starts at ``qbar(0) = radii[i // D] * direction_i``
+    with ``D`` = `num_directions`, the real parameters of the system (no parameter spread).
 
     Directions are evenly spaced angles for two joints, random unit vectors otherwise.
+
+    **Arguments:**
+
+    - `radii`: the radii ``||qbar(0)||`` [rad].
+    - `num_directions`: ``D``, the members per radius.
+    - `velocity`: ``"p"`` (``p0 = 0``, the paper's start) or ``"ybar"`` (``ybar(0) = 0``:
+      on the desired velocity, so only the position error differs from zero).
     """
 
     radii: Float[Array, " r"]

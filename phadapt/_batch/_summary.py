@@ -68,7 +68,16 @@ def _failed_members(result: "MonteCarloResult", max_listed: int) -> list[dict]:
 
 
 def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
-    """The content of summary.json (see `MonteCarloResult.summary`)."""
+    """The content of summary.json: n, n_failed, the failed members (index, status, inputs),
+    percentiles of each metric over the successful members only, and `info`.
+
+    **Arguments:**
+
+    - `result`: a `MonteCarloResult`.
+    - `max_listed`: at most this many failed members are listed.
+
+    **Returns:** a JSON-ready dict (also `MonteCarloResult.summary()`).
+    """
     ok = result.succeeded
     counts = {s.name: int(np.sum(result.status == s)) for s in Status if s != Status.SUCCESS}
     summary = {
@@ -97,7 +106,15 @@ NPZ_FIELDS = tuple(name for name in Metrics.__dataclass_fields__ if name != "qba
 
 
 def envelope(result: "MonteCarloResult", quantiles=(5, 50, 95)) -> np.ndarray:
-    """Percentiles of ``||qbar||(t)`` over the successful members: shape (len(q), t)."""
+    """Percentiles of ``||qbar||(t)`` over the successful members.
+
+    **Arguments:**
+
+    - `result`: a `MonteCarloResult`.
+    - `quantiles`: the percentiles (default 5, 50, 95).
+
+    **Returns:** an array of shape ``(len(quantiles), len(result.ts))``.
+    """
     norms = result.qbar_norm[result.succeeded]
     if norms.shape[0] == 0:
         return np.full((len(quantiles), result.ts.shape[0]), np.nan)

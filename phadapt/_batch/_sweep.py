@@ -13,9 +13,17 @@ from ._samplers import RadialSampler
 
 
 class SweepResult(eqx.Module):
-    """Per radius (rows of each statistic): p5, median and p95 over the directions of
-    `settling_time`, `ise`, `qbar_final_norm` and `parameter_error_final_norm`, over
-    the successful members; `result` holds every member (row-major: radius, direction)."""
+    """The Sec. V sweep of `initial_error_sweep`.
+
+    **Fields:**
+
+    - `radii`: the radii ``||qbar(0)||``.
+    - `stats`: per radius (rows of each statistic), p5, median and p95 over the
+      directions of `settling_time`, `ise`, `qbar_final_norm` and
+      `parameter_error_final_norm`, over the successful members.
+    - `result`: the `MonteCarloResult` of every member (row-major: radius, direction).
+    - `velocity`: ``"p"`` or ``"ybar"``, as `RadialSampler`.
+    """
 
     radii: np.ndarray
     stats: dict
@@ -56,8 +64,20 @@ def initial_error_sweep(
 ) -> SweepResult:
     """Sec. V: settling time and ``int ||qbar||^2`` against ``||qbar(0)||``.
 
-    Runs `monte_carlo` with a `RadialSampler` (``len(radii) * num_directions`` members);
-    `kwargs` go to `monte_carlo` (`t1`, `settle_tol`, `options`, `chunk`, `progress`...).
+    Runs `monte_carlo` with a `RadialSampler` (``len(radii) * num_directions`` members).
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop (e.g. the paper's 2R arm and `AdaptivePH`).
+    - `radii`: at least two non-negative radii [rad].
+    - `num_directions`: members per radius.
+    - `velocity`: ``"p"`` (``p(0) = 0``) or ``"ybar"`` (``ybar(0) = 0``).
+    - `**kwargs`: passed to `monte_carlo` (`t1`, `settle_tol`, `options`, `chunk`,
+      `progress`...).
+
+    **Returns:** a `SweepResult`.
+
+    **Raises:** `ValueError` for bad `radii`, `num_directions` or `velocity`.
     """
     radii = np.asarray(radii, float)
     if radii.ndim != 1 or radii.size < 2 or np.any(radii < 0) or not np.all(np.isfinite(radii)):
@@ -98,12 +118,19 @@ def _spearman(x, y) -> float:
 
 
 def sec5_finding(sweep: SweepResult) -> dict:
-    """Numbers behind the claim "convergence becomes slower when qbar(0) != 0".
+    """Numbers behind the claim "convergence becomes slower when qbar(0) != 0" (Sec. V).
 
     "confirmed" when the median settling time at every radius > 0 exceeds the one at
     the smallest radius and the median grows with the radius (Spearman rho > 0.5 over
     all successful members); "refuted" when it does not grow (rho <= 0); otherwise
     "mixed".
+
+    **Arguments:**
+
+    - `sweep`: a `SweepResult`.
+
+    **Returns:** a JSON-ready dict with the verdict, the rank correlations and the medians
+    per radius.
     """
     res, radii = sweep.result, sweep.radii
     r_member = np.repeat(radii, res.n // radii.size)

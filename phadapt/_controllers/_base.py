@@ -28,12 +28,20 @@ from ._trajectory import AbstractTrajectory, as_trajectory
 class AbstractController(eqx.Module):
     """A control law for the closed loop: input ``u`` and adaptive-state rate.
 
-    Every law is built as ``Law(system, trajectory, gains)``: `system` is the model the
-    controller knows (its nominal parameters), `trajectory` an `AbstractTrajectory` or a
-    function ``t -> q_d(t)``, `gains` a `Gains`.
+    Every law is built as ``Law(system, trajectory, gains)`` and implements `control`
+    (``(u, zhat')`` from the measurements), `lyapunov` and `dissipation` (its certificate:
+    H of eq. (36) and ``-dH/dt`` of eq. (38) for the PH laws), `estimates` and
+    `num_adaptive_states`. Gains are ordinary array fields: new gains do not recompile.
 
-    **Raises** `ValueError` if the gains or the trajectory do not fit the system, or (for
-    an adaptive law) if assumption A.4 fails.
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or (for an adaptive law) if
+    assumption A.4 fails (`check_affine`).
     """
 
     trajectory: AbstractTrajectory
@@ -147,7 +155,17 @@ class AbstractNominalLaw(AbstractController):
     """A law on the nominal model alone: no adaptive state, estimates fixed at nominal.
 
     Its `lyapunov` is the error energy (36) without the estimation term and `dissipation`
-    the rate eq. (38) would give; with a wrong model neither is a guarantee.
+    the rate eq. (38) would give; with a wrong model neither is a guarantee. Subclasses
+    implement `control`.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
     """
 
     adaptive: ClassVar[bool] = False
@@ -169,7 +187,21 @@ class AbstractNominalLaw(AbstractController):
 
 
 class AbstractAdaptiveLaw(AbstractController):
-    """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``."""
+    """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``.
+
+    Its estimation energy is ``1/2 zbar^T Ka^{-1} zbar`` (the last term of (36)),
+    ``zbar = zhat - z``. Subclasses implement `control`, `lyapunov` and `dissipation`.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
+    assumption A.4 fails (`check_affine`).
+    """
 
     adaptive: ClassVar[bool] = True
 

@@ -23,17 +23,24 @@ class ComputedTorque(AbstractNominalLaw):
 
     With an exact model the error obeys ``qbar'' + Kd' qbar' + Kp' qbar = 0``.
 
-    `outer_loop` sets the acceleration gains ``Kp', Kd'`` from `gains`:
-
-    - ``"torque"`` (default; gains of matched stiffness and damping):
-      ``Kp' = M0(q)^{-1} Kp``, ``Kd' = M0(q)^{-1} Kd``, so the feedback torque is exactly
-      ``-Kp qbar - Kd ybar`` as in the PH laws and the law reads
-      ``u = M0 qd'' + C0 q' + D0 q' + rho0 - Kp qbar - Kd ybar``.
-    - ``"acceleration"``: ``Kp' = Kp``, ``Kd' = Kd`` in 1/s^2 and 1/s (the textbook form:
-      decoupled, linear error dynamics for an exact model).
-
     No Lyapunov certificate holds with a wrong model; `lyapunov` is the default error
     energy (36) (with no estimation term), reported but not guaranteed to decrease.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+    - `outer_loop`: how the acceleration gains ``Kp', Kd'`` come from `gains`:
+      ``"torque"`` (default; matched stiffness and damping): ``Kp' = M0(q)^{-1} Kp``,
+      ``Kd' = M0(q)^{-1} Kd``, so the feedback torque is exactly ``-Kp qbar - Kd ybar`` as
+      in the PH laws and ``u = M0 qd'' + C0 q' + D0 q' + rho0 - Kp qbar - Kd ybar``;
+      ``"acceleration"``: ``Kp' = Kp``, ``Kd' = Kd`` in 1/s^2 and 1/s (the textbook form:
+      decoupled, linear error dynamics for an exact model).
+
+    **Raises:** `ValueError` for an unknown `outer_loop`, or gains or a trajectory that do
+    not fit the system.
     """
 
     outer_loop: Literal["torque", "acceleration"] = eqx.field(static=True)
@@ -75,6 +82,15 @@ class PDPlusFeedforward(AbstractNominalLaw):
     error energy ``1/2 ybar^T M ybar + 1/2 qbar^T Kp qbar`` (which is (36) without the
     estimation term, since ``pbar = M ybar``) obeys the balance (38) exactly,
     ``dH/dt = -ybar^T (D + Kd) ybar``; with a wrong model it does not.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
     """
 
     def control(self, system, t, q, y, zhat):

@@ -11,12 +11,18 @@ from .._misc import is_concrete
 class Gains(eqx.Module):
     """Gains of the tracking law (30) and the adaptation law (34).
 
-    - `kp`: ``Kp`` (k x k), the stiffness of the error potential ``1/2 qbar^T Kp qbar``, eq. (20).
-    - `kd`: ``Kd`` (k x k), the damping injection ``ubar = -Kd ybar``.
-    - `ka`: ``Ka`` (m x m), the adaptation gain of eq. (34).
-
     All three must be symmetric positive definite. They are ordinary array fields, so
-    new gains never recompile and gradients flow through them.
+    new gains never recompile and gradients flow through them. ``Gains.diagonal(kp, kd,
+    ka)`` builds them from their diagonals, as in the paper.
+
+    **Arguments:**
+
+    - `kp`: ``Kp`` (k x k, or its diagonal), the stiffness of the error potential
+      ``1/2 qbar^T Kp qbar``, eq. (20).
+    - `kd`: ``Kd`` (k x k, or its diagonal), the damping injection ``ubar = -Kd ybar``.
+    - `ka`: ``Ka`` (m x m, or its diagonal), the adaptation gain of eq. (34).
+
+    **Raises:** `ValueError` if `kp` and `kd` differ in shape.
     """
 
     kp: Float[Array, "k k"]

@@ -29,6 +29,15 @@ def tracking_input(
     ``d(M qd')/dq qd' = M'[qd'] qd'``, ``d(M y)/dq qd' = M'[qd'] y`` and
     ``[d(M qd')/dq]^T qd' = d/dq (qd'^T M qd')``, where ``M'[v]`` is the directional
     derivative of ``M(q)`` along ``v``.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `theta`: the model parameter values (``system.nominal`` gives ``u0`` of (33)).
+    - `trajectory`, `gains`, `t`, `q`, `y`: the desired motion, gains, time,
+      configuration and measured velocity ``y = q'``.
+
+    **Returns:** ``u``, shape ``(k,)``.
     """
     qd, qd1, qd2 = trajectory.derivatives(t)
     params = system.params(theta)
@@ -66,6 +75,15 @@ def regressor(
 
     Under assumption A.4 the input (30) is affine in the parameters, so its Jacobian
     with respect to them is the regressor, column ``i`` being ``h_i`` of eq. (31).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `trajectory`: the desired motion (an `AbstractTrajectory`).
+    - `gains`: a `Gains`.
+    - `t`, `q`, `y`: the time, the configuration and the measured velocity ``y = q'``.
+
+    **Returns:** ``Delta``, shape ``(k, m)`` (columns: ``system.parameter_names``).
     """
     return jax.jacfwd(lambda th: tracking_input(system, th, trajectory, gains, t, q, y))(
         system.nominal
@@ -73,7 +91,17 @@ def regressor(
 
 
 class NominalTracking(AbstractNominalLaw):
-    """The tracking input (30) with the nominal parameters, no adaptation (paper Fig. 2)."""
+    """The tracking input (30) with the nominal parameters, no adaptation (paper Fig. 2).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
+    """
 
     def control(self, system, t, q, y, zhat):
         u = tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
@@ -85,8 +113,18 @@ class AdaptivePH(AbstractAdaptiveLaw):
 
         u = u0(q, y, t) + Delta(q, y, t) zhat,    zhat' = -Ka Delta^T ybar.
 
-    Building it checks assumption A.4 (M, D, rho affine in the uncertain parameters).
-    Its certificate is H of eq. (36), whose rate is ``-ybar^T (D + Kd) ybar``, eq. (38).
+    Its certificate is H of eq. (36), whose rate is ``-ybar^T (D + Kd) ybar``, eq. (38),
+    exactly (`ClosedLoopSolution.energy_residual` checks it pointwise).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
+    assumption A.4 fails (`check_affine`).
     """
 
     def control(self, system, t, q, y, zhat):

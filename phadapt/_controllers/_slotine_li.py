@@ -51,7 +51,19 @@ def reference_torque(
     q: Vector,
     y: Vector,
 ) -> Vector:
-    """``Y(q, q', q_r', q_r'') theta = M q_r'' + C(q, q') q_r' + D(q, q') q_r' + rho(q)``."""
+    """``Y(q, q', q_r', q_r'') theta = M q_r'' + C(q, q') q_r' + D(q, q') q_r' + rho(q)``,
+    with ``q_r' = q_d' - Lambda qbar``, ``q_r'' = q_d'' - Lambda ybar`` and
+    ``Lambda = Kd^{-1} Kp``: the Slotine-Li reference torque.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `theta`: the model parameter values.
+    - `trajectory`, `gains`, `t`, `q`, `y`: the desired motion, gains, time,
+      configuration and measured velocity.
+
+    **Returns:** the torque, shape ``(k,)``.
+    """
     _, qr1, qr2 = reference_signals(trajectory, gains, t, q, y)
     params = system.params(theta)
     return (
@@ -70,20 +82,31 @@ def slotine_li_regressor(
     q: Vector,
     y: Vector,
 ) -> Regressor:
-    """The Slotine-Li regressor ``Y``: ``d/dtheta`` of `reference_torque` (exact under
-    A.4, where the reference torque is affine in the parameters)."""
+    """The Slotine-Li regressor ``Y``: ``d/dtheta`` of `reference_torque` (exact under A.4,
+    where the reference torque is affine in the parameters).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `trajectory`: the desired motion (an `AbstractTrajectory`).
+    - `gains`: a `Gains`.
+    - `t`, `q`, `y`: the time, the configuration and the measured velocity ``y = q'``.
+
+    **Returns:** ``Y``, shape ``(k, m)``.
+    """
     return jax.jacfwd(lambda th: reference_torque(system, th, trajectory, gains, t, q, y))(
         system.nominal
     )
 
 
 class SlotineLi(AbstractAdaptiveLaw):
-    """The Slotine-Li adaptive controller::
+    """The Slotine-Li adaptive controller (not from the paper; for comparison)::
 
         u = Y theta_hat - K s,   zhat' = -Gamma Y^T s,   theta_hat = nominal + zhat,
 
-    with ``K = Kd``, ``Lambda = Kd^{-1} Kp``, ``Gamma = Ka`` (see the module docstring).
-    Building it checks assumption A.4 (M, D, rho affine in the uncertain parameters).
+    with ``s = ybar + Lambda qbar``, ``K = Kd``, ``Lambda = Kd^{-1} Kp``, ``Gamma = Ka``, so
+    ``K s = Kd ybar + Kp qbar`` (gains matched to the PH law). ``Y`` is
+    `slotine_li_regressor`, from autodiff of the user's ``M``, ``D``, ``V``.
 
     Its certificate (`lyapunov`) is::
 
@@ -100,6 +123,16 @@ class SlotineLi(AbstractAdaptiveLaw):
     ``qbar, ybar -> 0`` (Barbalat). Parameter convergence needs ``Y`` persistently
     exciting. In a `ClosedLoopSolution` of this law, ``lyapunov`` is ``V``,
     ``dissipation`` is ``-dV/dt`` above and ``energy_residual`` their balance (zero).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
+    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
+    assumption A.4 fails (`check_affine`).
     """
 
     def control(self, system, t, q, y, zhat):

@@ -11,7 +11,9 @@ from .._custom_types import ScalarLike, Vector
 
 
 class AbstractTrajectory(eqx.Module):
-    """A desired motion ``t -> q_d(t)``; derivatives by nested ``jax.jvp``."""
+    """A desired motion ``t -> q_d(t)``; ``derivatives(t)`` gives ``(q_d, q_d', q_d'')`` by
+    nested ``jax.jvp``. Subclasses implement ``__call__(t)``.
+    """
 
     @abc.abstractmethod
     def __call__(self, t: ScalarLike) -> Vector:
@@ -30,9 +32,15 @@ class AbstractTrajectory(eqx.Module):
 
 
 class Sinusoid(AbstractTrajectory):
-    """``q_id(t) = c_i sin(omega_i t)``, eq. (42)-(43) of the paper.
+    """``q_id(t) = offset_i + c_i sin(omega_i t + phase_i)``, eq. (42)-(43) of the paper.
 
-    The paper uses ``c = omega = (1, 1)``; `phase` and `offset` extend it.
+    **Arguments:**
+
+    - `amplitude`: ``c``, one value per joint (the paper: ``(1, 1)``).
+    - `frequency`: ``omega`` in rad/s (default one).
+    - `phase`, `offset`: default zero (extensions of the paper's motion).
+
+    **Raises:** `ValueError` if `amplitude` is not one value per joint.
     """
 
     amplitude: Vector
@@ -57,7 +65,12 @@ class Sinusoid(AbstractTrajectory):
 
 
 class FunctionTrajectory(AbstractTrajectory):
-    """Wraps any JAX function ``t -> q_d(t)`` (it must be twice differentiable)."""
+    """Wraps any JAX function ``t -> q_d(t)`` as an `AbstractTrajectory`.
+
+    **Arguments:**
+
+    - `fn`: a twice-differentiable JAX function of the time returning shape ``(k,)``.
+    """
 
     fn: Callable = eqx.field(static=True)
 

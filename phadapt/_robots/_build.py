@@ -31,11 +31,17 @@ from ._urdf import Chain, load_urdf, parse_chain
 class RobotModel:
     """What `load_robot` builds: the `system` and the static `chain` beside it.
 
+    **Fields:**
+
+    - `system`: the `MechanicalSystem`.
+    - `chain`: the static kinematic `Chain`.
+    - `payloads`: the `Payload`s attached.
     - `body_parameters(params) -> (k, 10)`: each body's parameters in its body frame
       (links merged and payloads added), comparable with Pinocchio's
       ``model.inertias[j].toDynamicParameters()`` for the same reduced model.
-    - `frame_pose(q, frame) -> (4, 4)`: forward kinematics of any link frame.
     - `build_seconds`: parsing plus building, wall clock.
+
+    Its method `frame_pose(q, frame) -> (4, 4)` is the forward kinematics of any link frame.
     """
 
     system: MechanicalSystem
@@ -54,7 +60,17 @@ def from_urdf(path, **options) -> MechanicalSystem:
     ``M(q)`` by the composite-rigid-body algorithm, ``V(q)`` the gravity potential of all
     moving links (``rho = dV/dq`` by autodiff), ``D(q, q')`` the joint friction of
     `Friction`; all linear in the inertial and friction parameters, so A.4 holds by
-    construction. Keyword arguments as `load_robot`, which also returns the chain.
+    construction.
+
+    **Arguments:**
+
+    - `path`: the URDF file.
+    - `**options`: the keyword arguments of `load_robot` (`base_link`, `tip_link`,
+      `locked_joints`, `uncertain`, `payload`, `friction`, `gravity`).
+
+    **Returns:** the `MechanicalSystem` alone (`load_robot` also returns the chain).
+
+    **Raises:** `ValueError` as `load_robot`.
     """
     return load_robot(path, **options).system
 
@@ -84,15 +100,18 @@ def load_robot(
 
     **Other arguments:**
 
-    - `uncertain`: ``{name: (nominal, real)}`` over the names of the module docstring;
-      ``None`` for either value means the URDF (or payload) value. A link or payload name
-      as key (``"panda_link7"``) makes all its 10 parameters uncertain, with 10-vectors
-      (or ``None``) as values.
+    - `uncertain`: ``{name: (nominal, real)}`` over the parameter names (``"<link>.m"``,
+      ``"<link>.mcx"``, ..., ``"d1"``, ...); ``None`` for either value means the URDF (or
+      payload) value. A link or payload name as key (``"panda_link7"``) makes all its 10
+      parameters uncertain, with 10-vectors (or ``None``) as values.
     - `payload`: one `Payload` or several (distinct names).
     - `friction`: a `Friction`, or its `viscous` argument alone.
     - `gravity`: in the URDF root frame (m/s^2).
 
-    **Raises** `ValueError` for unknown link, joint or parameter names, non-serial chains
+    **Returns:** a `RobotModel`: the `system`, the static `chain`, the payloads, forward
+    kinematics and the build time.
+
+    **Raises:** `ValueError` for unknown link, joint or parameter names, non-serial chains
     and unsupported joints (see `parse_chain`).
     """
     start = time.perf_counter()

@@ -30,7 +30,16 @@ from .._systems import MechanicalSystem, coriolis
 
 def inverse_dynamics(system: MechanicalSystem, theta, q, qdot, qddot):
     """``tau = M(q) q'' + C(q, q') q' + D(q, q') q' + rho(q)``: the input that produces
-    ``q''`` (eq. (12)-(13) with ``p = M q'``; ``C`` the Christoffel matrix of `coriolis`)."""
+    ``q''`` (eq. (12)-(13) with ``p = M q'``; ``C`` the Christoffel matrix of `coriolis`).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `theta`: the uncertain parameter values.
+    - `q`, `qdot`, `qddot`: one sample, shape ``(k,)`` each.
+
+    **Returns:** ``tau``, shape ``(k,)``.
+    """
     params = system.params(theta)
     return (
         system.mass_matrix(q, params) @ qddot
@@ -42,15 +51,27 @@ def inverse_dynamics(system: MechanicalSystem, theta, q, qdot, qddot):
 
 def torque_regressor(system: MechanicalSystem, q, qdot, qddot, theta=None):
     """``Y(q, q', q'') = d tau / d theta`` (k x m), ``tau`` of `inverse_dynamics`: constant
-    in ``theta`` under A.4, so ``tau = tau(0) + Y theta``."""
+    in ``theta`` under A.4, so ``tau = tau(0) + Y theta``.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `q`, `qdot`, `qddot`: one sample, shape ``(k,)`` each.
+    - `theta`: where the Jacobian is taken (default ``system.nominal``; any value under A.4).
+
+    **Returns:** ``Y``, shape ``(k, m)``.
+    """
     theta = system.nominal if theta is None else theta
     return jax.jacfwd(lambda th: inverse_dynamics(system, th, q, qdot, qddot))(theta)
 
 
 @dataclasses.dataclass(frozen=True)
 class Identifiability:
-    """What a stacked regressor says about the parameters (module docstring).
+    """What a stacked regressor says about the parameters.
 
+    **Fields:**
+
+    - `parameter_names`: the column names.
     - `rank`: of ``Y`` (equivalently of ``W``).
     - `singular_values`: of ``Y`` with unit-norm columns (scale free; the rank test),
       largest first. `gramian`: ``W = sum Y_s^T Y_s`` in the parameters' own units.
@@ -95,12 +116,21 @@ class Identifiability:
 def identifiability(
     regressors, parameter_names, *, rtol: float = 1e-8, method: str = "ordered"
 ) -> Identifiability:
-    """Rank, null space and base parameters of a regressor stack ``(n, k, m)`` or
-    ``(n k, m)`` (module docstring). `rtol`: a scaled singular value (or, for
-    ``"ordered"``, the part of a unit column not explained by the columns before it)
-    below this counts as zero.
+    """Rank, null space and base parameters of a stacked regressor.
 
-    **Raises** `ValueError` for a shape that does not match `parameter_names` or an
+    **Arguments:**
+
+    - `regressors`: shape ``(n, k, m)`` (n samples of a ``k x m`` regressor) or
+      ``(n k, m)``.
+    - `parameter_names`: the ``m`` column names.
+    - `rtol`: a scaled singular value (or, for ``"ordered"``, the part of a unit column not
+      explained by the columns before it) below this counts as zero.
+    - `method`: ``"ordered"`` (keep the earliest independent columns, in the order of
+      `parameter_names`) or ``"pivoted"`` (column-pivoted QR).
+
+    **Returns:** an `Identifiability`.
+
+    **Raises:** `ValueError` for a shape that does not match `parameter_names` or an
     unknown `method`.
     """
     names = tuple(parameter_names)
@@ -172,11 +202,21 @@ def identifiable_parameters(
     system: MechanicalSystem, q, qdot, qddot, *, rtol: float = 1e-8, method: str = "ordered"
 ) -> Identifiability:
     """`identifiability` of the joint-torque regressor (`torque_regressor`) at samples
-    ``q, q', q''`` of shape ``(n, k)`` (one jitted, vmapped evaluation).
+    ``q, q', q''`` (one jitted, vmapped evaluation).
 
     For the paper's regressor (31) along a closed-loop solution, stack
     ``jax.vmap(lambda t, q, y: phadapt.regressor(system, trajectory, gains, t, q, y))``
     over the solution and call `identifiability` with ``system.parameter_names``.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `q`, `qdot`, `qddot`: samples of shape ``(n, k)``.
+    - `rtol`, `method`: as `identifiability`.
+
+    **Returns:** an `Identifiability`.
+
+    **Raises:** `ValueError` for samples of the wrong shape (and as `identifiability`).
     """
     q, qdot, qddot = (jnp.asarray(a, float) for a in (q, qdot, qddot))
     for label, a in (("q", q), ("qdot", qdot), ("qddot", qddot)):

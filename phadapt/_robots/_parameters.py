@@ -28,10 +28,20 @@ import numpy as np
 
 #: Suffixes of the 10 parameters, in ``toDynamicParameters()`` order.
 INERTIAL_NAMES = ("m", "mcx", "mcy", "mcz", "ixx", "ixy", "iyy", "ixz", "iyz", "izz")
+"""The 10 inertial parameters of a body, in Pinocchio's ``toDynamicParameters`` order,
+about the body frame: ``m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz``.
+"""
 
 
 def parameter_names(body: str) -> tuple[str, ...]:
-    """``("<body>.m", "<body>.mcx", ..., "<body>.izz")``: the 10 names of one body."""
+    """The 10 parameter names of one body, in `INERTIAL_NAMES` order.
+
+    **Arguments:**
+
+    - `body`: the link or payload name.
+
+    **Returns:** ``("<body>.m", "<body>.mcx", ..., "<body>.izz")``.
+    """
     return tuple(f"{body}.{n}" for n in INERTIAL_NAMES)
 
 
@@ -76,8 +86,17 @@ def pack(mass, first_moment, inertia):
 
 def transform(pi, rotation, translation):
     """The parameters of the same body about the origin and in the axes of frame B, given
-    ``pi`` about frame L and the pose ``(rotation, translation)`` of L in B (module
-    docstring). Linear in ``pi``; works on numpy (build time) and JAX arrays."""
+    ``pi`` about frame L and the pose of L in B. Linear in ``pi`` (so A.4 survives); works
+    on numpy (build time) and JAX arrays.
+
+    **Arguments:**
+
+    - `pi`: the 10 parameters about frame L.
+    - `rotation`: ``(3, 3)``, the axes of L in B.
+    - `translation`: ``(3,)``, the origin of L in B.
+
+    **Returns:** the 10 parameters about frame B.
+    """
     mass, h = pi[0], pi[1:4]
     rh = rotation @ h
     inertia = (
@@ -97,10 +116,22 @@ def transform_matrix(pose: np.ndarray) -> np.ndarray:
 
 
 def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None) -> np.ndarray:
-    """``pi`` of a body given its mass, centre of mass ``com`` (in the body frame) and its
-    rotational inertia about the centre of mass (3 x 3, or the six values
-    ``(ixx, ixy, iyy, ixz, iyz, izz)``; zero for a point mass) in axes ``rotation``
-    relative to the body frame (URDF ``<inertial><origin rpy>``; identity by default)."""
+    """The 10 inertial parameters ``pi`` of a body (Pinocchio's ``toDynamicParameters``
+    order, about the body frame origin).
+
+    **Arguments:**
+
+    - `mass`: kg, non-negative.
+    - `com`: the centre of mass in the body frame (m).
+    - `inertia_com`: rotational inertia about the centre of mass (3 x 3, or the six values
+      ``(ixx, ixy, iyy, ixz, iyz, izz)``); ``None``: a point mass.
+    - `rotation`: the axes of `inertia_com` relative to the body frame (URDF
+      ``<inertial><origin rpy>``; identity by default).
+
+    **Returns:** ``pi``, a numpy array of shape ``(10,)``.
+
+    **Raises:** `ValueError` for an inertia of the wrong shape or a negative mass.
+    """
     com = np.asarray(com, float).reshape(3)
     if inertia_com is None:
         inertia_com = np.zeros((3, 3))
@@ -123,7 +154,15 @@ def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None)
 
 
 def pose_from_xyz_rpy(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The 4 x 4 pose of URDF ``<origin xyz rpy>``: ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    """The 4 x 4 pose of URDF ``<origin xyz rpy>``: ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    **Arguments:**
+
+    - `xyz`: the translation (m).
+    - `rpy`: roll, pitch, yaw (rad).
+
+    **Returns:** a numpy array of shape ``(4, 4)``.
+    """
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     rot_x = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -186,6 +225,8 @@ class Friction:
     linear in ``d_j`` (names ``d1..dk``) and ``fc_j`` (``fc1..fck``), so A.4 holds. The
     tanh is a smoothed Coulomb law: exact Coulomb friction (a sign function) has no
     ``D(q, q')`` that is finite at ``q' = 0``.
+
+    **Arguments:**
 
     - `viscous`: ``d_j`` (N m s/rad or N s/m): one value for all joints, a sequence, or a
       ``{joint_name: value}`` mapping (others 0).

@@ -42,16 +42,19 @@ class Chain:
     Bodies are numbered ``0..k-1``: body ``j`` is the child link of movable joint ``j``
     with everything fixed or locked to it; ``-1`` is the base.
 
+    **Fields:**
+
+    - `base_link`, `tip_link`: the ends of the chain.
     - `joint_names`, `joint_types` (``"revolute"`` / ``"prismatic"``): base to tip.
     - `placements`: ``(k, 4, 4)``, the joint frame at ``q_j = 0`` in the parent body frame.
     - `axes`: ``(k, 3)`` unit joint axes in the joint (= child body) frame.
+    - `limits`: ``(k, 2)`` joint limits (``-inf, inf`` for continuous joints).
     - `link_names`: the URDF links on moving bodies, which carry inertial parameters.
     - `link_body`: ``(L,)`` the body of each link; `link_maps`: ``(L, 10, 10)`` the constant
-      matrices taking a link's parameters into its body frame (`transform_matrix`).
+      matrices taking a link's parameters into its body frame (`transform`).
     - `link_parameters`: ``(L, 10)`` the URDF values, each in its link frame.
     - `frames`: ``{link: (body, pose in body frame)}`` for every link of the base subtree.
     - `gravity`: ``(3,)`` in the base frame.
-    - `limits`: ``(k, 2)`` joint limits (``-inf, inf`` for continuous joints).
     """
 
     base_link: str
@@ -120,9 +123,16 @@ def parse_chain(
     locked_joints=None,
     gravity=(0.0, 0.0, -9.81),
 ) -> Chain:
-    """The serial `Chain` of a parsed URDF (``yourdfpy.URDF``); see the module docstring.
+    """The serial `Chain` of a parsed URDF.
 
-    **Raises** `ValueError` for unknown link or joint names, joint types other than
+    **Arguments:**
+
+    - `robot`: a ``yourdfpy.URDF``.
+    - `base_link`, `tip_link`, `locked_joints`, `gravity`: as `load_robot`.
+
+    **Returns:** a `Chain`.
+
+    **Raises:** `ValueError` for unknown link or joint names, joint types other than
     revolute, continuous, prismatic and fixed on the modelled part, locked joints that are
     not movable, zero joint axes, mimic joints left free, and non-serial trees.
     """

@@ -18,7 +18,11 @@ NUM_INTEGRALS = 3
 
 
 class Status(enum.IntEnum):
-    """Outcome of one closed-loop solve (one batch member)."""
+    """Outcome of one closed-loop solve (one batch member), an `enum.IntEnum`:
+    ``SUCCESS = 0``, ``MAX_STEPS_REACHED = 1`` (raise ``max_steps`` in `solver_options`),
+    ``SOLVER_FAILURE = 2`` (step size underflow or another diffrax failure) and
+    ``NON_FINITE = 3`` (the solver finished but the state holds NaN or inf).
+    """
 
     SUCCESS = 0
     MAX_STEPS_REACHED = 1
@@ -74,13 +78,33 @@ def _rates(t, x, system: MechanicalSystem, controller: AbstractController):
 
 
 def vector_field(t, x, args):
-    """Closed-loop right-hand side ``x' = f(t, x)`` for diffrax (``args = (system, controller)``)."""
+    """The closed-loop right-hand side ``x' = f(t, x)``: the plant (12)-(13) driven by the
+    controller, the adaptive state's rate (34) and the rates of the running integrals.
+
+    **Arguments:**
+
+    - `t`: the time.
+    - `x`: the flat state ``[q, p, zhat, integrals]`` (`initial_state`).
+    - `args`: ``(system, controller)``, as diffrax passes it.
+
+    **Returns:** ``x'``, the shape of `x`.
+    """
     system, controller = args
     return _rates(t, x, system, controller)[0]
 
 
 def lyapunov(t, x, system: MechanicalSystem, controller: AbstractController):
-    """The controller's Lyapunov function (eq. (36) for the PH laws) at state ``x``."""
+    """The controller's Lyapunov function at state ``x`` (H of eq. (36) for the PH laws),
+    with the plant's real parameters.
+
+    **Arguments:**
+
+    - `t`: the time.
+    - `x`: the flat state (`initial_state`).
+    - `system`, `controller`: the closed loop.
+
+    **Returns:** a scalar.
+    """
     q, p, zhat, _ = _layout(system, controller).split(x)
     return controller.lyapunov(system, t, q, p, _zhat_or_zeros(system, zhat))
 
@@ -128,8 +152,12 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
 
 
 class ClosedLoopSolution(eqx.Module):
-    """One closed-loop simulation, sampled at ``ts`` (arrays have time first).
+    """One closed-loop simulation, sampled at ``ts`` (arrays have time first; under vmap,
+    members first).
 
+    **Fields:**
+
+    - `ts`: the save times.
     - `q`, `p`, `zhat`: the state; `qbar = q - q_d`, `ybar = q' - q_d'`; `u` the input.
     - `estimates`: physical estimates ``nominal + zhat`` (columns: `parameter_names`).
     - `lyapunov`: the controller's Lyapunov function (H of eq. (36) for the PH laws);
@@ -140,6 +168,11 @@ class ClosedLoopSolution(eqx.Module):
       ``||ybar||^2``, ``||u||^2``, accumulated inside the ODE (exact, not from samples).
     - `lambda_min`: smallest eigenvalue of ``D + Kd`` met at the saved times, eq. (45).
     - `status`: a `Status` code; `num_steps`: accepted solver steps.
+    - `parameter_names`: the system's uncertain parameters, in order.
+
+    The property `l2_bound` is ``H(0) / lambda_min``, the bound (45) on
+    ``int ||ybar||^2`` (compare with ``ybar_l2_squared[-1]``); `succeeded` is
+    ``status == Status.SUCCESS``.
     """
 
     ts: Float[Array, " t"]
@@ -231,7 +264,20 @@ def initial_state(
     p0=None,
     zhat0=None,
 ) -> Float[Array, " n"]:
-    """The flat initial state ``[q0, p0, zhat0, 0, 0, 0]``; defaults are zeros."""
+    """The flat initial state ``[q0, p0, zhat0, 0, 0, 0]`` (the last three: the running
+    integrals of ``||qbar||^2``, ``||ybar||^2``, ``||u||^2``) that `solve` takes.
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop (they fix the sizes).
+    - `q0`, `p0`: position and momentum, shape ``(k,)``; zeros by default.
+    - `zhat0`: the initial estimate error, shape ``(m,)`` for an adaptive law; zeros by
+      default.
+
+    **Returns:** the state vector, float64 (with x64 on).
+
+    **Raises:** `ValueError` for a part of the wrong shape or with NaN or inf.
+    """
     layout = _layout(system, controller)
     dtype = system.nominal.dtype
     parts = []

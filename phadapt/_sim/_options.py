@@ -35,6 +35,17 @@ JOB_DEFAULTS = {
     "batch": JobDefaults(rtol=1e-6, atol=1e-8, dt0=0.01, max_steps=16_384),
     "tuning": JobDefaults(rtol=1e-7, atol=1e-9, dt0=0.01, max_steps=20_000),
 }
+"""The defaults of each kind of job, named once: ``{"simulate", "batch", "tuning"}`` to
+their ``rtol``, ``atol``, ``dt0`` and ``max_steps``; `solver_options` starts from them.
+
+- ``"simulate"`` (rtol 1e-8, atol 1e-10, dt0 chosen by diffrax, 200,000 steps): one
+  trajectory whose certificates (38), (45) are read to ~1e-10.
+- ``"batch"`` (1e-6, 1e-8, dt0 0.01, 16,384 steps; Monte Carlo, comparisons, sweeps):
+  statistics need each final state to ~1e-6, and a fixed first step keeps the initial
+  step-size probe out of the vmapped solve.
+- ``"tuning"`` (1e-7, 1e-9, dt0 0.01, 20,000 steps): gradients of the discrete solve
+  that match central differences of the cost.
+"""
 
 
 class SolverOptions(eqx.Module):
@@ -44,6 +55,8 @@ class SolverOptions(eqx.Module):
     Every solve entry point (`simulate`, `solve`, `monte_carlo`, `compare`, `tune`) takes
     it as the keyword ``options=``. The save times are not part of it: each entry point
     takes its own ``ts`` (or ``t1`` and ``num_save``).
+
+    **Arguments:**
 
     - `solver`: a diffrax solver (Tsit5 by default; Tsit5 and Dopri5 steps are unrolled).
     - `stepsize_controller`: ``diffrax.PIDController(rtol, atol)`` or
@@ -95,13 +108,29 @@ def solver_options(
     max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
 ) -> SolverOptions:
-    """The `SolverOptions` of `job` (``"simulate"``, ``"batch"`` or ``"tuning"``, see
-    `JOB_DEFAULTS`), with any argument given here replacing its default.
+    """The `SolverOptions` of a job, with any argument given here replacing its default.
 
     Tsit5 with a PID step-size controller at `rtol`, `atol`; ``fixed_step=h`` selects a
     constant step ``h`` (no error control) instead.
 
-    **Raises** `ValueError` for an unknown job or a tolerance, step or budget that is not
+    **Main arguments:**
+
+    - `job`: ``"simulate"``, ``"batch"`` (default) or ``"tuning"``: whose defaults
+      (`JOB_DEFAULTS`) to start from.
+    - `rtol`, `atol`: the PID controller's tolerances.
+    - `fixed_step`: a constant step instead of the PID controller.
+
+    **Other arguments:**
+
+    - `solver`: a diffrax solver (default ``diffrax.Tsit5()``; `ClassicalRK4` for fixed
+      steps).
+    - `dt0`: the first step (default: the job's; ``None`` lets diffrax choose).
+    - `max_steps`: the step budget per solve.
+    - `adjoint`: a diffrax adjoint (default ``RecursiveCheckpointAdjoint``).
+
+    **Returns:** a `SolverOptions`.
+
+    **Raises:** `ValueError` for an unknown job or a tolerance, step or budget that is not
     positive.
     """
     if job not in JOB_DEFAULTS:

@@ -79,13 +79,26 @@ def solve_batch(
     *,
     options: SolverOptions,
 ) -> ClosedLoopSolution:
-    """Solve the closed loops of ``N`` members in one shared-step ``diffeqsolve``.
+    """Solve the closed loops of ``N`` members in one shared-step ``diffeqsolve``: one
+    batch-last ODE whose step follows the worst member (``batching="shared-step"`` of
+    `monte_carlo`).
 
-    Member ``i`` is the plant ``system.with_real(real_params[i])`` from ``x0s[i]``;
-    arguments otherwise as `phadapt.solve`. The returned fields have the member first,
-    as ``jax.vmap(solve)`` gives them. `status` is per member: a failure of the shared
-    solve (max steps, step underflow) marks every member, a non-finite state only its
-    own; `num_steps` is the shared count of accepted steps.
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop; member ``i`` is the plant
+      ``system.with_real(real_params[i])``.
+    - `x0s`: ``(N, n)`` flat initial states (`initial_state`).
+    - `ts`: the save times.
+    - `real_params`: ``(N, m)`` each member's real parameters.
+    - `options`: a `SolverOptions` (keyword only; PID, constant or StepTo step sizes).
+
+    **Returns:** a `ClosedLoopSolution` whose fields have the member first, as
+    ``jax.vmap(solve)`` gives them. `status` is per member: a failure of the shared solve
+    (max steps, step underflow) marks every member, a non-finite state only its own;
+    `num_steps` is the shared count of accepted steps.
+
+    **Raises:** `ValueError` for mismatched `x0s` and `real_params` or an unsupported
+    step-size controller.
     """
     x0s = jnp.asarray(x0s)
     real_params = jnp.asarray(real_params, x0s.dtype)

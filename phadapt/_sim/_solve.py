@@ -31,10 +31,19 @@ def solve(
     options: SolverOptions,
 ) -> ClosedLoopSolution:
     """Solve the closed loop of `system` (the plant, real parameters) and `controller`
-    from the flat state `x0` (`initial_state`) and save at `ts`.
+    from the flat state `x0` and save at `ts`.
 
     Pure and traceable: ``jax.vmap``, ``jax.grad`` and ``jax.jvp`` work through it. Failures
     are reported in the solution's `status`, never raised.
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop.
+    - `x0`: the flat initial state of `initial_state`.
+    - `ts`: the save times (strictly increasing; the solve starts at ``ts[0]``).
+    - `options`: a `SolverOptions` (keyword only).
+
+    **Returns:** a `ClosedLoopSolution`.
     """
     return _solve(system, controller, x0, ts, options, vector_field, observe)
 
@@ -49,7 +58,12 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
     """`solve`, for batches that are vmapped over members (Monte Carlo, comparisons,
     tuning): equal to it, but under ``jax.vmap`` the right-hand side and the
     observations run on batch-last lanes, elementwise over the members. Reverse mode works
-    (on lanes too); forward mode (``jax.jvp``) through it does not: use `solve` for that."""
+    (on lanes too); forward mode (``jax.jvp``) through it does not: use `solve` for that.
+
+    **Arguments:** as `solve`.
+
+    **Returns:** a `ClosedLoopSolution`.
+    """
     return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
 
 
@@ -83,6 +97,10 @@ def simulate(
     """Simulate the closed loop of `system` (the plant, with its real parameters) and
     `controller` from ``(q0, p0, zhat0)``.
 
+    The solve is jit-compiled once per system, controller type, solver and `num_save`: new
+    gains, parameters, initial states or horizons reuse the compiled code. With
+    ``jax_enable_x64`` off it warns that the certificates hold only to float32 precision.
+
     **Main arguments:**
 
     - `system`: the plant, a `MechanicalSystem` (its `real` parameters drive it).
@@ -98,11 +116,9 @@ def simulate(
       rtol 1e-8, atol 1e-10).
     - `throw`: raise on a failed solve (default) or return it with its `status` set.
 
-    **Returns** a `ClosedLoopSolution`. The solve is jit-compiled once per system,
-    controller type, solver and `num_save`: new gains, parameters, initial states or
-    horizons reuse the compiled code.
+    **Returns:** a `ClosedLoopSolution`.
 
-    **Raises** `ValueError` for inputs of the wrong shape or with NaN, `RuntimeError` for
+    **Raises:** `ValueError` for inputs of the wrong shape or with NaN, `RuntimeError` for
     a failed solve when ``throw=True``.
     """
     warn_if_float32("phadapt.simulate")

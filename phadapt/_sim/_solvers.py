@@ -114,9 +114,13 @@ def integrate(field, y0, ts, args, options, stepsize_controller=None):
 
 
 class ClassicalRK4(diffrax.AbstractSolver):
-    """Classical 4th-order Runge-Kutta, fixed steps only (diffrax has no RK4); stages
-    unrolled. Linear interpolation between steps: save at step boundaries (``ts`` on
-    multiples of the step) for 4th-order saved states. The numba baseline's method."""
+    """Classical 4th-order Runge-Kutta (the numba baseline's method), for fixed steps only
+    (diffrax has no RK4); stages unrolled. Linear interpolation between steps: save at
+    step boundaries (``ts`` on multiples of the step) for 4th-order saved states. Use it
+    as ``solver_options(solver=ClassicalRK4(), fixed_step=h)``.
+
+    **Arguments:** none.
+    """
 
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation

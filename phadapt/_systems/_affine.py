@@ -14,10 +14,18 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
 
     Evaluates the Hessian of each term with respect to the uncertain parameters at sample
     points (one jitted, vmapped function of forward-over-forward derivatives, so a robot
-    with dozens of parameters is checked in seconds); an entry above
-    ``rtol * (max |term| + 1)`` names the term and the parameter.
+    with dozens of parameters is checked in seconds). Every adaptive law runs it when it
+    is built.
 
-    **Raises** `ValueError` naming the offending term and parameter.
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem` to check.
+    - `rtol`: a Hessian entry above ``rtol * (max |term| + 1)`` counts as curvature.
+
+    **Returns:** `None` when A.4 holds.
+
+    **Raises:** `ValueError` naming the offending term (``M``, ``D`` or ``rho``) and
+    parameter(s), with a hint to make them constants or reparameterize.
     """
     m = system.num_parameters
     if m == 0:

@@ -15,6 +15,17 @@ def coriolis(
 
     ``M'[w]`` being the directional derivative of ``M`` along ``w`` (one JVP each). With
     this ``C``, ``M' - 2 C`` is skew-symmetric and ``M q'' + C(q, q') q' = p' + dT/dq``.
+    Used by the classical laws (Slotine-Li, computed torque, PD+).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `theta`: the uncertain parameter values (``system.nominal``, ``system.real`` or an
+      estimate).
+    - `q`, `qdot`: the configuration and velocity.
+    - `v`: the vector ``C`` multiplies.
+
+    **Returns:** the vector ``C(q, q') v``, shape ``(k,)``.
     """
     params = system.params(theta)
 

@@ -6,10 +6,10 @@ import jax.numpy as jnp
 
 from ._system import MechanicalSystem
 
-#: Table I of the paper: (nominal, real) for the uncertain parameters.
 PAPER_PARAMETERS = {"m1": (1.2, 1.0), "m2": (1.2, 1.0), "d1": (0.0, 1.0), "d2": (0.0, 1.0)}
-#: All link constants equal one in the paper's example.
+"""Table I: ``{name: (nominal, real)}`` of the uncertain parameters m1, m2, d1, d2."""
 PAPER_CONSTANTS = {"l1": 1.0, "r1": 1.0, "r2": 1.0, "I1": 1.0, "I2": 1.0}
+"""The link constants of Sec. IV: l1 = r1 = r2 = I1 = I2 = 1."""
 
 
 def planar_2r_mass_matrix(q, params):
@@ -35,10 +35,16 @@ def planar_2r_damping(q, qdot, params):
 
 
 def planar_2r(uncertain=None, constants=None) -> MechanicalSystem:
-    """The paper's 2R planar manipulator in the horizontal plane (Sec. IV, no gravity).
+    """The paper's 2R planar manipulator in the horizontal plane (Sec. IV, eq. (41), no
+    gravity), with ``D = diag(d1, d2)``.
 
-    Uncertain parameters ``m1, m2, d1, d2`` default to Table I; link constants
-    ``l1, r1, r2, I1, I2`` default to one.
+    **Arguments:**
+
+    - `uncertain`: ``{name: (nominal, real)}``; default ``m1, m2, d1, d2`` of Table I
+      (nominal 1.2, 1.2, 0, 0; real 1, 1, 1, 1).
+    - `constants`: the link constants ``l1, r1, r2, I1, I2``, default one each.
+
+    **Returns:** a `MechanicalSystem` with ``dof = 2``.
     """
     return MechanicalSystem(
         mass_matrix=planar_2r_mass_matrix,
@@ -69,10 +75,15 @@ def vertical_2r_potential(q, params):
 def vertical_2r(uncertain=None, constants=None) -> MechanicalSystem:
     """The paper's 2R arm (41) turned into a vertical plane: gravity ``g`` along ``-y``.
 
-    ``M(q)`` and ``D`` are those of `planar_2r`; the potential is
-    `vertical_2r_potential` (``q = 0`` is the arm stretched out horizontally). Uncertain
-    ``m1, m2, d1, d2`` default to Table I; constants ``l1, r1, r2, I1, I2`` to one and
-    ``g`` to 9.81.
+    ``M(q)`` and ``D`` are those of `planar_2r`; ``q = 0`` is the arm stretched out
+    horizontally, and ``rho = dV/dq`` is affine in the masses (A.4 holds).
+
+    **Arguments:**
+
+    - `uncertain`: default ``m1, m2, d1, d2`` of Table I.
+    - `constants`: default ``l1, r1, r2, I1, I2`` one each and ``g = 9.81``.
+
+    **Returns:** a `MechanicalSystem` with ``dof = 2``.
     """
     return MechanicalSystem(
         mass_matrix=planar_2r_mass_matrix,
@@ -135,13 +146,25 @@ def planar_chain_damping(q, qdot, params):
 def planar_chain(
     k: int, uncertain=None, constants=None, gravity: float = 0.0
 ) -> MechanicalSystem:
-    """A k-link planar chain (any ``k >= 1``) with ``M(q)`` built programmatically.
+    """A k-link planar chain (any ``k >= 1``) with ``M(q)`` built from the link Jacobians by
+    autodiff.
 
-    Uncertain parameters default to Table I repeated per link: ``m_i`` (nominal 1.2,
-    real 1) and ``d_i`` (nominal 0, real 1). Constants ``l_1..l_{k-1}``, ``r_1..r_k``,
-    ``I_1..I_k`` default to one and ``g`` to `gravity` (0: the horizontal plane). With
-    these defaults ``planar_chain(2)`` is `planar_2r` and ``planar_chain(2, gravity=9.81)``
-    is `vertical_2r`. Any constant (say ``I3``) may instead be declared uncertain.
+    With the defaults, ``planar_chain(2)`` is `planar_2r` and
+    ``planar_chain(2, gravity=9.81)`` is `vertical_2r`.
+
+    **Arguments:**
+
+    - `k`: the number of links.
+    - `uncertain`: ``{name: (nominal, real)}``; default Table I repeated per link: ``m_i``
+      (nominal 1.2, real 1) and ``d_i`` (nominal 0, real 1). Any constant (say ``I3``) may
+      instead be declared uncertain.
+    - `constants`: ``l_1..l_{k-1}``, ``r_1..r_k``, ``I_1..I_k`` default to one and ``g`` to
+      `gravity`.
+    - `gravity`: ``g`` along ``-y`` (0: the horizontal plane).
+
+    **Returns:** a `MechanicalSystem` with ``dof = k``.
+
+    **Raises:** `ValueError` if `k` is not a positive int or a link constant is missing.
     """
     if not isinstance(k, int) or k < 1:
         raise ValueError(f"`k` must be a positive int (number of links), got {k!r}.")
@@ -180,8 +203,13 @@ def pendulum(uncertain=None, constants=None) -> MechanicalSystem:
 
         M = m l^2,   V = m g l (1 - cos q),   D = c      (q = 0 hanging down).
 
-    Uncertain ``m`` (nominal 0.8, real 1) and ``c`` (nominal 0, real 0.3); constants
-    ``l = 0.5``, ``g = 9.81``.
+    **Arguments:**
+
+    - `uncertain`: ``{name: (nominal, real)}``; default ``m`` (nominal 0.8, real 1) and
+      ``c`` (nominal 0, real 0.3).
+    - `constants`: default ``l = 0.5``, ``g = 9.81``.
+
+    **Returns:** a `MechanicalSystem` with ``dof = 1``.
     """
     return MechanicalSystem(
         mass_matrix=lambda q, th: jnp.reshape(th["m"] * th["l"] ** 2, (1, 1)) + 0 * q[0],

@@ -32,7 +32,7 @@ def _zero_damping(q, qdot, params):
 
 
 class MechanicalSystem(eqx.Module):
-    """A fully actuated PH mechanical system with uncertain parameters.
+    """A fully actuated PH mechanical system with uncertain parameters, eq. (12)-(13).
 
     The Hamiltonian is ``H(q, p) = 1/2 p^T M(q)^{-1} p + V(q)`` and the dynamics are
     eq. (12)-(13) with ``G = I``::
@@ -41,19 +41,27 @@ class MechanicalSystem(eqx.Module):
 
     The user supplies plain JAX functions; every derivative comes from autodiff.
 
-    **Arguments:**
+    **Main arguments:**
 
     - `mass_matrix`: ``M(q, params) -> (k, k)``, symmetric positive definite.
     - `dof`: the number of joints ``k``.
     - `uncertain`: ``{name: (nominal, real)}`` for each uncertain parameter ``z_i`` of
-      assumption A.4. The controller only knows the nominal values; the plant uses the
-      real ones. Order is kept: it is the column order of the regressor ``Delta``.
+      assumption A.4, eq. (25). The controller only knows the nominal values; the plant
+      uses the real ones. Order is kept: it is the column order of the regressor ``Delta``.
+
+    **Other arguments:**
+
     - `constants`: ``{name: value}`` for the known parameters.
     - `potential`: ``V(q, params) -> ()``; zero if omitted (so ``rho = dV/dq = 0``).
     - `damping`: ``D(q, q', params) -> (k, k)``, positive semidefinite; zero if omitted.
 
     ``params`` handed to the functions is a dict holding both the constants and the
     uncertain parameters (nominal, estimated or real, depending on who calls).
+
+    **Raises:** `ValueError` (at construction, with concrete values) for a function of the
+    wrong shape, a mass matrix that is not symmetric positive definite or damping that is
+    not positive semidefinite at sample points, a name both constant and uncertain, or NaN
+    parameter values; the message says what to change.
     """
 
     mass_matrix: MassMatrixFn = eqx.field(static=True)

@@ -9,7 +9,17 @@ from ._gradient import TuningCost, solve_for_cost
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):
-    """Median and 5-95 % band of ``||qbar(t)||`` over the initial states ``x0s``."""
+    """Median and 5-95 % band of ``||qbar(t)||`` over a batch of initial states.
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop; `gains`: the gains to use.
+    - `x0s`: flat initial states (`sample_initial_states`).
+    - `horizon`: [s]; `num`: save points.
+
+    **Returns:** ``(ts, bands)``: the save times and a ``(3, len(ts))`` array of the 5th,
+    50th and 95th percentiles.
+    """
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
     cost = TuningCost(horizon=horizon)
     ts = jnp.linspace(0.0, horizon, num)

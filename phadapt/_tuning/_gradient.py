@@ -21,11 +21,19 @@ _TUNING = JOB_DEFAULTS["tuning"]
 
 
 class PositiveGains(eqx.Module):
-    """Unconstrained parameters of positive definite gains.
+    """Unconstrained parameters of positive definite gains (what `tune` optimizes).
 
     ``parameterization="log"``: diagonal gains ``K = diag(exp(raw))``.
     ``parameterization="cholesky"``: full gains ``K = L L^T`` with ``L`` lower triangular
     and ``diag(L) = exp(diag(raw))``, so every value of ``raw`` is a valid gain.
+    ``PositiveGains.from_gains(gains, parameterization)`` and ``to_gains()`` convert.
+
+    **Arguments:**
+
+    - `kp_raw`, `kd_raw`, `ka_raw`: the raw parameters.
+    - `parameterization`: ``"log"`` or ``"cholesky"``.
+
+    **Raises:** `ValueError` for another `parameterization`.
     """
 
     kp_raw: Array
@@ -73,6 +81,13 @@ class TuningCost:
     with ``qbar(0)`` uniform in ``[-q0_spread, q0_spread]^k`` around ``q_d(0)``,
     ``p(0) = p0`` (zero by default), ``zhat(0) = 0`` and the system's real parameters.
     The integrals are states of the ODE (exact to the solver tolerance).
+
+    **Arguments:**
+
+    - `horizon`: ``T`` [s] (20).
+    - `control_weight`: ``w_u`` (1e-4).
+    - `q0_spread`: [rad] (0.5); `p0`: the initial momentum (0).
+    - `rtol`, `atol`, `max_steps`: the solve (defaults of ``JOB_DEFAULTS["tuning"]``).
     """
 
     horizon: float = 20.0
@@ -113,7 +128,16 @@ def sample_initial_states(
     n: int,
     key: jax.Array,
 ) -> Float[Array, "n state"]:
-    """``n`` initial states of the cost's distribution (one row each)."""
+    """Initial states drawn from the cost's distribution.
+
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop.
+    - `cost`: a `TuningCost` (its `q0_spread` and `p0`).
+    - `n`: the number of states; `key`: a ``jax.random.key``.
+
+    **Returns:** an array ``(n, state)``, one flat state (`initial_state`) per row.
+    """
     qbar0 = jax.random.uniform(
         key, (n, system.dof), minval=-cost.q0_spread, maxval=cost.q0_spread, dtype=float
     )
@@ -146,14 +170,29 @@ def _member_costs(params, system, controller, x0s, cost: TuningCost):
 
 @eqx.filter_jit
 def batch_cost(params: PositiveGains, system, controller, x0s, cost: TuningCost):
-    """``(J, statuses)`` for the batch ``x0s`` (the mean of the member costs)."""
+    """The tuning cost J (`TuningCost`) on a batch (the mean of the member costs).
+
+    **Arguments:**
+
+    - `params`: the gains, a `PositiveGains`.
+    - `system`, `controller`: the closed loop (the controller's gains are replaced).
+    - `x0s`: the batch of flat initial states (`sample_initial_states`).
+    - `cost`: a `TuningCost`.
+
+    **Returns:** ``(J, statuses)``.
+    """
     costs, status = _member_costs(params, system, controller, x0s, cost)
     return jnp.mean(costs), status
 
 
 @eqx.filter_jit
 def batch_cost_and_grad(params: PositiveGains, system, controller, x0s, cost: TuningCost):
-    """``(J, statuses, dJ/dparams)``: `batch_cost` and its reverse-mode gradient."""
+    """`batch_cost` and its reverse-mode gradient through the solve (jit-compiled).
+
+    **Arguments:** as `batch_cost`.
+
+    **Returns:** ``(J, statuses, dJ/dparams)``, the gradient a `PositiveGains`.
+    """
 
     def loss(p):
         costs, status = _member_costs(p, system, controller, x0s, cost)
@@ -173,7 +212,17 @@ def _adam_step(params, opt_state, grads, optimizer):
 
 @dataclasses.dataclass
 class TuningResult:
-    """What `tune` returns and writes to ``tuning.json``."""
+    """What `tune` returns and writes to ``tuning.json``.
+
+    **Fields:**
+
+    - `cost`: the cost definition (`TuningCost` and batch sizes).
+    - `initial_gains`, `final_gains`: their diagonals (or matrices).
+    - `loss_history`: the training cost per step.
+    - `heldout`: J on the held-out batch, before and after.
+    - `wall_time_s`, `steps`, `seed`.
+    - `params`: the final `PositiveGains`.
+    """
 
     cost: dict
     initial_gains: dict
@@ -240,9 +289,31 @@ def tune(
     """Tune the gains of `controller` by gradient descent on `cost` (Adam by default).
 
     The training batch and the held-out batch are drawn from `seed` (disjoint keys).
-    With `checkpoint_dir`, the parameters, optimizer state and loss history are saved
-    every `checkpoint_every` steps; ``resume=True`` continues from there and ends with
-    exactly the result of an uninterrupted run.
+    The gradient is ``jax.grad`` through the solve (`batch_cost_and_grad`).
+
+    **Main arguments:**
+
+    - `system`, `controller`: the closed loop; the controller's gains are the start.
+    - `steps`: optimizer steps (200).
+    - `train_batch`, `heldout_batch`: batch sizes (64, 256).
+    - `seed`: the draws.
+    - `cost`: a `TuningCost` (default `TuningCost()`).
+
+    **Other arguments:**
+
+    - `learning_rate`: Adam's (0.05); `optimizer`: any optax transformation instead.
+    - `parameterization`: ``"log"`` (diagonal gains) or ``"cholesky"`` (full matrices),
+      see `PositiveGains`.
+    - `checkpoint_dir`, `checkpoint_every`: the parameters, optimizer state and loss
+      history are saved atomically every `checkpoint_every` steps; ``resume=True``
+      continues from there and ends with exactly the result of an uninterrupted run.
+    - `progress`: a tqdm bar; `callback`: ``callback(step, J)`` after each step.
+
+    **Returns:** a `TuningResult`.
+
+    **Raises:** `ValueError` for negative `steps` or batch sizes below one, ``resume=True``
+    without `checkpoint_dir` or with a checkpoint of another configuration;
+    `RuntimeError` when the training cost is not finite (with the failed solves counted).
     """
     if steps < 0 or train_batch < 1 or heldout_batch < 1:
         raise ValueError("`steps` must be >= 0 and the batch sizes >= 1.")

@@ -12,11 +12,18 @@ from ._gradient import PositiveGains, batch_cost
 
 
 def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_evals: int):
-    """Minimize the same batch cost with Nelder-Mead over the flattened raw gains.
+    """Minimize the same batch cost with scipy's Nelder-Mead over the flattened raw gains:
+    the gradient-free baseline of `tune`. Each evaluation simulates the whole batch once,
+    as one forward pass of a gradient step.
 
-    Returns ``(params, history)``: `history` has one ``(evaluations, seconds, best J)``
-    row per cost evaluation, for plotting against the gradient method. Each
-    evaluation simulates the whole batch once, as one forward pass of a gradient step.
+    **Arguments:**
+
+    - `params0`: the start, a `PositiveGains`.
+    - `system`, `controller`, `x0s`, `cost`: as `batch_cost`.
+    - `max_evals`: the budget of cost evaluations.
+
+    **Returns:** ``(params, history)``: `history` has one ``(evaluations, seconds, best J)``
+    row per cost evaluation, for plotting against the gradient method.
     """
     flat0, unravel = jax.flatten_util.ravel_pytree(params0)
     history, best, start = [], np.inf, time.perf_counter()

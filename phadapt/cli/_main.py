@@ -18,6 +18,12 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``phadapt`` argument parser, with one subparser per subcommand (``reproduce``,
+    ``tune``, ``montecarlo``, ``compare``); the Command line page of the documentation is
+    generated from it.
+
+    **Returns:** an ``argparse.ArgumentParser``.
+    """
     parser = Parser(
         prog="phadapt",
         description="Adaptive tracking control of port-Hamiltonian mechanical systems.",
@@ -42,6 +48,20 @@ def _avoid_xla_cpu_stalls() -> None:
 
 
 def main(argv=None) -> int:
+    """Run the ``phadapt`` command line (the ``phadapt`` console script and
+    ``python -m phadapt``).
+
+    Sets ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` unless that flag is already
+    chosen (see the FAQ), then runs the subcommand. Errors (`ValueError`, `RuntimeError`,
+    `OSError`) are printed as one line on stderr instead of a traceback.
+
+    **Arguments:**
+
+    - `argv`: the arguments (default ``sys.argv[1:]``).
+
+    **Returns:** the exit status: 0 on success, 1 on an error, 2 for a usage error (from
+    argparse, which exits).
+    """
     _avoid_xla_cpu_stalls()
     args = build_parser().parse_args(argv)
     try:

@@ -29,7 +29,16 @@ def _errors_summary(sol: ClosedLoopSolution) -> dict:
 
 
 def summarize(nominal: ClosedLoopSolution, adaptive: ClosedLoopSolution) -> dict:
-    """The summary.json content: see the README for each field."""
+    """The summary.json content of `reproduce`: error ranges and final errors of both laws,
+    final estimates, H(0) and H(T) of (36), the largest residual of (38) and the integral
+    ``int ||ybar||^2`` against the bound (45).
+
+    **Arguments:**
+
+    - `nominal`, `adaptive`: the two `ClosedLoopSolution`s.
+
+    **Returns:** a JSON-ready dict.
+    """
     est = np.asarray(adaptive.estimates[-1])
     return {
         "nominal": _errors_summary(nominal),
@@ -56,7 +65,19 @@ def reproduce(
     ka=PAPER_KA,
     num_save: int = 2001,
 ) -> dict:
-    """Run the nominal and adaptive closed loops of Sec. IV and write fig2-4 and summary.json."""
+    """Run the nominal (30) and adaptive (33)-(34) closed loops of Sec. IV and write
+    ``fig2.png``, ``fig3.png``, ``fig4.png`` and ``summary.json`` (`phadapt reproduce`).
+
+    **Arguments:**
+
+    - `out`: the output folder (created).
+    - `t1`: the horizon [s] (40).
+    - `q0`, `p0`: the initial state (zeros, the paper's).
+    - `kp`, `kd`, `ka`: the gain diagonals (the paper's).
+    - `num_save`: saved points (2001).
+
+    **Returns:** the summary dict (`summarize`).
+    """
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = planar_2r()
@@ -82,7 +103,14 @@ def reproduce(
 
 
 def format_summary(summary: dict) -> str:
-    """A short plain-text table of the summary."""
+    """A short plain-text table of the summary (what `phadapt reproduce` prints).
+
+    **Arguments:**
+
+    - `summary`: the dict of `summarize`.
+
+    **Returns:** the table, a string.
+    """
 
     def vec(v):
         return "[" + ", ".join(f"{x:+.3e}" for x in v) + "]"

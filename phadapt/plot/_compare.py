@@ -8,7 +8,14 @@ from .._sim import Status
 
 
 def plot_comparison(comparison: Comparison):
-    """Median and 5-95 % band of ``||qbar||(t)`` per controller; ISE and peak torque."""
+    """Median and 5-95 % band of ``||qbar||(t)`` per controller; ISE and peak torque.
+
+    **Arguments:**
+
+    - `comparison`: a `Comparison`.
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
     ts = comparison.ts
     data_ise, data_u = [], []

@@ -14,5 +14,14 @@ def figure(ax=None, figsize=(7, 3.8)):
 
 
 def save(fig, path) -> None:
-    """Save `fig` to `path` atomically and close it."""
+    """Save `fig` to `path` atomically (written to a temporary file, then renamed) and close
+    it.
+
+    **Arguments:**
+
+    - `fig`: a matplotlib ``Figure``.
+    - `path`: the file; its suffix picks the format.
+
+    **Returns:** `None`.
+    """
     save_figure(fig, path)

@@ -8,8 +8,16 @@ from ._figure import figure
 
 
 def plot_envelope(results: dict[str, MonteCarloResult], ax=None):
-    """Median and 5-95 % band of ``||qbar||(t)`` over the successful members, per run
-    (e.g. ``{"adaptive": ..., "nominal": ...}``), on a log scale."""
+    """Median and 5-95 % band of ``||qbar||(t)`` over the successful members, per run, on a
+    log scale.
+
+    **Arguments:**
+
+    - `results`: ``{label: MonteCarloResult}``, e.g. ``{"adaptive": ..., "nominal": ...}``.
+    - `ax`: an existing matplotlib axes to draw into (default: a new figure).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = figure(ax)
     for label, res in results.items():
         low, mid, high = envelope(res)
@@ -30,7 +38,15 @@ def plot_envelope(results: dict[str, MonteCarloResult], ax=None):
 
 
 def plot_settling_histogram(result: MonteCarloResult, ax=None):
-    """Histogram of the settling times of the successful members."""
+    """Histogram of the settling times of the successful members.
+
+    **Arguments:**
+
+    - `result`: a `MonteCarloResult`.
+    - `ax`: an existing matplotlib axes to draw into (default: a new figure).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = figure(ax)
     times = result.settling_time[result.succeeded]
     settled = times[np.isfinite(times)]
@@ -49,7 +65,16 @@ def plot_settling_histogram(result: MonteCarloResult, ax=None):
 
 
 def plot_final_estimates(result: MonteCarloResult, nominal=None, max_points: int = 5000):
-    """Final estimate against each member's real value, one panel per parameter."""
+    """Final estimate against each member's real value, one panel per parameter.
+
+    **Arguments:**
+
+    - `result`: a `MonteCarloResult`.
+    - `nominal`: the nominal values, drawn as dashed lines (optional).
+    - `max_points`: at most this many members are drawn.
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     names = result.parameter_names
     fig, axes = plt.subplots(
         1, len(names), figsize=(3.2 * len(names), 3.4), constrained_layout=True, squeeze=False
@@ -73,7 +98,14 @@ def plot_final_estimates(result: MonteCarloResult, nominal=None, max_points: int
 def plot_sweep(sweeps: dict[str, SweepResult]):
     """Sec. V: settling time, ``int ||qbar||^2`` and ``||qbar(t1)||`` against
     ``||qbar(0)||`` (median and 5-95 % over the directions), one line per sweep.
-    Members not settled by ``t1`` are drawn at ``t1``."""
+    Members not settled by ``t1`` are drawn at ``t1``.
+
+    **Arguments:**
+
+    - `sweeps`: ``{label: SweepResult}``.
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8), constrained_layout=True)
     first = next(iter(sweeps.values())).result
     t1, tol = float(first.ts[-1]), first.settle_tol

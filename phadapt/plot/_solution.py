@@ -8,7 +8,16 @@ from ._figure import figure
 
 
 def plot_tracking_errors(sol: ClosedLoopSolution, title: str, ax=None):
-    """qbar_i(t) per joint (the paper's Figures 2 and 3)."""
+    """``qbar_i(t)`` per joint (the paper's Figures 2 and 3).
+
+    **Arguments:**
+
+    - `sol`: a `ClosedLoopSolution`.
+    - `title`: the figure title.
+    - `ax`: an existing matplotlib axes to draw into (default: a new figure).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = figure(ax)
     ts, qbar = np.asarray(sol.ts), np.asarray(sol.qbar)
     for i in range(qbar.shape[1]):
@@ -21,7 +30,17 @@ def plot_tracking_errors(sol: ClosedLoopSolution, title: str, ax=None):
 
 
 def plot_estimates(sol: ClosedLoopSolution, real, title: str = "Parameter estimates", ax=None):
-    """Physical estimates (nominal + zhat) against their real values (paper Figure 4)."""
+    """Physical estimates (nominal + zhat) against their real values (paper Figure 4).
+
+    **Arguments:**
+
+    - `sol`: a `ClosedLoopSolution`.
+    - `real`: the real parameter values (``system.real``).
+    - `title`: the figure title.
+    - `ax`: an existing matplotlib axes to draw into (default: a new figure).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = figure(ax)
     ts, est = np.asarray(sol.ts), np.asarray(sol.estimates)
     real = np.asarray(real)
@@ -35,7 +54,15 @@ def plot_estimates(sol: ClosedLoopSolution, real, title: str = "Parameter estima
 
 
 def plot_energy(sol: ClosedLoopSolution, ax=None):
-    """H of eq. (36) (log scale) and the residual of eq. (38)."""
+    """H of eq. (36) (log scale) and the residual of eq. (38) along one solution.
+
+    **Arguments:**
+
+    - `sol`: a `ClosedLoopSolution`.
+    - `ax`: an existing matplotlib axes to draw into (default: a new figure).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     if ax is None:
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.5), constrained_layout=True)
     else:

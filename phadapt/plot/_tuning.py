@@ -6,7 +6,17 @@ import numpy as np
 
 def plot_tuning_loss(grad_history, grad_times, nm_history, batch: int):
     """Training cost against simulations run and wall time: Adam (best so far) and, if
-    given, the Nelder-Mead history of ``(evaluations, seconds, best J)`` rows."""
+    given, the Nelder-Mead history.
+
+    **Arguments:**
+
+    - `grad_history`: the training cost per Adam step; `grad_times`: their wall times.
+    - `nm_history`: ``(evaluations, seconds, best J)`` rows of `phadapt.nelder_mead_tune`,
+      or None.
+    - `batch`: the batch size (simulations per step).
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, (ax_sims, ax_time) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
     best = np.minimum.accumulate(grad_history)
     sims = batch * np.arange(1, len(grad_history) + 1)
@@ -29,7 +39,14 @@ def plot_tuning_loss(grad_history, grad_times, nm_history, batch: int):
 
 
 def plot_tuning_envelopes(before, after):
-    """Held-out ``||qbar(t)||`` envelopes (`phadapt.error_envelope`) before and after."""
+    """Held-out ``||qbar(t)||`` envelopes (`phadapt.error_envelope`) before and after tuning.
+
+    **Arguments:**
+
+    - `before`, `after`: the envelopes of `phadapt.error_envelope`.
+
+    **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+    """
     fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
     for (ts, (lo, med, hi)), label, color in (
         (before, "paper gains", "C3"),
