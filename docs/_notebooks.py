@@ -42,7 +42,9 @@ def main(argv=None) -> int:
         notebook = nbformat.read(path, as_version=4)
         with tempfile.TemporaryDirectory() as cwd:  # files the notebook writes go here
             NotebookClient(
-                notebook, timeout=900, kernel_name="python3",
+                notebook,
+                timeout=900,
+                kernel_name="python3",
                 resources={"metadata": {"path": cwd}},
             ).execute()
         target = args.out / path.name
