@@ -79,7 +79,7 @@ def test_every_public_name_is_in_the_reference():
         path for path, obj in _public() if path not in documented and id(obj) not in by_id
     ]
     assert not missing, f"add `::: name` entries to docs/api/*.md for {missing}"
-    assert len(documented) >= 100  # 116 public names, 101 distinct objects
+    assert len(documented) >= 100  # 116 public names, 106 distinct objects
 
 
 def test_namespaces_have_reference_pages():
