@@ -7,7 +7,10 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-NOTEBOOKS = sorted((pathlib.Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
+ROOT = pathlib.Path(__file__).parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+#: Executed copies for the documentation site (docs/_hooks.py renders them).
+EXECUTED = ROOT / "build" / "docs-notebooks"
 
 
 def test_all_five_notebooks_exist():
@@ -40,3 +43,7 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
         resources={"metadata": {"path": str(tmp_path)}},
     ).execute()
     print(f"{path.stem}: {time.perf_counter() - start:.1f} s")
+    EXECUTED.mkdir(parents=True, exist_ok=True)
+    tmp = EXECUTED / f".{path.name}.tmp"
+    nbformat.write(notebook, tmp)
+    tmp.replace(EXECUTED / path.name)
