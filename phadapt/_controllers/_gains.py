@@ -15,7 +15,8 @@ class Gains(eqx.Module):
     - `kd`: ``Kd`` (k x k), the damping injection ``ubar = -Kd ybar``.
     - `ka`: ``Ka`` (m x m), the adaptation gain of eq. (34).
 
-    All three must be symmetric positive definite. They are ordinary array fields, so
+    All three must be finite, symmetric and positive definite (concrete values are
+    checked: a non-symmetric gain raises `ValueError`). They are ordinary array fields, so
     new gains never recompile and gradients flow through them.
     """
 
@@ -31,10 +32,7 @@ class Gains(eqx.Module):
                 raise ValueError(f"Gain `{name}` must be square, got shape {g.shape}.")
             if not isinstance(g, jnp.ndarray) or not is_concrete(g):
                 continue
-            if g.size and not np.all(np.linalg.eigvalsh(0.5 * (g + g.T)) > 0):
-                raise ValueError(
-                    f"Gain `{name}` must be positive definite, got {np.asarray(g)}."
-                )
+            _check_concrete(name, np.asarray(g))
         if self.kp.shape != self.kd.shape:
             raise ValueError(f"`kp` {self.kp.shape} and `kd` {self.kd.shape} differ in shape.")
 
@@ -46,6 +44,23 @@ class Gains(eqx.Module):
     def diagonals(self) -> dict[str, list[float]]:
         """``{"kp": [...], "kd": [...], "ka": [...]}`` (for JSON)."""
         return {n: np.diag(np.asarray(getattr(self, n))).tolist() for n in ("kp", "kd", "ka")}
+
+
+def _check_concrete(name: str, g: np.ndarray) -> None:
+    """Refuse a gain that is not finite, symmetric and positive definite: the
+    certificates (38) and (45) hold only for symmetric gains."""
+    if not g.size:
+        return
+    if not np.all(np.isfinite(g)):
+        raise ValueError(f"Gain `{name}` must be finite, got {g.tolist()}.")
+    scale = float(np.max(np.abs(g)))
+    if float(np.max(np.abs(g - g.T))) > 100 * np.finfo(g.dtype).eps * scale:
+        raise ValueError(
+            f"Gain `{name}` must be symmetric (the energy balance (38) and the bound (45) "
+            f"assume it), got {g.tolist()}; use 0.5 * (K + K.T) if that is what you mean."
+        )
+    if not np.all(np.linalg.eigvalsh(g) > 0):
+        raise ValueError(f"Gain `{name}` must be positive definite, got {g.tolist()}.")
 
 
 def _as_matrix(g, dtype):

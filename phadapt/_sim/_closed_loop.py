@@ -23,7 +23,23 @@ class Status(enum.IntEnum):
     SUCCESS = 0
     MAX_STEPS_REACHED = 1
     SOLVER_FAILURE = 2  # step size underflow or another diffrax failure
-    NON_FINITE = 3  # the solver finished but the state holds NaN or inf
+    NON_FINITE = 3  # NaN or inf in the state, or in the right-hand side at the start
+
+    def advice(self) -> str:
+        """What a failure of this kind means and what to change (for error messages)."""
+        return _ADVICE[self]
+
+
+_ADVICE = {
+    Status.SUCCESS: "the solve succeeded",
+    Status.MAX_STEPS_REACHED: "the solver used its whole step budget: raise `max_steps`, "
+    "shorten the horizon or loosen the tolerances",
+    Status.SOLVER_FAILURE: "the step size underflowed or diffrax failed otherwise: loosen "
+    "the tolerances or check the model for stiffness",
+    Status.NON_FINITE: "the state or its rate is NaN or inf (an overflow, or NaN from the "
+    "model, the trajectory or the initial state): check those values; raising `max_steps` "
+    "will not help",
+}
 
 
 class StateLayout(eqx.Module):

@@ -56,9 +56,15 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
 def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
     sol = integrate(field, x0, ts, (system, controller), options)
     obs = jax.vmap(lambda t, x: observation(t, x, system, controller))(ts, sol.ys)
-    return solution_from_states(
+    out = solution_from_states(
         system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
     )
+    # A NaN or inf rate at the start makes diffrax reject every step and report
+    # max_steps_reached after 0 steps; name the real cause.
+    rate0 = field(ts[0], x0, (system, controller))
+    start_finite = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(rate0))
+    status = jnp.where(start_finite, out.status, Status.NON_FINITE).astype(out.status.dtype)
+    return eqx.tree_at(lambda s: s.status, out, status)
 
 
 # Trace counting lets the tests prove that new gains or states do not recompile.
@@ -120,9 +126,9 @@ def simulate(
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
     sol = _solve_jit(system, controller, x0, ts, options=options)
     if throw and is_concrete(sol.status) and int(sol.status) != Status.SUCCESS:
+        status = Status(int(sol.status))
         raise RuntimeError(
-            f"The closed-loop solve failed: {Status(int(sol.status)).name} after "
-            f"{int(sol.num_steps)} steps. Raise `max_steps`, loosen the tolerances or "
-            "check the model; pass throw=False to get the partial solution."
+            f"The closed-loop solve failed: {status.name} after {int(sol.num_steps)} "
+            f"steps: {status.advice()}. Pass throw=False to get the partial solution."
         )
     return sol

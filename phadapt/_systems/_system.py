@@ -190,6 +190,9 @@ def _validate(system: MechanicalSystem) -> None:
     for label, theta in (("nominal", system.nominal), ("real", system.real)):
         if not bool(jnp.all(jnp.isfinite(theta))):
             raise ValueError(f"The {label} parameter values contain NaN or inf: {theta}.")
+    for name, value in system.constants.items():
+        if not bool(jnp.all(jnp.isfinite(value))):
+            raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
     for q, qdot in zip(qs, qdots, strict=True):
         for label, theta in (("nominal", system.nominal), ("real", system.real)):

@@ -1,7 +1,10 @@
 """Gradient-based tuning of Kp, Kd, Ka through the diffrax solve (optax)."""
 
 import dataclasses
+import hashlib
+import io
 import json
+import math
 import pathlib
 import time
 from collections.abc import Callable
@@ -14,7 +17,15 @@ import optax
 
 from .._controllers import AbstractController, Gains
 from .._custom_types import Array, Float
-from .._sim import JOB_DEFAULTS, SolverOptions, initial_state, solve_on_lanes, solver_options
+from .._io import json_safe, write_atomic
+from .._sim import (
+    JOB_DEFAULTS,
+    SolverOptions,
+    Status,
+    initial_state,
+    solve_on_lanes,
+    solver_options,
+)
 from .._systems import MechanicalSystem
 
 _TUNING = JOB_DEFAULTS["tuning"]
@@ -191,32 +202,108 @@ class TuningResult:
         return d
 
 
-def _checkpoint_paths(directory):
-    directory = pathlib.Path(directory)
-    return directory / "checkpoint.eqx", directory / "checkpoint.json"
+#: The checkpoint: ONE file, replaced atomically, so a kill leaves the old one or the new
+#: one. Its first line names the format, its second is JSON metadata (the run's
+#: configuration, the step, the loss history, the length and SHA-256 of the rest), and
+#: the rest is the ``eqx.tree_serialise_leaves`` bytes of ``(params, opt_state)``.
+CHECKPOINT_NAME = "checkpoint.eqx"
+_MAGIC = b"phadapt-tuning-checkpoint 2\n"
+
+
+def checkpoint_path(directory) -> pathlib.Path:
+    return pathlib.Path(directory) / CHECKPOINT_NAME
 
 
 def _save_checkpoint(directory, params, opt_state, history, step, meta):
-    leaves_path, meta_path = _checkpoint_paths(directory)
-    tmp = leaves_path.with_suffix(".tmp")
-    eqx.tree_serialise_leaves(tmp, (params, opt_state))
-    tmp.replace(leaves_path)  # atomic: a crash never leaves a half-written checkpoint
-    meta_path.write_text(json.dumps({**meta, "step": step, "loss_history": history}))
+    buffer = io.BytesIO()
+    eqx.tree_serialise_leaves(buffer, (params, opt_state))
+    payload = buffer.getvalue()
+    header = {
+        **meta,
+        "step": step,
+        "loss_history": history,
+        "payload_bytes": len(payload),
+        "payload_sha256": hashlib.sha256(payload).hexdigest(),
+    }
+    line = json.dumps(json_safe(header), allow_nan=False).encode() + b"\n"
+    write_atomic(checkpoint_path(directory), lambda f: f.write(_MAGIC + line + payload))
 
 
-def _load_checkpoint(directory, params, opt_state, meta):
-    leaves_path, meta_path = _checkpoint_paths(directory)
-    if not (leaves_path.exists() and meta_path.exists()):
-        raise ValueError(f"No checkpoint to resume in {directory} (expected {leaves_path}).")
-    saved = json.loads(meta_path.read_text())
-    for key, value in meta.items():
+def _read_checkpoint(path: pathlib.Path):
+    """``(header, payload)`` of a checkpoint file, verified; ValueError naming the file."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ValueError(f"Cannot read the checkpoint {path}: {err}.") from None
+    if not data.startswith(_MAGIC):
+        raise ValueError(
+            f"{path} is not a phadapt tuning checkpoint (or was written by another version);"
+            " start a new run (drop --resume) or pass --overwrite."
+        )
+    line, _, payload = data[len(_MAGIC) :].partition(b"\n")
+    try:
+        header = json.loads(line)
+    except ValueError as err:
+        raise ValueError(f"The checkpoint {path} is corrupt (metadata: {err}).") from None
+    complete = (
+        isinstance(header, dict)
+        and header.get("payload_bytes") == len(payload)
+        and header.get("payload_sha256") == hashlib.sha256(payload).hexdigest()
+        and isinstance(header.get("loss_history"), list)
+        and header.get("step") == len(header["loss_history"])
+    )
+    if not complete:
+        raise ValueError(
+            f"The checkpoint {path} is corrupt or incomplete (its length, checksum or step "
+            "does not match its metadata); start a new run."
+        )
+    return header, payload
+
+
+def _load_checkpoint(directory, params, opt_state, meta, steps):
+    path = checkpoint_path(directory)
+    if not path.exists():
+        raise ValueError(f"No checkpoint to resume in {directory} (expected {path}).")
+    saved, payload = _read_checkpoint(path)
+    for key, value in json_safe(meta).items():
         if saved.get(key) != value:
             raise ValueError(
-                f"Cannot resume from {directory}: it was run with {key}={saved.get(key)!r}, "
+                f"Cannot resume from {path}: it was run with {key}={saved.get(key)!r}, "
                 f"this run asks for {value!r}."
             )
-    params, opt_state = eqx.tree_deserialise_leaves(leaves_path, (params, opt_state))
+    if steps < saved["step"]:
+        raise ValueError(
+            f"Cannot resume from {path}: it is at step {saved['step']} and this run asks "
+            f"for steps={steps}; a resume continues to a count >= {saved['step']}."
+        )
+    try:
+        params, opt_state = eqx.tree_deserialise_leaves(
+            io.BytesIO(payload), (params, opt_state)
+        )
+    except Exception as err:  # equinox/numpy raise several kinds here
+        raise ValueError(f"The checkpoint {path} does not fit this run: {err}") from None
     return params, opt_state, saved["loss_history"], saved["step"]
+
+
+def _diagonals(params: PositiveGains) -> dict:
+    """The gains' diagonals without validating them (they may have overflowed)."""
+    to = _from_log_diagonal if params.parameterization == "log" else _from_cholesky_raw
+    raws = {"kp": params.kp_raw, "kd": params.kd_raw, "ka": params.ka_raw}
+    return {n: np.diag(np.asarray(to(r))).tolist() for n, r in raws.items()}
+
+
+def _failure(step, value, status, params, lr, start_step) -> str:
+    status = np.asarray(status)
+    failed = status != Status.SUCCESS
+    kinds = sorted({Status(int(c)) for c in status[failed]})
+    head = f"Step {step}: the training cost is {value} with {int(failed.sum())} of {status.size} failed solves"
+    where = f" at gains {_diagonals(params)}"
+    if not kinds:
+        return f"{head}{where}; lower the learning rate (now {lr})."
+    advice = "; ".join(f"{k.name}: {k.advice()}" for k in kinds)
+    if step > start_step and Status.NON_FINITE in kinds:
+        advice += f"; the Adam steps led to these gains: lower the learning rate (now {lr})"
+    return f"{head}{where} ({advice})."
 
 
 def tune(
@@ -241,11 +328,19 @@ def tune(
 
     The training batch and the held-out batch are drawn from `seed` (disjoint keys).
     With `checkpoint_dir`, the parameters, optimizer state and loss history are saved
-    every `checkpoint_every` steps; ``resume=True`` continues from there and ends with
-    exactly the result of an uninterrupted run.
+    every `checkpoint_every` steps as one file (`CHECKPOINT_NAME`, replaced atomically,
+    with its step, configuration and checksum inside); ``resume=True`` verifies it and
+    continues to `steps` (which must be >= the saved step; a larger count continues the
+    run) and ends with exactly the result of an uninterrupted run of `steps` steps.
+
+    `heldout` holds the held-out cost before and after (None where a member failed) and
+    the counts ``failed_initial``, ``failed_final`` of failed held-out members.
+
+    **Raises** `ValueError` for bad arguments or a checkpoint that is corrupt or from
+    another configuration; `RuntimeError` when a training solve fails or the gains leave
+    the finite range (the message names the cause: step budget, overflow, learning rate).
     """
-    if steps < 0 or train_batch < 1 or heldout_batch < 1:
-        raise ValueError("`steps` must be >= 0 and the batch sizes >= 1.")
+    _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
     cost = TuningCost() if cost is None else cost
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
@@ -265,7 +360,7 @@ def tune(
         if checkpoint_dir is None:
             raise ValueError("`resume=True` needs `checkpoint_dir`.")
         params, opt_state, history, start_step = _load_checkpoint(
-            checkpoint_dir, params, opt_state, meta
+            checkpoint_dir, params, opt_state, meta, steps
         )
     if checkpoint_dir is not None:
         pathlib.Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
@@ -276,13 +371,14 @@ def tune(
         value, status, grads = batch_cost_and_grad(params, system, controller, x_train, cost)
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
-            raise RuntimeError(
-                f"Step {step}: the training cost is {value} with "
-                f"{int(np.sum(np.asarray(status) != 0))} failed solves at gains "
-                f"{params.to_gains().diagonals()}; lower the learning rate."
-            )
+            raise RuntimeError(_failure(step, value, status, params, learning_rate, 0))
         history.append(value)
         params, opt_state = _adam_step(params, opt_state, grads, optimizer)
+        if not all(np.all(np.isfinite(v)) for v in _diagonals(params).values()):
+            raise RuntimeError(
+                f"Step {step}: the optimizer step took the gains out of the finite range "
+                f"({_diagonals(params)}); lower the learning rate (now {learning_rate})."
+            )
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(J=f"{value:.4g}")
         if callback is not None:
@@ -290,20 +386,48 @@ def tune(
         done = step + 1
         if checkpoint_dir is not None and (done % checkpoint_every == 0 or done == steps):
             _save_checkpoint(checkpoint_dir, params, opt_state, history, done, meta)
+    if checkpoint_dir is not None and start_step == steps and steps > 0:
+        _save_checkpoint(checkpoint_dir, params, opt_state, history, steps, meta)
 
-    heldout_initial, _ = batch_cost(params0, system, controller, x_heldout, cost)
-    heldout_final, _ = batch_cost(params, system, controller, x_heldout, cost)
+    heldout = _heldout(params0, params, system, controller, x_heldout, cost)
     return TuningResult(
         cost=cost.describe(train_batch, heldout_batch),
         initial_gains=controller.gains.diagonals(),
-        final_gains=params.to_gains().diagonals(),
+        final_gains=_diagonals(params),
         loss_history=history,
-        heldout={"initial": float(heldout_initial), "final": float(heldout_final)},
+        heldout=heldout,
         wall_time_s=time.perf_counter() - start,
         steps=steps,
         seed=seed,
         params=params,
     )
+
+
+def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every):
+    for name, value, least in (
+        ("steps", steps, 0),
+        ("train_batch", train_batch, 1),
+        ("heldout_batch", heldout_batch, 1),
+        ("checkpoint_every", checkpoint_every, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+            raise ValueError(f"`{name}` must be an integer >= {least}, got {value!r}.")
+    lr = float(learning_rate)
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"`learning_rate` must be positive and finite, got {learning_rate}.")
+
+
+def _heldout(params0, params, system, controller, x_heldout, cost) -> dict:
+    """The held-out cost before and after, with the count of failed members (a cost
+    over failed members is None: it is not a number)."""
+    out = {}
+    for label, p in (("initial", params0), ("final", params)):
+        value, status = batch_cost(p, system, controller, x_heldout, cost)
+        failed = int(np.sum(np.asarray(status) != Status.SUCCESS))
+        value = float(value)
+        out[label] = value if failed == 0 and math.isfinite(value) else None
+        out[f"failed_{label}"] = failed
+    return out
 
 
 def _progress(iterable, enabled, **kwargs):
