@@ -11,7 +11,11 @@ from ._compare import (
     write_comparison as write_comparison,
 )
 from ._metrics import Metrics as Metrics, settling_time as settling_time
-from ._montecarlo import MonteCarloResult as MonteCarloResult, monte_carlo as monte_carlo
+from ._montecarlo import (
+    MonteCarloResult as MonteCarloResult,
+    check_memory as check_memory,
+    monte_carlo as monte_carlo,
+)
 from ._samplers import (
     RadialSampler as RadialSampler,
     Sample as Sample,

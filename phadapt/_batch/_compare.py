@@ -226,11 +226,13 @@ def format_table(comparison: Comparison, markdown: bool = False) -> str:
     return "\n".join(fmt_row.format(*row) for row in [head, *body])
 
 
-def write_comparison(comparison: Comparison, out) -> pathlib.Path:
+def write_comparison(comparison: Comparison, out, run_id: str | None = None) -> pathlib.Path:
     """Write compare.json and compare.md (the table) into `out`; returns the folder.
-    (The figure, `phadapt.plot.comparison`, is drawn by the caller.)"""
+    (The figure, `phadapt.plot.comparison`, is drawn by the caller.) `run_id`, if given,
+    is recorded in compare.json (`phadapt._io.RunFolder`)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "compare.json", {"rows": comparison.rows(), **comparison.info})
+    extra = {} if run_id is None else {"run_id": run_id}
+    write_json(out / "compare.json", {"rows": comparison.rows(), **comparison.info, **extra})
     write_text(out / "compare.md", format_table(comparison, markdown=True) + "\n")
     return out

@@ -107,24 +107,49 @@ def _host_part(out, count: int):
     return out
 
 
-def run_chunks(dynamic, static, indices, chunk, mesh, full, progress, batching="per-member"):
+def run_chunks(
+    dynamic,
+    static,
+    indices,
+    chunk,
+    mesh,
+    full,
+    progress,
+    batching="per-member",
+    saved=None,
+    on_chunk=None,
+):
     """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
-    one is copied to the host, so host work overlaps the solve."""
+    one is copied to the host, so host work overlaps the solve. `saved` maps a chunk's
+    first position to its output from an earlier run (not solved again); `on_chunk(start,
+    output)` is called with each newly solved chunk as soon as it is on the host."""
     from tqdm.auto import tqdm
 
-    outputs, pending = [], None
+    saved = {} if saved is None else saved
+    outputs, pending = {}, None
+
+    def finish(start, out, count):
+        outputs[start] = _host_part(out, count)
+        if on_chunk is not None:
+            on_chunk(start, outputs[start])
+        bar.update(count)
+
     with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
         for start in range(0, len(indices), chunk):
             part = indices[start : start + chunk]
+            if start in saved:
+                outputs[start] = saved[start]
+                bar.update(len(part))
+                continue
             batch = _global_indices(_padded(part, chunk), mesh)
             out = _chunk_jit(dynamic, static, batch, mesh, full, batching)
             if pending is not None:
-                outputs.append(_host_part(*pending))
-                bar.update(pending[1])
-            pending = (out, len(part))
-        outputs.append(_host_part(*pending))
-        bar.update(pending[1])
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outputs)
+                finish(*pending)
+            pending = (start, out, len(part))
+        if pending is not None:
+            finish(*pending)
+    parts = [outputs[start] for start in sorted(outputs)]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
 
 
 def chunk_size(chunk: int, n: int, num_devices: int) -> int:

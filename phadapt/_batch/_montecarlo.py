@@ -8,6 +8,7 @@ per-member metrics inside the compiled function; full trajectories are kept only
 requested indices.
 """
 
+import os
 import pathlib
 import time
 from collections.abc import Sequence
@@ -20,6 +21,7 @@ import numpy as np
 from .._controllers import AbstractController
 from .._sim import ClosedLoopSolution, SolverOptions, Status, solver_options
 from .._systems import MechanicalSystem
+from ._checkpoint import ChunkStore, fingerprint
 from ._engine import chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics
 from ._samplers import Sampler, UniformSampler
@@ -93,6 +95,22 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         raise ValueError(f"`settle_tol` must be positive, got {settle_tol}.")
 
 
+def check_memory(system: MechanicalSystem, n: int, num_save: int) -> None:
+    """Refuse, before computing, a batch whose per-member results cannot fit in memory."""
+    k, m = system.dof, system.num_parameters
+    per_member = 8 * (4 * k + 3 * m + 16) + 4 * int(num_save)
+    try:
+        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
+        return
+    if int(n) * per_member > available:
+        raise ValueError(
+            f"n={n} members need about {int(n) * per_member / 1e9:.3g} GB for their "
+            f"results ({per_member} bytes each) and this machine has "
+            f"{available / 1e9:.3g} GB: run fewer members (several runs with other seeds)."
+        )
+
+
 def monte_carlo(
     system: MechanicalSystem,
     controller: AbstractController,
@@ -111,6 +129,7 @@ def monte_carlo(
     devices=None,
     progress: bool = True,
     batching: str = "per-member",
+    checkpoint_dir=None,
 ) -> MonteCarloResult:
     """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
 
@@ -120,7 +139,8 @@ def monte_carlo(
       each member's plant is ``system.with_real(theta)`` with ``theta`` from the sampler.
     - `controller`: any `AbstractController` (e.g. `AdaptivePH`, `NominalTracking`).
     - `n`: the number of members. Member ``i`` is drawn from
-      ``jax.random.fold_in(key, i)``, so results do not depend on `chunk` or `devices`.
+      ``jax.random.fold_in(key, i)``, so the draws do not depend on `chunk` or `devices`
+      (the numbers only to rounding, see Determinism below).
     - `seed` or `key`: the randomness (`key`, a ``jax.random.key``, wins if given).
     - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``, a
       traceable function for one member; default ``UniformSampler()`` (qbar(0) within
@@ -148,6 +168,17 @@ def monte_carlo(
       shard, and reaching `max_steps` fails the whole shard. `num_steps` is the shared
       count; kept `trajectories` come from their own solve (equal within tolerance).
 
+    - `checkpoint_dir`: a folder where each completed chunk is saved as it finishes
+      (`phadapt._batch._checkpoint`); a later call with the same folder and the same
+      configuration solves only the missing chunks and returns a result bitwise equal
+      to an uninterrupted run (another configuration raises `ValueError`).
+
+    **Determinism.** Member ``i`` always gets the same draw. With the same chunk size
+    and device count (the same per-device batch) results are bitwise equal from run to
+    run and across resumes; another per-device batch size can let XLA vectorise the
+    lanes differently, which moves results by rounding only (relative differences up to
+    ~1e-11 in the statistics; the tests check 1e-9).
+
     **Returns** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
     solver failure, non-finite input or state) are kept with their status and excluded
     from `MonteCarloResult.summary` statistics, which counts and lists them.
@@ -155,6 +186,7 @@ def monte_carlo(
     start = time.perf_counter()
     ts = np.linspace(0.0, float(t1), int(num_save)) if ts is None else np.asarray(ts, float)
     check_inputs(system, controller, n, chunk, ts, settle_tol)
+    check_memory(system, n, ts.shape[0])
     if batching not in ("per-member", "shared-step"):
         raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
     key = jax.random.key(seed) if key is None else key
@@ -169,7 +201,23 @@ def monte_carlo(
     keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
     if keep.size and (keep.min() < 0 or keep.max() >= n):
         raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
-    metrics = run_chunks(dynamic, static, np.arange(n), size, mesh, False, progress, batching)
+    store = saved = None
+    if checkpoint_dir is not None:
+        config = fingerprint(args, n, size, mesh.size, batching)
+        store = ChunkStore(checkpoint_dir, config)
+        saved = store.load()
+    metrics = run_chunks(
+        dynamic,
+        static,
+        np.arange(n),
+        size,
+        mesh,
+        False,
+        progress,
+        batching,
+        saved=saved,
+        on_chunk=None if store is None else store.save,
+    )
     wall = time.perf_counter() - start
     sols = None
     if keep.size:

@@ -130,6 +130,17 @@ def member_inputs(sampler, key, index, system, controller):
     """The member's sample; a non-finite one is replaced by the reference case (and
     flagged) so that it cannot stall the batch."""
     sample = sampler(jax.random.fold_in(key, index), index, system, controller)
+    if not isinstance(sample, Sample):
+        raise ValueError(
+            f"The sampler must return a phadapt.Sample, got {type(sample).__name__}."
+        )
+    k, m = system.dof, system.num_parameters
+    for name, size in (("q0", k), ("p0", k), ("theta", m)):
+        shape = jnp.shape(getattr(sample, name))
+        if shape != (size,):
+            raise ValueError(
+                f"The sampler returned `{name}` of shape {shape}; this system needs ({size},)."
+            )
     sample = Sample(
         *(jnp.asarray(x, system.real.dtype) for x in (sample.q0, sample.p0, sample.theta))
     )

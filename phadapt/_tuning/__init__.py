@@ -3,6 +3,7 @@ error envelope. Imports the systems, controllers and simulation layers."""
 
 from ._envelope import error_envelope as error_envelope
 from ._gradient import (
+    CHECKPOINT_NAME as CHECKPOINT_NAME,
     PositiveGains as PositiveGains,
     TuningCost as TuningCost,
     TuningResult as TuningResult,

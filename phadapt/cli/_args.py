@@ -70,3 +70,60 @@ def solver_options_from(args):
         fixed_step=args.fixed_step,
         max_steps=args.max_steps,
     )
+
+
+def seed(text: str) -> int:
+    """A seed jax accepts: an integer in [-2**63, 2**63)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text}") from None
+    if not -(2**63) <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must lie in [-2**63, 2**63), got {text}")
+    return value
+
+
+def add_output_arguments(parser, resume: bool = False) -> None:
+    """``--out`` (required unless ``--resume``), ``--overwrite`` and, with `resume`,
+    ``--resume DIR`` (continue the unfinished run of DIR)."""
+    parser.add_argument(
+        "--out",
+        required=not resume,
+        help="output folder (written as one unit: OUT.partial, renamed onto OUT when done)",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a complete run in --out (or discard an unfinished one)",
+    )
+    if resume:
+        parser.add_argument(
+            "--resume",
+            metavar="DIR",
+            help="continue the interrupted run of DIR (or extend its complete run); "
+            "give the same arguments as that run",
+        )
+
+
+def run_folder(args, command: str):
+    """The `RunFolder` of the arguments `add_output_arguments` added, checked before
+    anything is computed."""
+    import pathlib
+
+    from .._io import RunFolder
+
+    resume = getattr(args, "resume", None)
+    out = args.out if args.out is not None else resume
+
+    def folder_of(path):
+        path = pathlib.Path(path).absolute()
+        return path.with_name(path.name.removesuffix(".partial"))
+
+    if resume is not None and args.out is not None and folder_of(args.out) != folder_of(resume):
+        raise ValueError(
+            "--resume continues the run in its own folder: give --out the same folder as "
+            "--resume, or leave --out out."
+        )
+    folder = RunFolder(out, command, overwrite=args.overwrite, resume=resume is not None)
+    args.out = str(folder.final)
+    return folder

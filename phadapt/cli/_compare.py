@@ -3,10 +3,13 @@
 import time
 
 from ._args import (
+    add_output_arguments,
     add_solver_arguments,
     positive,
     positive_int,
     relative_spread,
+    run_folder,
+    seed,
     solver_options_from,
 )
 
@@ -19,10 +22,10 @@ def add_parser(sub) -> None:
         help="run nominal, PH adaptive, Slotine-Li, computed torque and PD+ on one "
         "shared Monte Carlo set (the paper's 2R case by default)",
     )
-    cmp.add_argument("--out", required=True, help="output folder")
+    add_output_arguments(cmp)
     cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), default="planar_2r")
     cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
-    cmp.add_argument("--seed", type=int, default=0)
+    cmp.add_argument("--seed", type=seed, default=0)
     cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
     cmp.add_argument("--num-save", type=positive_int, default=401)
     cmp.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
@@ -38,11 +41,15 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from .. import UniformSampler, compare, format_table, planar_2r, vertical_2r
-    from .._batch import write_comparison
+    from .._batch import check_memory, write_comparison
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()
+    if args.num_save < 2:
+        raise ValueError(f"--num-save must be at least 2, got {args.num_save}.")
     system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    check_memory(system, args.n, args.num_save)
+    folder = run_folder(args, "compare")
     comparison = compare(
         system,
         controllers=tuple(args.controllers),
@@ -55,11 +62,12 @@ def run(args) -> int:
         chunk=args.chunk,
         options=solver_options_from(args),
     )
-    out = write_comparison(comparison, args.out)
-    save(plot_comparison(comparison), out / "compare.png")
+    write_comparison(comparison, folder.dir, run_id=folder.run_id)
+    save(plot_comparison(comparison), folder.path("compare.png"))
+    final = folder.commit()
     print(format_table(comparison))
     print(
-        f"wrote {args.out}/compare.json compare.md compare.png "
+        f"wrote {final}/compare.json compare.md compare.png "
         f"in {time.perf_counter() - start:.1f} s"
     )
     return 0

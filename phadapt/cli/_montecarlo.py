@@ -1,14 +1,15 @@
 """``phadapt montecarlo``: a batch over initial errors and real parameters (the paper's 2R
 case)."""
 
-import pathlib
-
 from ._args import (
+    add_output_arguments,
     add_solver_arguments,
     non_negative,
     positive,
     positive_int,
     relative_spread,
+    run_folder,
+    seed,
     solver_options_from,
 )
 
@@ -20,9 +21,9 @@ def add_parser(sub) -> None:
         description="Closed loops of the paper's 2R arm over random initial errors and real "
         "parameters; writes results.npz, summary.json and figures into --out.",
     )
-    mc.add_argument("--out", required=True, help="output folder")
+    add_output_arguments(mc, resume=True)
     mc.add_argument("--n", type=positive_int, default=4096, help="members (default 4096)")
-    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--seed", type=seed, default=0)
     mc.add_argument(
         "--q0-spread",
         type=non_negative,
@@ -134,13 +135,15 @@ def _setup(args):
 
 
 def run(args) -> int:
+    import shutil
+    import sys
+
     from .. import monte_carlo, summarize
     from .._io import write_json
     from ..plot import plot_envelope, plot_final_estimates, plot_settling_histogram, save
 
     if args.compare_n < 0 or args.trajectories < 0:
         raise ValueError("--compare-n and --trajectories must be >= 0.")
-    out = pathlib.Path(args.out)
     system, laws, sampler, options = _setup(args)
     main_law = "nominal" if args.nominal else "adaptive"
     other_law = "adaptive" if args.nominal else "nominal"
@@ -155,24 +158,36 @@ def run(args) -> int:
         progress=not args.no_progress,
         batching=args.batching,
     )
+    check_size(system, args.n, args.num_save)
+    folder = run_folder(args, "montecarlo")
+    if folder.resumed_complete:
+        raise ValueError(
+            f"{folder.final} holds a complete run: nothing to resume (pass --overwrite "
+            "instead of --resume to run it again)."
+        )
+    out = folder.dir
     result = monte_carlo(
         system,
         laws[main_law],
         args.n,
         trajectories=range(min(args.trajectories, args.n)),
+        checkpoint_dir=out / "chunks" / main_law,
         **common,
     )
     result.save(out)
     summary = summarize(result)
     envelopes = {f"{main_law}": result}
     if args.compare_n:
-        other = monte_carlo(system, laws[other_law], min(args.compare_n, args.n), **common)
+        n_other = min(args.compare_n, args.n)
+        chunks = out / "chunks" / other_law
+        other = monte_carlo(system, laws[other_law], n_other, checkpoint_dir=chunks, **common)
         envelopes[f"{other_law} (first {other.n} members)"] = other
         summary["comparison"] = {
             k: v for k, v in summarize(other).items() if k != "failed_members"
         }
         summary["comparison"]["controller_law"] = other_law
     summary["controller_law"] = main_law
+    summary["run_id"] = folder.run_id
     write_json(out / "summary.json", summary)
     save(plot_envelope(envelopes), out / "envelope.png")
     save(plot_settling_histogram(result), out / "settling_time.png")
@@ -181,8 +196,23 @@ def run(args) -> int:
         _save_trajectories(result, out / "trajectories.npz")
     if args.sweep:
         _sweep(system, laws["adaptive"], args, out)
-    _report(summary, out)
+    shutil.rmtree(out / "chunks")
+    final = folder.commit()
+    _report(summary, final)
+    if summary["n_failed"] == summary["n"]:
+        print(
+            f"phadapt: error: all {summary['n']} members failed "
+            f"({summary['failures_by_status']}); no statistic is usable (results in {final})",
+            file=sys.stderr,
+        )
+        return 1
     return 0
+
+
+def check_size(system, n: int, num_save: int) -> None:
+    from .._batch import check_memory
+
+    check_memory(system, n, num_save)
 
 
 def _save_trajectories(result, path) -> None:

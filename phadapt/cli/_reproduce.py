@@ -3,14 +3,14 @@
 import time
 
 from .._controllers._paper import PAPER_KA, PAPER_KD, PAPER_KP
-from ._args import finite, positive
+from ._args import add_output_arguments, finite, positive, run_folder
 
 
 def add_parser(sub) -> None:
     rep = sub.add_parser(
         "reproduce", help="reproduce the paper's Figures 2-4 and write summary.json"
     )
-    rep.add_argument("--out", required=True, help="output folder")
+    add_output_arguments(rep)
     rep.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
     rep.add_argument("--q0", type=finite, nargs=2, default=[0.0, 0.0], metavar=("Q1", "Q2"))
     rep.add_argument("--p0", type=finite, nargs=2, default=[0.0, 0.0], metavar=("P1", "P2"))
@@ -26,12 +26,21 @@ def run(args) -> int:
     from ..paper import format_summary, reproduce
 
     start = time.perf_counter()
+    folder = run_folder(args, "reproduce")
     summary = reproduce(
-        args.out, t1=args.t1, q0=args.q0, p0=args.p0, kp=args.kp, kd=args.kd, ka=args.ka
+        folder.dir,
+        t1=args.t1,
+        q0=args.q0,
+        p0=args.p0,
+        kp=args.kp,
+        kd=args.kd,
+        ka=args.ka,
+        run_id=folder.run_id,
     )
+    final = folder.commit()
     print(format_summary(summary))
     print(
-        f"wrote {args.out}/fig2.png fig3.png fig4.png summary.json "
+        f"wrote {final}/fig2.png fig3.png fig4.png summary.json "
         f"in {time.perf_counter() - start:.1f} s"
     )
     return 0

@@ -1,10 +1,12 @@
 """``phadapt tune``: gradient tuning of the paper's case, the gradient-free baseline,
 tuning.json and figures."""
 
-import pathlib
+import shutil
+import sys
 import time
 
-from ._args import positive, positive_int
+from .._sim import JOB_DEFAULTS
+from ._args import add_output_arguments, positive, positive_int, run_folder, seed
 
 
 def run_tuning(args) -> dict:
@@ -26,17 +28,23 @@ def run_tuning(args) -> dict:
         tune,
     )
     from .._io import write_json
+    from .._tuning import CHECKPOINT_NAME
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
-    out, steps, batch, heldout, seed = args.out, args.steps, args.batch, args.heldout, args.seed
+    steps, batch, heldout, seed = args.steps, args.batch, args.heldout, args.seed
     horizon, resume, baseline = args.t1, args.resume, not args.no_baseline
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    cost = TuningCost(horizon=horizon, max_steps=args.max_steps)
+    folder = run_folder(args, "tune")
+    out = folder.dir
+    if folder.resumed_complete:  # extend a complete run: start from its checkpoint
+        source = folder.final / CHECKPOINT_NAME
+        if not source.exists():
+            raise ValueError(f"No checkpoint to resume in {folder.final} (expected {source}).")
+        shutil.copyfile(source, out / CHECKPOINT_NAME)
     system, trajectory = planar_2r(), paper_trajectory()
     controller = AdaptivePH(system, trajectory, paper_gains())
-    cost = TuningCost(horizon=horizon)
     times, start = [], time.perf_counter()
-    checkpoint_dir = out if resume is None else pathlib.Path(resume)
+    checkpoint_dir = out
     result = tune(
         system,
         controller,
@@ -47,11 +55,13 @@ def run_tuning(args) -> dict:
         cost=cost,
         learning_rate=args.lr,
         checkpoint_dir=checkpoint_dir,
-        resume=resume is not None,
+        # An unfinished run killed before its first checkpoint starts from step 0.
+        resume=resume is not None and (out / CHECKPOINT_NAME).exists(),
         progress=not args.no_progress,
         callback=lambda step, value: times.append(time.perf_counter() - start),
     )
     report = result.to_json()
+    report["run_id"] = folder.run_id
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
     x_heldout = sample_initial_states(system, controller, cost, heldout, key_heldout)
     nm_history = []
@@ -61,14 +71,16 @@ def run_tuning(args) -> dict:
         nm_params, nm_history = nelder_mead_tune(
             params0, system, controller, x_train, cost, max_evals=max(steps, 1)
         )
-        nm_heldout, _ = batch_cost(nm_params, system, controller, x_heldout, cost)
+        nm_heldout, nm_status = batch_cost(nm_params, system, controller, x_heldout, cost)
+        nm_failed = int(np.sum(np.asarray(nm_status) != 0))
         report["baseline"] = {
             "method": "Nelder-Mead (scipy, adaptive) in log-gain space, same training batch",
             "evaluations": len(nm_history),
             "simulations": len(nm_history) * batch,
             "wall_time_s": nm_history[-1][1] if nm_history else 0.0,
             "train_best": nm_history[-1][2] if nm_history else None,
-            "heldout_final": float(nm_heldout),
+            "heldout_final": float(nm_heldout) if nm_failed == 0 else None,
+            "heldout_failed": nm_failed,
             "final_gains": nm_params.to_gains().diagonals(),
         }
     report["gradient"] = {
@@ -89,6 +101,7 @@ def run_tuning(args) -> dict:
     before = error_envelope(system, controller, controller.gains, x_heldout, horizon)
     after = error_envelope(system, controller, result.params.to_gains(), x_heldout, horizon)
     save(plot_tuning_envelopes(before, after), out / "envelope.png")
+    folder.commit()
     return report
 
 
@@ -97,11 +110,16 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=positive_int, default=200, help="optimizer steps")
     p.add_argument("--batch", type=positive_int, default=64, help="training batch size")
     p.add_argument("--heldout", type=positive_int, default=256, help="held-out batch size")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--lr", type=positive, default=0.05, help="Adam learning rate")
     p.add_argument("--t1", type=positive, default=20.0, metavar="SECONDS", help="horizon T")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--resume", metavar="DIR", help="continue from the checkpoint in DIR")
+    p.add_argument(
+        "--max-steps",
+        type=positive_int,
+        default=JOB_DEFAULTS["tuning"].max_steps,
+        help="step budget of each solve (raise it for long horizons)",
+    )
+    add_output_arguments(p, resume=True)
     p.add_argument("--no-baseline", action="store_true", help="skip Nelder-Mead")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_run)
@@ -112,8 +130,16 @@ def _run(args) -> int:
 
     start = time.perf_counter()
     report = run_tuning(args)
-    j0, j1 = report["heldout"]["initial"], report["heldout"]["final"]
-    print(f"held-out J: {j0:.5g} -> {j1:.5g} ({100 * (1 - j1 / j0):.1f} % lower)")
+    held = report["heldout"]
+    j0, j1 = held["initial"], held["final"]
+
+    def fmt(j, failed):
+        return f"{j:.5g}" if j is not None else f"failed ({failed} of {args.heldout} members)"
+
+    change = "" if None in (j0, j1) else f" ({100 * (1 - j1 / j0):.1f} % lower)"
+    print(
+        f"held-out J: {fmt(j0, held['failed_initial'])} -> {fmt(j1, held['failed_final'])}{change}"
+    )
     for name in ("kp", "kd", "ka"):
         print(
             f"  {name}: {np.round(report['initial_gains'][name], 3).tolist()} -> "
@@ -122,11 +148,20 @@ def _run(args) -> int:
     if "baseline" in report:
         b = report["baseline"]
         print(
-            f"Nelder-Mead, {b['simulations']} simulations: held-out J {b['heldout_final']:.5g}"
+            f"Nelder-Mead, {b['simulations']} simulations: held-out J "
+            f"{fmt(b['heldout_final'], b['heldout_failed'])}"
             f" in {b['wall_time_s']:.1f} s (Adam: {report['gradient']['wall_time_s']:.1f} s)"
         )
     print(
         f"wrote {args.out}/tuning.json loss.png envelope.png "
         f"in {time.perf_counter() - start:.1f} s"
     )
+    if j1 is None:
+        print(
+            f"phadapt: error: the tuned gains fail on {held['failed_final']} of "
+            f"{args.heldout} held-out members: the result is not usable (lower --lr or "
+            "raise --max-steps)",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -55,8 +55,10 @@ def reproduce(
     kd=PAPER_KD,
     ka=PAPER_KA,
     num_save: int = 2001,
+    run_id: str | None = None,
 ) -> dict:
-    """Run the nominal and adaptive closed loops of Sec. IV and write fig2-4 and summary.json."""
+    """Run the nominal and adaptive closed loops of Sec. IV and write fig2-4 and summary.json
+    (with `run_id`, if given: `phadapt._io.RunFolder`)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = planar_2r()
@@ -77,6 +79,8 @@ def reproduce(
         plot_estimates(adaptive, system.real, "Fig. 4: parameter estimates"), out / "fig4.png"
     )
     summary = summarize(nominal, adaptive)
+    if run_id is not None:
+        summary["run_id"] = run_id
     write_json(out / "summary.json", summary)
     return summary
 
