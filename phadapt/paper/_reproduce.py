@@ -64,6 +64,7 @@ def reproduce(
     kd=PAPER_KD,
     ka=PAPER_KA,
     num_save: int = 2001,
+    run_id: str | None = None,
 ) -> dict:
     """Run the nominal (30) and adaptive (33)-(34) closed loops of Sec. IV and write
     ``fig2.png``, ``fig3.png``, ``fig4.png`` and ``summary.json`` (`phadapt reproduce`).
@@ -75,6 +76,7 @@ def reproduce(
     - `q0`, `p0`: the initial state (zeros, the paper's).
     - `kp`, `kd`, `ka`: the gain diagonals (the paper's).
     - `num_save`: saved points (2001).
+    - `run_id`: written into ``summary.json`` when given (`phadapt._io.RunFolder`).
 
     **Returns:** the summary dict (`summarize`).
     """
@@ -98,6 +100,8 @@ def reproduce(
         plot_estimates(adaptive, system.real, "Fig. 4: parameter estimates"), out / "fig4.png"
     )
     summary = summarize(nominal, adaptive)
+    if run_id is not None:
+        summary["run_id"] = run_id
     write_json(out / "summary.json", summary)
     return summary
 
