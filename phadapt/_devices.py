@@ -35,10 +35,17 @@ def _backend_started() -> bool:
 def use_cpu_devices(count: int | None = None) -> int | None:
     """Ask JAX for `count` host devices (default: one per core) before its backend starts.
 
-    Returns the count asked for, or None where nothing was changed (the user chose, or
-    the backend is running already and the count differs: then a warning says so).
+    Monte Carlo splits each chunk over ``jax.devices()``; this sets JAX's own
+    ``jax_num_cpu_devices``, which only takes effect before the first computation.
 
-    **Raises** `ValueError` if `count` is not a positive integer.
+    **Arguments:**
+
+    - `count`: the number of CPU host devices (default: the cores this process may use).
+
+    **Returns:** the count asked for, or None where nothing was changed (the backend is
+    running already; if its device count differs, a warning says so).
+
+    **Raises:** `ValueError` if `count` is not a positive integer.
     """
     if count is not None and (
         isinstance(count, bool) or not isinstance(count, int) or count < 1

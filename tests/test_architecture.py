@@ -14,7 +14,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "phadapt"
 
 #: Lower layers first; a module may import its own package and any layer before its own.
 LAYERS = [
-    {"_custom_types", "_misc", "_io"},
+    {"_custom_types", "_misc", "_io", "_devices"},
     {"_systems"},
     {"_controllers", "_robots"},
     {"_sim"},
