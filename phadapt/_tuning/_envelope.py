@@ -21,17 +21,15 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     50th and 95th percentiles.
     """
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
-    cost = TuningCost(horizon=horizon)
     ts = jnp.linspace(0.0, horizon, num)
-
-    @jax.jit
-    def norms(x0s):
-        def one(x0):
-            return jnp.linalg.norm(
-                solve_for_cost(system, controller, x0, ts, cost).qbar, axis=1
-            )
-
-        return jax.vmap(one)(x0s)
-
-    qbar = np.asarray(norms(x0s))
+    qbar = np.asarray(_error_norms(system, controller, x0s, ts, TuningCost(horizon=horizon)))
     return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)
+
+
+@eqx.filter_jit
+def _error_norms(system, controller, x0s, ts, cost):
+    # One compile per system and controller type: new gains or states reuse it.
+    def one(x0):
+        return jnp.linalg.norm(solve_for_cost(system, controller, x0, ts, cost).qbar, axis=1)
+
+    return jax.vmap(one)(x0s)
