@@ -25,6 +25,13 @@ from ._ph import (
     regressor as regressor,
     tracking_input as tracking_input,
 )
+from ._robust import (
+    AbstractAdaptation as AbstractAdaptation,
+    DeadZone as DeadZone,
+    PlainAdaptation as PlainAdaptation,
+    Projection as Projection,
+    SigmaModification as SigmaModification,
+)
 from ._slotine_li import (
     SlotineLi as SlotineLi,
     reference_torque as reference_torque,
@@ -32,7 +39,9 @@ from ._slotine_li import (
 )
 from ._trajectory import (
     AbstractTrajectory as AbstractTrajectory,
+    BlendedTrajectory as BlendedTrajectory,
     FunctionTrajectory as FunctionTrajectory,
     Sinusoid as Sinusoid,
     as_trajectory as as_trajectory,
+    quintic_blend as quintic_blend,
 )

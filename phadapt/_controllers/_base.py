@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from .._custom_types import ParamVector, Scalar, ScalarLike, Vector
 from .._systems import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
 from ._gains import Gains
+from ._robust import AbstractAdaptation, PlainAdaptation
 from ._trajectory import AbstractTrajectory, as_trajectory
 
 
@@ -73,6 +74,16 @@ class AbstractController(eqx.Module):
             raise ValueError(
                 f"The desired trajectory returns shape {qd.shape}; dof={k} needs ({k},)."
             )
+
+    #: What becomes of the certificate (38): "exact", "inequality" (``dH/dt <=
+    #: -dissipation``) or "none" (not a guarantee); see `phadapt._controllers._robust`.
+    @property
+    def balance(self) -> str:
+        return "exact"
+
+    def project(self, system: MechanicalSystem, zhat: ParamVector) -> ParamVector:
+        """The estimate kept after a discrete (sampled) update; identity by default."""
+        return zhat
 
     @abc.abstractmethod
     def num_adaptive_states(self, system: MechanicalSystem) -> int:
@@ -152,6 +163,11 @@ class AbstractNominalLaw(AbstractController):
 
     adaptive: ClassVar[bool] = False
 
+    @property
+    def balance(self) -> str:
+        # With a wrong model neither the balance (38) nor the bound (45) is a guarantee.
+        return "none"
+
     def num_adaptive_states(self, system):
         return 0
 
@@ -169,9 +185,42 @@ class AbstractNominalLaw(AbstractController):
 
 
 class AbstractAdaptiveLaw(AbstractController):
-    """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``."""
+    """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``.
 
+    Built as ``Law(system, trajectory, gains, adaptation=None)``: `adaptation` an
+    `AbstractAdaptation` (`PlainAdaptation`, the law as written, by default; or
+    `Projection`, `SigmaModification`, `DeadZone`).
+    """
+
+    adaptation: AbstractAdaptation
     adaptive: ClassVar[bool] = True
+
+    def __init__(self, system, trajectory, gains, adaptation: AbstractAdaptation | None = None):
+        super().__init__(system, trajectory, gains)
+        adaptation = PlainAdaptation() if adaptation is None else adaptation
+        if not isinstance(adaptation, AbstractAdaptation):
+            raise ValueError(
+                "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
+                f"DeadZone), got {type(adaptation).__name__}."
+            )
+        lower = getattr(adaptation, "lower", None)
+        if lower is not None and lower.shape != (system.num_parameters,):
+            raise ValueError(
+                f"The projection bounds need {system.num_parameters} values (one per "
+                f"uncertain parameter), got {lower.shape}."
+            )
+        self.adaptation = adaptation
+
+    @property
+    def balance(self) -> str:
+        return self.adaptation.balance
+
+    def project(self, system, zhat):
+        return self.adaptation.project(zhat, system.nominal)
+
+    def adapted_rate(self, system, tau, zhat, error):
+        """``zhat'`` from the raw update `tau` through the law's `adaptation`."""
+        return self.adaptation.rate(tau, zhat, system.nominal, self.gains.ka, error)
 
     def num_adaptive_states(self, system):
         return system.num_parameters

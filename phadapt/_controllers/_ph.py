@@ -87,6 +87,8 @@ class AdaptivePH(AbstractAdaptiveLaw):
 
     Building it checks assumption A.4 (M, D, rho affine in the uncertain parameters).
     Its certificate is H of eq. (36), whose rate is ``-ybar^T (D + Kd) ybar``, eq. (38).
+    ``adaptation=`` modifies (34) (`Projection`, `SigmaModification`, `DeadZone` on
+    ``ybar``; see `phadapt._controllers._robust` for what remains of (38)).
     """
 
     def control(self, system, t, q, y, zhat):
@@ -99,7 +101,8 @@ class AdaptivePH(AbstractAdaptiveLaw):
         u, pullback = jax.vjp(exact_input, system.nominal + zhat)
         ybar = y - self.trajectory.derivatives(t)[1]
         (regressor_t_ybar,) = pullback(ybar)
-        return u, -matvec(self.gains.ka, regressor_t_ybar)
+        tau = -matvec(self.gains.ka, regressor_t_ybar)
+        return u, self.adapted_rate(system, tau, zhat, ybar)
 
     def lyapunov(self, system, t, q, p, zhat):
         return ph_lyapunov(self, system, t, q, p, zhat)

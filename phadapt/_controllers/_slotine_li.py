@@ -100,6 +100,8 @@ class SlotineLi(AbstractAdaptiveLaw):
     ``qbar, ybar -> 0`` (Barbalat). Parameter convergence needs ``Y`` persistently
     exciting. In a `ClosedLoopSolution` of this law, ``lyapunov`` is ``V``,
     ``dissipation`` is ``-dV/dt`` above and ``energy_residual`` their balance (zero).
+    ``adaptation=`` modifies the update (`Projection`, `SigmaModification`, `DeadZone`,
+    the dead zone on ``s``).
     """
 
     def control(self, system, t, q, y, zhat):
@@ -110,7 +112,8 @@ class SlotineLi(AbstractAdaptiveLaw):
         y_theta, pullback = jax.vjp(torque, system.nominal + zhat)
         s, _, _ = reference_signals(self.trajectory, self.gains, t, q, y)
         (regressor_t_s,) = pullback(s)
-        return y_theta - self.gains.kd @ s, -self.gains.ka @ regressor_t_s
+        tau = -self.gains.ka @ regressor_t_s
+        return y_theta - self.gains.kd @ s, self.adapted_rate(system, tau, zhat, s)
 
     def lyapunov(self, system, t, q, p, zhat) -> Scalar:
         mass = system.mass(q, system.real)

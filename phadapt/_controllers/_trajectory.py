@@ -7,7 +7,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._custom_types import ScalarLike, Vector
+from .._custom_types import Array, Float, ScalarLike, Vector
+from .._misc import is_concrete
 
 
 class AbstractTrajectory(eqx.Module):
@@ -74,3 +75,46 @@ def as_trajectory(trajectory) -> AbstractTrajectory:
         "A desired trajectory must be an AbstractTrajectory or a function t -> q_d(t), "
         f"got {type(trajectory).__name__}."
     )
+
+
+def quintic_blend(s):
+    """``phi(s) = 1 - 10 s^3 + 15 s^4 - 6 s^5`` on ``[0, 1]``, 0 after: phi(0) = 1, and
+    phi, phi', phi'' vanish at s = 1 (so the blend is C^2), phi'(0) = phi''(0) = 0."""
+    s = jnp.clip(s, 0.0, 1.0)
+    return 1.0 - s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
+
+
+class BlendedTrajectory(AbstractTrajectory):
+    """Trajectory initialization (paper Sec. V, after Krstic, Kanellakopoulos and
+    Kokotovic 1995; METHOD.md)::
+
+        q_r(t) = q_d(t) + phi(t / T) (e0 + t e1),   e0 = q(0) - q_d(0), e1 = q'(0) - q_d'(0)
+
+    with the quintic `quintic_blend` ``phi``: ``q_r(0) = q(0)``, ``q_r'(0) = q'(0)``, C^2,
+    and ``q_r = q_d`` from ``t = T`` on. A law tracking it starts with qbar(0) = ybar(0) = 0.
+    The blend is anchored at ``t = 0``. Fields are arrays: a new initial state or blend
+    time does not recompile.
+    """
+
+    desired: AbstractTrajectory
+    e0: Vector
+    e1: Vector
+    blend_time: Float[Array, ""]
+
+    def __init__(self, desired, q0, qdot0, blend_time):
+        self.desired = as_trajectory(desired)
+        dtype = jnp.result_type(float)
+        qd, qd1, _ = self.desired.derivatives(0.0)
+        self.e0 = jnp.asarray(q0, dtype) - qd
+        self.e1 = jnp.asarray(qdot0, dtype) - qd1
+        self.blend_time = jnp.asarray(blend_time, dtype)
+        if self.e0.shape != qd.shape or self.e1.shape != qd.shape:
+            raise ValueError(
+                f"`q0` and `qdot0` must have the trajectory's shape {qd.shape}, got "
+                f"{self.e0.shape} and {self.e1.shape}."
+            )
+        if is_concrete(self.blend_time) and not float(self.blend_time) > 0:
+            raise ValueError(f"`blend_time` must be positive, got {float(self.blend_time)}.")
+
+    def __call__(self, t):
+        return self.desired(t) + quintic_blend(t / self.blend_time) * (self.e0 + t * self.e1)

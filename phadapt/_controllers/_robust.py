@@ -1,0 +1,149 @@
+"""Robust modifications of the adaptation laws (34) and Slotine-Li's ``zhat' = -Gamma Y^T s``.
+
+Each is a small module held by an adaptive law as its `adaptation` field
+(``AdaptivePH(system, trajectory, gains, adaptation=Projection(lower, upper))``). It maps
+the unmodified update ``tau`` (``-Ka Delta^T ybar`` for (34), ``-Ka Y^T s`` for
+Slotine-Li) to the rate the law uses, and, for the discrete (sampled) law, the Euler step
+``zhat_{k+1}`` to the value kept (`project`). Textbook forms (Ioannou and Sun, *Robust
+Adaptive Control*, Sec. 4.6, 8.5; Ioannou and Kokotovic 1984), see METHOD.md.
+
+`balance` says what becomes of the certificate (38):
+
+- ``"exact"`` (`PlainAdaptation`): ``dH/dt = -ybar^T (D + Kd) ybar`` exactly.
+- ``"inequality"`` (`Projection`): ``dH/dt <= -ybar^T (D + Kd) ybar``; the residual
+  ``dH/dt + dissipation`` is ``<= 0``, the bound (45) still holds.
+- ``"none"`` (`SigmaModification`, `DeadZone`): extra terms (``-sigma zbar^T (zhat -
+  z0)``; ``zbar^T Ka^{-1} tau`` while frozen) that need the unknown ``z``; boundedness
+  survives (the point of them), the bound (45) is not claimed.
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._custom_types import Matrix, ParamVector, Vector
+from .._misc import is_concrete
+
+
+class AbstractAdaptation(eqx.Module):
+    """How an adaptive law turns its raw update ``tau`` into ``zhat'``."""
+
+    balance: ClassVar[str]
+
+    @abc.abstractmethod
+    def rate(
+        self,
+        tau: ParamVector,
+        zhat: ParamVector,
+        nominal: ParamVector,
+        ka: Matrix,
+        error: Vector,
+    ) -> ParamVector:
+        """``zhat'`` from the raw update `tau`, the estimate error `zhat`, the nominal
+        values, the gain `ka` and the adaptation error (``ybar``, or ``s`` for Slotine-Li)."""
+
+    def project(self, zhat: ParamVector, nominal: ParamVector) -> ParamVector:
+        """The estimate kept after a discrete step (identity unless bounded)."""
+        return zhat
+
+
+class PlainAdaptation(AbstractAdaptation):
+    """The law as written: ``zhat' = tau``."""
+
+    balance: ClassVar[str] = "exact"
+
+    def rate(self, tau, zhat, nominal, ka, error):
+        return tau
+
+
+class Projection(AbstractAdaptation):
+    """Discontinuous projection onto the box ``lower <= nominal + zhat <= upper``.
+
+    A component of ``tau`` is zeroed where the estimate is on (or past) a face and the
+    update points outward; for a diagonal ``Ka`` (checked when concrete) this is the
+    projection of METHOD.md, so ``zbar^T Ka^{-1} (zhat' - tau) <= 0`` whenever the real
+    parameters lie in the box: ``dH/dt <= -ybar^T (D + Kd) ybar``. The discrete law clips
+    after its Euler step (`project`), so its estimates never leave the box; the
+    continuous one leaves it at most by the solver's error at a face.
+
+    Use `Projection.relative` for ``[low, high] x nominal`` (a zero nominal, e.g.
+    friction, gets ``[0, inf)``).
+    """
+
+    lower: ParamVector
+    upper: ParamVector
+    balance: ClassVar[str] = "inequality"
+
+    def __init__(self, lower, upper):
+        dtype = jnp.result_type(float)
+        self.lower = jnp.asarray(lower, dtype)
+        self.upper = jnp.asarray(upper, dtype)
+
+    def __check_init__(self):
+        if self.lower.ndim != 1 or self.lower.shape != self.upper.shape:
+            raise ValueError(
+                "`lower` and `upper` must be 1-D, one value per uncertain parameter, "
+                f"got shapes {self.lower.shape} and {self.upper.shape}."
+            )
+        if is_concrete(self.lower) and not bool(jnp.all(self.lower <= self.upper)):
+            raise ValueError(
+                f"Projection needs lower <= upper, got {self.lower}, {self.upper}."
+            )
+
+    @classmethod
+    def relative(cls, nominal, low: float = 0.1, high: float = 10.0) -> "Projection":
+        """The box ``[low, high] x nominal`` per parameter; ``[0, inf)`` where nominal is 0."""
+        nominal = np.asarray(nominal, float)
+        if not 0 < low <= 1 <= high:
+            raise ValueError(f"Need 0 < low <= 1 <= high, got low={low}, high={high}.")
+        a, b = low * nominal, high * nominal
+        zero = nominal == 0
+        return cls(
+            np.where(zero, 0.0, np.minimum(a, b)), np.where(zero, np.inf, np.maximum(a, b))
+        )
+
+    def rate(self, tau, zhat, nominal, ka, error):
+        if is_concrete(ka) and not bool(jnp.all(ka == jnp.diag(jnp.diag(ka)))):
+            raise ValueError("Projection onto a box needs a diagonal `ka`.")
+        theta = nominal + zhat
+        outward = ((theta >= self.upper) & (tau > 0)) | ((theta <= self.lower) & (tau < 0))
+        return jnp.where(outward, 0.0, tau)
+
+    def project(self, zhat, nominal):
+        return jnp.clip(nominal + zhat, self.lower, self.upper) - nominal
+
+
+class SigmaModification(AbstractAdaptation):
+    """``zhat' = tau - sigma Ka (zhat - z0)`` (Ioannou and Kokotovic 1984); ``z0`` is the
+    prior estimate error (default 0: trust the nominal model). Bounded estimates under a
+    bounded disturbance, at the price of a bias towards ``z0``."""
+
+    sigma: float
+    prior: ParamVector | None = None
+    balance: ClassVar[str] = "none"
+
+    def __check_init__(self):
+        if is_concrete(self.sigma) and not float(self.sigma) >= 0:
+            raise ValueError(f"`sigma` must be >= 0, got {self.sigma}.")
+
+    def rate(self, tau, zhat, nominal, ka, error):
+        prior = jnp.zeros_like(zhat) if self.prior is None else self.prior
+        return tau - self.sigma * (ka @ (zhat - prior))
+
+
+class DeadZone(AbstractAdaptation):
+    """``zhat' = tau`` while ``||error|| > width``, else 0 (pick `width` above the noise
+    level of ``ybar``, or of ``s`` for Slotine-Li)."""
+
+    width: float
+    balance: ClassVar[str] = "none"
+
+    def __check_init__(self):
+        if is_concrete(self.width) and not float(self.width) >= 0:
+            raise ValueError(f"`width` must be >= 0, got {self.width}.")
+
+    def rate(self, tau, zhat, nominal, ka, error):
+        return jnp.where(error @ error > self.width**2, tau, 0.0)
