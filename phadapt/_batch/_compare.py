@@ -16,6 +16,8 @@ import equinox as eqx
 import numpy as np
 
 from .._controllers import (
+    AbstractAdaptation,
+    AbstractAdaptiveLaw,
     AbstractController,
     AbstractTrajectory,
     AdaptivePH,
@@ -28,7 +30,7 @@ from .._controllers import (
     paper_trajectory,
 )
 from .._io import write_json, write_text
-from .._sim import SolverOptions, Status
+from .._sim import Deployment, SolverOptions, Status
 from .._systems import MechanicalSystem, planar_2r
 from ._montecarlo import MonteCarloResult, monte_carlo
 
@@ -60,6 +62,8 @@ COMPARISON_FIELDS = (
     "parameter_error_initial",
     "parameter_error_final",
     "lyapunov_max_increase",
+    "saturation_fraction_max",
+    "estimate_error_max",
     "qbar_norm",
 )
 
@@ -78,6 +82,8 @@ def _comparison_metrics(result: MonteCarloResult, nominal) -> dict:
         ),
         "parameter_error_final": np.linalg.norm(result.parameter_error_final, axis=1),
         "lyapunov_max_increase": result.lyapunov_max_increase,
+        "saturation_fraction_max": np.max(result.saturation_fraction, axis=1),
+        "estimate_error_max": result.estimate_error_max,
         "qbar_norm": result.qbar_norm,
     }
 
@@ -128,10 +134,13 @@ def _row(name: str, m: dict) -> dict:
     }
 
 
-def _build(name: str, system, trajectory, gains) -> AbstractController:
+def _build(name: str, system, trajectory, gains, adaptation=None) -> AbstractController:
     if name not in CONTROLLERS:
         raise ValueError(f"Unknown controller {name!r}; choose from {list(CONTROLLERS)}.")
-    return CONTROLLERS[name](system, trajectory, gains)
+    law = CONTROLLERS[name]
+    if adaptation is not None and issubclass(law, AbstractAdaptiveLaw):
+        return law(system, trajectory, gains, adaptation)
+    return law(system, trajectory, gains)
 
 
 def compare(
@@ -148,6 +157,8 @@ def compare(
     settle_tol: float = 0.01,
     options: SolverOptions | None = None,
     chunk: int = 64,
+    deployment: Deployment | None = None,
+    adaptation: AbstractAdaptation | None = None,
 ) -> Comparison:
     """Run `controllers` (names of `CONTROLLERS`) on one shared Monte Carlo set.
 
@@ -156,6 +167,9 @@ def compare(
     +-20 % of Table I); 40 s saved at 401 points; Tsit5 at rtol 1e-6 (``solver_options("batch")``).
     Settling time: when ``||qbar||`` last drops below `settle_tol` [rad] (``inf`` if it
     does not by ``t1``). Each controller is one `monte_carlo` run (one compile).
+    `deployment` (a `Deployment`) runs every controller sampled, with the same sensors,
+    actuators and noise draws; `adaptation` (e.g. `Projection`) modifies the update of
+    the adaptive laws (PH and Slotine-Li).
     """
     system = planar_2r() if system is None else system
     trajectory = paper_trajectory() if trajectory is None else trajectory
@@ -164,9 +178,9 @@ def compare(
         raise ValueError(f"`n` must be a positive int, got {n!r}.")
     if not controllers:
         raise ValueError("`controllers` is empty.")
-    built = {name: _build(name, system, trajectory, gains) for name in controllers}
+    built = {name: _build(name, system, trajectory, gains, adaptation) for name in controllers}
     batch = dict(seed=seed, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
-    batch |= dict(options=options, chunk=chunk, progress=False)
+    batch |= dict(options=options, chunk=chunk, progress=False, deployment=deployment)
     metrics, timings, first = {}, {}, None
     for name, controller in built.items():
         result = monte_carlo(system, controller, n, **batch)
@@ -183,6 +197,8 @@ def compare(
         "parameter_names": list(system.parameter_names),
         "devices": first.info["devices"],
         "wall_time_s": timings,
+        "deployment": first.info["deployment"],
+        "adaptation": None if adaptation is None else type(adaptation).__name__,
     }
     return Comparison(
         names=tuple(built),

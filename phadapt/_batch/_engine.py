@@ -12,28 +12,42 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._sim import SolverOptions, initial_state, solve_batch, solve_on_lanes
+from .._sim import NOISE_STREAM, SolverOptions, initial_state, solve_batch, solve_deployed
 from ._metrics import Metrics, member_metrics
 from ._samplers import Sample, member_inputs
 
 _AXIS = "batch"
 
 
-def member_solution(system, controller, sample: Sample, ts, options: SolverOptions):
-    """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes."""
+def member_solution(
+    system, controller, sample: Sample, ts, options: SolverOptions, deployment=None, key=None
+):
+    """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes,
+    under `deployment` (`key`: the member's sensor and disturbance noise)."""
     plant = system.with_real(sample.theta)
     x0 = initial_state(plant, controller, sample.q0, sample.p0)
-    return solve_on_lanes(plant, controller, x0, ts, options=options)
+    return solve_deployed(
+        plant, controller, x0, ts, options=options, deployment=deployment, key=key, lanes=True
+    )
 
 
-def _member(system, controller, sampler, key, index, ts, options, tol, full):
+def member_noise_key(key, index):
+    """Member ``index``'s noise stream: ``fold_in(fold_in(key, index), NOISE_STREAM)``,
+    apart from its sampler's draws and independent of chunking and devices."""
+    return jax.random.fold_in(jax.random.fold_in(key, index), NOISE_STREAM)
+
+
+def _member(system, controller, sampler, key, index, ts, options, tol, deployment, full):
     sample, safe, finite = member_inputs(sampler, key, index, system, controller)
-    sol = member_solution(system, controller, safe, ts, options)
+    noise = member_noise_key(key, index)
+    sol = member_solution(system, controller, safe, ts, options, deployment, noise)
     metrics = member_metrics(sol, sample, safe, finite, tol)
     return (metrics, sol) if full else metrics
 
 
-def _shared_step_members(system, controller, sampler, key, indices, ts, options, tol, full):
+def _shared_step_members(
+    system, controller, sampler, key, indices, ts, options, tol, deployment, full
+):
     """The members of `indices` as one shared-step, batch-last solve (`solve_batch`)."""
     sample, safe, finite = jax.vmap(
         lambda i: member_inputs(sampler, key, i, system, controller)

@@ -21,8 +21,10 @@ class Metrics(eqx.Module):
     ybar|``, eq. (38)), `estimates_final`, `parameter_error_final` (estimate - real),
     `peak_torque` (``max_t max_i |u_i|`` over the save times), `lyapunov_max_increase`
     (the largest rise of the controller's Lyapunov function between save times, relative
-    to its initial value), `qbar_norm` (``||qbar||`` at the save times; float32 on the
-    host, for envelopes only).
+    to its initial value), `saturation_fraction` (k: per joint, the fraction of samples
+    at the torque limit under a `Deployment`, else 0), `estimate_error_max` (the bound
+    ``max_t ||theta_hat - theta_real||`` over the save times), `qbar_norm` (``||qbar||``
+    at the save times; float32 on the host, for envelopes only).
     """
 
     q0: Vector
@@ -44,6 +46,8 @@ class Metrics(eqx.Module):
     parameter_error_final: ParamVector
     peak_torque: Float[Array, ""]
     lyapunov_max_increase: Float[Array, ""]
+    saturation_fraction: Vector
+    estimate_error_max: Float[Array, ""]
     qbar_norm: Float[Array, " t"]
 
 
@@ -89,5 +93,7 @@ def member_metrics(
         parameter_error_final=sol.estimates[-1] - safe.theta,
         peak_torque=jnp.max(jnp.abs(sol.u)),
         lyapunov_max_increase=jnp.max(jnp.diff(sol.lyapunov)) / sol.lyapunov[0],
+        saturation_fraction=sol.saturation_fraction,
+        estimate_error_max=jnp.max(jnp.linalg.norm(sol.estimates - safe.theta, axis=1)),
         qbar_norm=norm,
     )

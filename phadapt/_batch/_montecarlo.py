@@ -18,7 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._controllers import AbstractController
-from .._sim import ClosedLoopSolution, SolverOptions, Status, solver_options
+from .._sim import (
+    ClosedLoopSolution,
+    Deployment,
+    SolverOptions,
+    Status,
+    check_deployment,
+    solver_options,
+)
 from .._systems import MechanicalSystem
 from ._engine import chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics
@@ -111,6 +118,7 @@ def monte_carlo(
     devices=None,
     progress: bool = True,
     batching: str = "per-member",
+    deployment: Deployment | None = None,
 ) -> MonteCarloResult:
     """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
 
@@ -147,6 +155,10 @@ def monte_carlo(
       but the members of a shard share the step count: one very stiff member slows its
       shard, and reaching `max_steps` fails the whole shard. `num_steps` is the shared
       count; kept `trajectories` come from their own solve (equal within tolerance).
+    - `deployment`: a `Deployment` (sampled-data control, sensors, actuators, trajectory
+      initialization from each member's initial state); ``None``: the continuous loop.
+      Member ``i``'s noise comes from ``fold_in(fold_in(key, i), NOISE_STREAM)``, so it
+      too is independent of `chunk` and `devices`. Needs ``batching="per-member"``.
 
     **Returns** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
     solver failure, non-finite input or state) are kept with their status and excluded
@@ -162,9 +174,13 @@ def monte_carlo(
     options = solver_options("batch") if options is None else options
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
+    deployment = check_deployment(deployment, ts)
+    if deployment is not None and batching != "per-member":
+        raise ValueError('A `deployment` needs batching="per-member".')
     mesh = mesh_of(devices)
     size = chunk_size(chunk, n, mesh.size)
-    args = (system, controller, sampler, key, jnp.asarray(ts), options, jnp.asarray(settle_tol))
+    tol = jnp.asarray(settle_tol)
+    args = (system, controller, sampler, key, jnp.asarray(ts), options, tol, deployment)
     dynamic, static = eqx.partition(args, eqx.is_array)
     keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
     if keep.size and (keep.min() < 0 or keep.max() >= n):
@@ -181,6 +197,8 @@ def monte_carlo(
         "chunk": int(size),
         "devices": int(mesh.size),
         "batching": batching,
+        "deployment": describe(deployment),
+        "balance": _balance(controller, deployment),
         "t1": float(ts[-1]),
         "num_save": int(ts.shape[0]),
         "wall_time_s": wall,
@@ -189,6 +207,39 @@ def monte_carlo(
         "backend": jax.default_backend(),
     }
     return _result(metrics, ts, keep, sols, system, settle_tol, info)
+
+
+def describe(deployment) -> dict | None:
+    """The deployment as plain JSON values (for summary.json)."""
+    if deployment is None:
+        return None
+    sensor, actuator = deployment.sensor, deployment.actuator
+    dist = actuator.disturbance
+    return {
+        "sample_rate": deployment.sample_rate,
+        "delay_samples": deployment.delay_samples,
+        "substeps": deployment.substeps,
+        "q_noise": float(sensor.q_noise),
+        "encoder_counts": sensor.encoder_counts,
+        "velocity": sensor.velocity,
+        "velocity_tau": float(sensor.tau),
+        "torque_limit": None
+        if actuator.torque_limit is None
+        else np.asarray(actuator.torque_limit, float).tolist(),
+        "disturbance": None
+        if dist is None
+        else {
+            "kind": dist.kind,
+            "amplitude": np.asarray(dist.amplitude, float).tolist(),
+            "frequency": float(dist.frequency),
+        },
+        "blend_time": None if deployment.blend_time is None else float(deployment.blend_time),
+    }
+
+
+def _balance(controller, deployment) -> str:
+    sampled = deployment is not None and deployment.sampled
+    return "none" if sampled else controller.balance
 
 
 def _result(metrics: Metrics, ts, keep, sols, system, settle_tol, info) -> MonteCarloResult:

@@ -26,6 +26,8 @@ SCALAR_METRICS = (
     "energy_residual",
     "control_effort",
     "peak_torque",
+    "saturation_fraction_max",
+    "estimate_error_max",
     "num_steps",
 )
 PERCENTILES = (5, 25, 50, 75, 95)
@@ -34,6 +36,8 @@ PERCENTILES = (5, 25, 50, 75, 95)
 def _scalar_metric(result: "MonteCarloResult", name: str) -> np.ndarray:
     if name == "parameter_error_final_norm":
         return np.linalg.norm(result.parameter_error_final, axis=1)
+    if name == "saturation_fraction_max":
+        return np.max(result.saturation_fraction, axis=1)
     return np.asarray(getattr(result, name), float)
 
 
@@ -85,6 +89,13 @@ def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
         "percentiles": {},
         **result.info,
     }
+    balance = result.info.get("balance", "exact")
+    summary["certificate_holds"] = balance != "none"
+    if balance == "none":
+        # The bound (45) is not a guarantee here: count its exceedances, never as a
+        # certificate's violations.
+        summary["l2_bound_exceeded_not_a_guarantee"] = summary.pop("l2_bound_violations")
+        summary["l2_bound_violations"] = None
     if np.any(ok):
         summary["percentiles"] = {
             name: percentiles(_scalar_metric(result, name)[ok]) for name in SCALAR_METRICS

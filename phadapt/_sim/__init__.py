@@ -14,6 +14,11 @@ from ._closed_loop import (
     solution_from_states as solution_from_states,
     vector_field as vector_field,
 )
+from ._hardware import (
+    Actuator as Actuator,
+    Disturbance as Disturbance,
+    Sensor as Sensor,
+)
 from ._lanes import (
     NotLaneable as NotLaneable,
     lane_batched as lane_batched,
@@ -26,12 +31,24 @@ from ._options import (
     SolverOptions as SolverOptions,
     solver_options as solver_options,
 )
+from ._sampled import (
+    NOISE_STREAM as NOISE_STREAM,
+    Deployment as Deployment,
+    initialized as initialized,
+    solve_sampled as solve_sampled,
+)
 from ._shared_step import (
     shared_stepsize_controller as shared_stepsize_controller,
     solve_batch as solve_batch,
     worst_member_rms as worst_member_rms,
 )
-from ._solve import simulate as simulate, solve as solve, solve_on_lanes as solve_on_lanes
+from ._solve import (
+    check_deployment as check_deployment,
+    simulate as simulate,
+    solve as solve,
+    solve_deployed as solve_deployed,
+    solve_on_lanes as solve_on_lanes,
+)
 from ._solvers import (
     ClassicalRK4 as ClassicalRK4,
     UnrolledERK as UnrolledERK,

@@ -139,7 +139,15 @@ class ClosedLoopSolution(eqx.Module):
     - `ise`, `ybar_l2_squared`, `control_effort`: running integrals of ``||qbar||^2``,
       ``||ybar||^2``, ``||u||^2``, accumulated inside the ODE (exact, not from samples).
     - `lambda_min`: smallest eigenvalue of ``D + Kd`` met at the saved times, eq. (45).
-    - `status`: a `Status` code; `num_steps`: accepted solver steps.
+    - `status`: a `Status` code; `num_steps`: accepted solver steps (plant substeps of
+      a sampled-data solve).
+    - `saturation_fraction`: per joint, the fraction of samples whose commanded torque
+      hit its limit (zeros without a `Deployment`'s torque limits).
+    - `balance`: what the certificate is worth: ``"exact"`` (``energy_residual`` is zero
+      and the bound (45) holds), ``"inequality"`` (projection: residual <= 0, (45) holds)
+      or ``"none"`` (a wrong model, sigma-modification, dead zone, sampling, noise or a
+      disturbance: `energy_residual` is the unaccounted power, (45) is no guarantee);
+      `certificate_holds` is ``balance != "none"``.
     """
 
     ts: Float[Array, " t"]
@@ -160,6 +168,12 @@ class ClosedLoopSolution(eqx.Module):
     status: Int[Array, ""]
     num_steps: Int[Array, ""]
     parameter_names: tuple[str, ...] = eqx.field(static=True)
+    saturation_fraction: Float[Array, " k"] | None = None
+    balance: str = eqx.field(static=True, default="exact")
+
+    @property
+    def certificate_holds(self) -> bool:
+        return self.balance != "none"
 
     @property
     def l2_bound(self):
@@ -192,6 +206,8 @@ def solution_from_states(
     result,
     num_steps,
     obs: Observation | None = None,
+    saturation_fraction=None,
+    balance: str | None = None,
 ) -> ClosedLoopSolution:
     """One member's `ClosedLoopSolution` from its saved states ``xs`` and the solver's
     `result` (shared by `solve` and the batch-last solver). `obs`: the `observe` of
@@ -221,6 +237,10 @@ def solution_from_states(
         status=_status_code(result, xs),
         num_steps=jnp.asarray(num_steps),
         parameter_names=system.parameter_names,
+        saturation_fraction=jnp.zeros(system.dof, xs.dtype)
+        if saturation_fraction is None
+        else saturation_fraction,
+        balance=controller.balance if balance is None else balance,
     )
 
 

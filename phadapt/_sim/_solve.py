@@ -19,6 +19,7 @@ from ._closed_loop import (
 )
 from ._lanes import lane_batched
 from ._options import SolverOptions, solver_options
+from ._sampled import Deployment, initialized, solve_sampled
 from ._solvers import integrate
 
 
@@ -61,8 +62,34 @@ def _solve(system, controller, x0, ts, options: SolverOptions, field, observatio
     )
 
 
+def solve_deployed(
+    system, controller, x0, ts, *, options: SolverOptions, deployment, key, lanes=False
+) -> ClosedLoopSolution:
+    """`solve` (or `solve_on_lanes` with ``lanes=True``) under a `Deployment`
+    (``None``: the continuous loop): trajectory initialization from `x0` if asked, then
+    the sampled-data loop (`solve_sampled`, on the deployment's grid) or the continuous
+    one. Pure and traceable."""
+    if deployment is None:
+        return (solve_on_lanes if lanes else solve)(system, controller, x0, ts, options=options)
+    controller = initialized(controller, system, x0, deployment.blend_time)
+    if deployment.sampled:
+        return solve_sampled(
+            system, controller, x0, ts, deployment=deployment, key=key, lanes=lanes
+        )
+    return (solve_on_lanes if lanes else solve)(system, controller, x0, ts, options=options)
+
+
+def check_deployment(deployment, ts):
+    """`deployment` on the grid of the concrete save times `ts` (or None)."""
+    if deployment is None:
+        return None
+    if not isinstance(deployment, Deployment):
+        raise ValueError(f"`deployment` must be a Deployment, got {type(deployment).__name__}.")
+    return deployment.on_grid(ts)
+
+
 # Trace counting lets the tests prove that new gains or states do not recompile.
-_traced_solve = eqx.debug.assert_max_traces(solve, max_traces=None)
+_traced_solve = eqx.debug.assert_max_traces(solve_deployed, max_traces=None)
 _solve_jit = eqx.filter_jit(_traced_solve)
 
 
@@ -78,6 +105,8 @@ def simulate(
     ts=None,
     num_save: int = 801,
     options: SolverOptions | None = None,
+    deployment: Deployment | None = None,
+    key=None,
     throw: bool = True,
 ) -> ClosedLoopSolution:
     """Simulate the closed loop of `system` (the plant, with its real parameters) and
@@ -96,6 +125,11 @@ def simulate(
       on ``[t0, t1]``.
     - `options`: a `SolverOptions`; default ``solver_options("simulate")`` (Tsit5 + PID at
       rtol 1e-8, atol 1e-10).
+    - `deployment`: a `Deployment` (sampled-data control, sensors, actuators, trajectory
+      initialization); ``None``: the paper's continuous loop. Its save times must be a
+      whole number of samples apart.
+    - `key`: a ``jax.random.key`` for the deployment's sensor noise and noise
+      disturbance (default ``jax.random.key(0)``).
     - `throw`: raise on a failed solve (default) or return it with its `status` set.
 
     **Returns** a `ClosedLoopSolution`. The solve is jit-compiled once per system,
@@ -118,7 +152,11 @@ def simulate(
     options = solver_options("simulate") if options is None else options
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
-    sol = _solve_jit(system, controller, x0, ts, options=options)
+    deployment = check_deployment(deployment, ts)
+    key = jax.random.key(0) if key is None else key
+    sol = _solve_jit(
+        system, controller, x0, ts, options=options, deployment=deployment, key=key
+    )
     if throw and is_concrete(sol.status) and int(sol.status) != Status.SUCCESS:
         raise RuntimeError(
             f"The closed-loop solve failed: {Status(int(sol.status)).name} after "

@@ -1,0 +1,317 @@
+"""Sampled-data control: the controller on a computer at ``f_s`` with zero-order hold.
+
+At ``t_k = t0 + k h`` (``h = 1 / f_s``) the controller reads the measured q (the
+`Sensor`: noise, encoder quantisation), forms its velocity estimate, computes
+``(u_k, zhat'_k) = controller.control(t_k, q_k, v_k, zhat_k)`` and updates its estimates
+by **forward Euler at f_s with the held regressor**::
+
+    zhat_{k+1} = project(zhat_k + h zhat'_k)
+
+(``project`` clips onto a `Projection` box, identity otherwise): what runs on the robot.
+The torque ``u_k`` (or ``u_{k - delay}``) is saturated (`Actuator`) and held on
+``[t_k, t_{k+1})``, where the plant (real parameters, plus the `Disturbance` torque) is
+integrated by classical RK4 with `Deployment.substeps` steps per sample: no step crosses
+a sample instant. Everything is one `lax.scan` over save intervals holding a `lax.scan`
+over their samples, batchable by vmap; each sample's arithmetic runs on batch-last lanes
+under vmap (`lane_batched`).
+
+As ``f_s`` grows, the loop with ideal sensors and actuators converges to the continuous
+closed loop (`phadapt.solve`) at first order in ``h`` (tests/test_sampled.py).
+"""
+
+import dataclasses
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._controllers import AbstractController, BlendedTrajectory
+from .._custom_types import Array, Float
+from .._misc import is_concrete
+from .._systems import MechanicalSystem, smallest_eigenvalue
+from ._closed_loop import (
+    Observation,
+    _layout,
+    _zhat_or_zeros,
+    lyapunov,
+    solution_from_states,
+)
+from ._hardware import Actuator, Sensor
+from ._lanes import lane_batched
+
+#: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
+#: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
+NOISE_STREAM = 0x6E6F6973
+
+
+class Deployment(eqx.Module):
+    """How the controller is deployed: passed as ``deployment=`` to `simulate`,
+    `monte_carlo`, `compare` and `tune` (``None``: the paper's continuous loop).
+
+    - `sample_rate`: ``f_s`` [Hz] of the controller with zero-order hold (``None``:
+      continuous control; then `sensor` and `actuator` must be ideal).
+    - `delay_samples`: computation delay: ``u_k`` is applied on ``[t_{k+K}, t_{k+K+1})``
+      (zero torque before).
+    - `sensor`: a `Sensor` (default: exact q and q').
+    - `actuator`: an `Actuator` (default: unlimited, no disturbance).
+    - `substeps`: RK4 steps of the plant per sample (default 1).
+    - `blend_time`: trajectory initialization: each member tracks
+      ``BlendedTrajectory(q_d, q(0), q'(0), blend_time)`` instead of ``q_d`` (``None``:
+      off).
+
+    The save times must be equally spaced from the start, a whole number of samples
+    apart (``(t1 - t0) f_s / (num_save - 1)`` an integer).
+    """
+
+    sample_rate: float | None = eqx.field(static=True, default=None)
+    delay_samples: int = eqx.field(static=True, default=0)
+    sensor: Sensor = Sensor()
+    actuator: Actuator = Actuator()
+    substeps: int = eqx.field(static=True, default=1)
+    blend_time: Float[Array, ""] | None = None
+    samples_per_save: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.sample_rate is not None and not (
+            np.isfinite(self.sample_rate) and self.sample_rate > 0
+        ):
+            raise ValueError(f"`sample_rate` must be positive [Hz], got {self.sample_rate}.")
+        if not (isinstance(self.delay_samples, int) and self.delay_samples >= 0):
+            raise ValueError(
+                f"`delay_samples` must be an int >= 0, got {self.delay_samples!r}."
+            )
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"`substeps` must be an int >= 1, got {self.substeps!r}.")
+        if not isinstance(self.sensor, Sensor) or not isinstance(self.actuator, Actuator):
+            raise ValueError("`sensor` must be a Sensor and `actuator` an Actuator.")
+        if self.sample_rate is None and not (
+            self.sensor.ideal and self.actuator.ideal and self.delay_samples == 0
+        ):
+            raise ValueError(
+                "Sensors, actuators and delays act on a sampled controller: give `sample_rate`."
+            )
+        if self.blend_time is not None and is_concrete(self.blend_time):
+            if not float(self.blend_time) > 0:
+                raise ValueError(f"`blend_time` must be positive, got {self.blend_time}.")
+
+    @property
+    def sampled(self) -> bool:
+        return self.sample_rate is not None
+
+    def on_grid(self, ts) -> "Deployment":
+        """This deployment with the number of samples between the save times `ts`
+        (concrete, equally spaced). **Raises** `ValueError` if they are not a whole number
+        of samples apart."""
+        if not self.sampled:
+            return self
+        ts = np.asarray(ts, float)
+        gaps = np.diff(ts) * self.sample_rate
+        per = int(round(float(gaps[0])))
+        if per < 1 or not np.allclose(gaps, per, rtol=0, atol=1e-6 * max(per, 1)):
+            raise ValueError(
+                f"The save times must be a whole number of samples apart at "
+                f"{self.sample_rate} Hz (got {gaps[0]:.6g} samples): choose num_save so that "
+                "(t1 - t0) * sample_rate / (num_save - 1) is an integer."
+            )
+        return dataclasses.replace(self, samples_per_save=per)
+
+
+def initialized(controller: AbstractController, system: MechanicalSystem, x0, blend_time):
+    """`controller` tracking the `BlendedTrajectory` from the state in `x0` (trajectory
+    initialization); `system` is the plant (its real q' at t = 0 is the measured one)."""
+    if blend_time is None:
+        return controller
+    q0, p0 = x0[: system.dof], x0[system.dof : 2 * system.dof]
+    qdot0 = system.velocity(q0, p0, system.real)
+    blended = BlendedTrajectory(controller.trajectory, q0, qdot0, blend_time)
+    return eqx.tree_at(lambda c: c.trajectory, controller, blended)
+
+
+class _Memory(eqx.Module):
+    """What the controller's computer and the actuator carry between samples."""
+
+    q_prev: Array
+    v_prev: Array
+    queue: Array  # (delay, k): torques computed but not yet applied
+    u_applied: Array
+    disturbance: Array
+    saturated: Array  # per joint, samples at the limit so far
+    first: Array
+
+
+def _plant_rates(t, y, u_d, system, controller, layout):
+    """``(q', p', integrands)`` of the plant under the held torque ``u_d = (u, d)``."""
+    k = system.dof
+    q, p = y[:k], y[k : 2 * k]
+    u, dist = u_d
+    theta = system.real
+    qdot = system.velocity(q, p, theta)
+    pdot = system.momentum_rate(q, qdot, u + dist(t), theta)
+    qd, qd1, _ = controller.trajectory.derivatives(t)
+    qbar, ybar = q - qd, qdot - qd1
+    return jnp.concatenate([qdot, pdot, jnp.stack([qbar @ qbar, ybar @ ybar, u @ u])])
+
+
+def _rk4(t, y, h, n, u_d, system, controller, layout):
+    dt = h / n
+    for i in range(n):
+        s = t + i * dt
+
+        def f(tt, yy):
+            return _plant_rates(tt, yy, u_d, system, controller, layout)
+
+        k1 = f(s, y)
+        k2 = f(s + dt / 2, y + dt / 2 * k1)
+        k3 = f(s + dt / 2, y + dt / 2 * k2)
+        k4 = f(s + dt, y + dt * k3)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y
+
+
+def _sample(system, controller, deployment, t, x, memory: _Memory, draws):
+    """One sample period ``[t, t + h)``: measure, control, hold, integrate the plant."""
+    layout = _layout(system, controller)
+    sensor, actuator = deployment.sensor, deployment.actuator
+    h = 1.0 / deployment.sample_rate
+    k = system.dof
+    q, p, zhat, integrals = layout.split(x)
+    qdot = system.velocity(q, p, system.real)
+    q_meas = sensor.measure(q, draws[0])
+    v, v_state = sensor.estimate_velocity(
+        q_meas, memory.q_prev, memory.v_prev, qdot, h, memory.first
+    )
+    full = _zhat_or_zeros(system, zhat)
+    u_now, zhat_dot = controller.control(system, t, q_meas, v, full)
+    new_zhat = controller.project(system, full + h * zhat_dot)[: layout.num_adaptive]
+    if deployment.delay_samples:
+        command = memory.queue[0]
+        queue = jnp.concatenate([memory.queue[1:], u_now[None]])
+    else:
+        command, queue = u_now, memory.queue
+    u, hit = actuator.saturate(command)
+    disturbance = actuator.disturbance
+    dist_state = memory.disturbance
+    if disturbance is None:
+
+        def dist(_):
+            return jnp.zeros_like(u)
+    else:
+        dist_state = disturbance.next_state(dist_state, draws[1], h)
+
+        def dist(tt):
+            return disturbance.torque(tt, memory.disturbance)
+
+    y = jnp.concatenate([q, p, integrals])
+    y = _rk4(t, y, h, deployment.substeps, (u, dist), system, controller, layout)
+    x_new = layout.join(y[:k], y[k : 2 * k], new_zhat, y[2 * k :])
+    memory = _Memory(
+        q_prev=q_meas,
+        v_prev=v_state,
+        queue=queue,
+        u_applied=u,
+        disturbance=dist_state,
+        saturated=memory.saturated + hit,
+        first=jnp.zeros_like(memory.first),
+    )
+    return x_new, memory
+
+
+_lane_sample = lane_batched(_sample)
+
+
+def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Observation:
+    """The `Observation` of a saved state under the torque held just before it: the
+    rate of H is taken along the sampled flow (held torque plus disturbance, estimates
+    constant between samples), so ``lyapunov_rate + dissipation`` is the power the
+    certificate (38) does not account for (input mismatch, disturbance)."""
+    layout = _layout(system, controller)
+    q, p, zhat, _ = layout.split(x)
+    qdot = system.velocity(q, p, system.real)
+    disturbance = deployment.actuator.disturbance
+    dist = 0.0 if disturbance is None else disturbance.torque(t, memory.disturbance)
+    pdot = system.momentum_rate(q, qdot, memory.u_applied + dist, system.real)
+    xdot = layout.join(qdot, pdot, jnp.zeros_like(zhat), jnp.zeros(3, x.dtype))
+    value, rate = jax.jvp(
+        lambda t_, x_: lyapunov(t_, x_, system, controller),
+        (jnp.asarray(t, x.dtype), x),
+        (jnp.ones((), x.dtype), xdot),
+    )
+    qd, qd1, _ = controller.trajectory.derivatives(t)
+    total = system.damping_matrix(q, qdot, system.real) + controller.gains.kd
+    return Observation(
+        qbar=q - qd,
+        ybar=qdot - qd1,
+        u=memory.u_applied,
+        estimates=controller.estimates(system, _zhat_or_zeros(system, zhat)),
+        lyapunov=value,
+        lyapunov_rate=rate,
+        dissipation=controller.dissipation(system, t, q, qdot),
+        lambda_min=smallest_eigenvalue(0.5 * (total + total.T)),
+    )
+
+
+def solve_sampled(
+    system: MechanicalSystem,
+    controller: AbstractController,
+    x0: Float[Array, " n"],
+    ts: Float[Array, " t"],
+    *,
+    deployment: Deployment,
+    key,
+    lanes: bool = False,
+):
+    """The sampled-data closed loop (module docstring) from `x0`, saved at `ts`.
+
+    `deployment` must be `Deployment.on_grid` of `ts` (the samples per save interval are
+    static); `key` (a ``jax.random.key``) drives the sensor noise and the noise
+    disturbance: draw ``j`` of save interval ``j`` comes from ``fold_in(key, j)``, so
+    the same key gives the same numbers at any batch size. ``lanes=True``: each sample
+    on batch-last lanes under vmap (for batches). Pure and traceable (vmap, grad).
+    """
+    if deployment.samples_per_save is None:
+        raise ValueError("Pass `deployment.on_grid(ts)`: the samples per save are static.")
+    per, k = deployment.samples_per_save, system.dof
+    h = 1.0 / deployment.sample_rate
+    dtype = x0.dtype
+    sample = _lane_sample if lanes else _sample
+    memory = _Memory(
+        q_prev=x0[:k],
+        v_prev=jnp.zeros(k, dtype),
+        queue=jnp.zeros((max(deployment.delay_samples, 1), k), dtype),
+        u_applied=jnp.zeros(k, dtype),
+        disturbance=jnp.zeros(k, dtype),
+        saturated=jnp.zeros(k, dtype),
+        first=jnp.ones((), dtype),
+    )
+
+    def interval(carry, j):
+        draws = jax.random.normal(jax.random.fold_in(key, j), (per, 2, k), dtype)
+
+        def step(carry_, i):
+            x, mem = carry_
+            t = ts[0] + (j * per + i) * h
+            return sample(system, controller, deployment, t, x, mem, draws[i]), None
+
+        carry, _ = jax.lax.scan(step, carry, jnp.arange(per))
+        return carry, carry
+
+    _, (xs, memories) = jax.lax.scan(interval, (x0, memory), jnp.arange(ts.shape[0] - 1))
+    xs = jnp.concatenate([x0[None], xs])
+    memories = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), memory, memories)
+    obs = jax.vmap(lambda t, x, m: _observe_held(t, x, m, system, controller, deployment))(
+        ts, xs, memories
+    )
+    num_samples = (ts.shape[0] - 1) * per
+    return solution_from_states(
+        system,
+        controller,
+        ts,
+        xs,
+        diffrax.RESULTS.successful,
+        num_samples * deployment.substeps,
+        obs,
+        saturation_fraction=memories.saturated[-1] / num_samples,
+        balance="none",
+    )
