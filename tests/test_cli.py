@@ -37,3 +37,42 @@ def test_bad_arguments_give_one_line(tmp_path):
         assert proc.returncode != 0
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and re.match(r"phadapt( \w+)?: error: ", lines[0]), proc.stderr
+
+
+def test_deployment_options_reach_the_files(tmp_path):
+    import json
+
+    import numpy as np
+
+    args = ["montecarlo", "--out", str(tmp_path), "--n", "2", "--chunk", "2", "--t1", "0.5"]
+    args += ["--num-save", "6", "--compare-n", "0", "--no-progress", "--sample-rate", "100"]
+    args += ["--q-noise", "1e-3", "--encoder-counts", "4096", "--velocity", "filtered:0.02"]
+    args += ["--torque-limit", "6", "--disturbance", "noise:0.1:5", "--delay-samples", "1"]
+    args += ["--adaptation", "sigma:0.1", "--init-trajectory", "0.3"]
+    assert main(args) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["certificate_holds"] is False and summary["l2_bound_violations"] is None
+    assert summary["deployment"]["sample_rate"] == 100.0
+    assert summary["deployment"]["disturbance"]["kind"] == "noise"
+    assert "saturation_fraction_max" in summary["percentiles"]
+    npz = np.load(tmp_path / "results.npz")
+    assert npz["saturation_fraction"].shape == (2, 2) and npz["estimate_error_max"].shape == (
+        2,
+    )
+
+
+def test_bad_deployment_values_are_refused_in_one_line(capsys):
+    for bad in (
+        ["--velocity", "filtered:0"],
+        ["--disturbance", "wind:3"],
+        ["--adaptation", "sigma"],
+        ["--torque-limit", "1", "2", "3"],
+        ["--q-noise", "1e-3"],  # needs --sample-rate
+        ["--sample-rate", "-5"],
+    ):
+        try:
+            assert main(["compare", "--out", "unused", "--n", "1", *bad]) == 1
+        except SystemExit as exit_:
+            assert exit_.code != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert re.match(r"phadapt( \w+)?: error: ", err[-1]), err

@@ -291,7 +291,7 @@ def solve_sampled(
 
         def step(carry_, i):
             x, mem = carry_
-            t = ts[0] + (j * per + i) * h
+            t = ts[0] + (j * per + i).astype(dtype) * h
             return sample(system, controller, deployment, t, x, mem, draws[i]), None
 
         carry, _ = jax.lax.scan(step, carry, jnp.arange(per))

@@ -70,3 +70,120 @@ def solver_options_from(args):
         fixed_step=args.fixed_step,
         max_steps=args.max_steps,
     )
+
+
+# -- deployment: sampled-data control, sensors, actuators, robust adaptation ------------
+
+
+def _kind_and_numbers(text: str, kinds: dict[str, int]) -> tuple[str, list[float]]:
+    """``KIND[:X[:Y]]`` with the number of values each kind takes."""
+    kind, *rest = text.split(":")
+    if kind not in kinds or len(rest) != kinds[kind]:
+        forms = ", ".join(k + ":X" * n for k, n in kinds.items())
+        raise argparse.ArgumentTypeError(f"must be one of {forms}, got {text}")
+    try:
+        numbers = [float(x) for x in rest]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"values must be numbers, got {text}") from None
+    if any(not (x >= 0 and x != float("inf")) for x in numbers):
+        raise argparse.ArgumentTypeError(f"values must be finite and >= 0, got {text}")
+    return kind, numbers
+
+
+def velocity_spec(text: str):
+    """``exact``, ``difference`` or ``filtered:TAU`` (TAU > 0 seconds)."""
+    kind, numbers = _kind_and_numbers(text, {"exact": 0, "difference": 0, "filtered": 1})
+    if kind == "filtered" and not numbers[0] > 0:
+        raise argparse.ArgumentTypeError(f"filtered:TAU needs TAU > 0, got {text}")
+    return kind, (numbers[0] if numbers else 0.0)
+
+
+def disturbance_spec(text: str):
+    """``constant:A``, ``sine:A:HZ`` or ``noise:STD:HZ`` (HZ > 0 for noise)."""
+    kind, numbers = _kind_and_numbers(text, {"constant": 1, "sine": 2, "noise": 2})
+    if kind == "noise" and not numbers[1] > 0:
+        raise argparse.ArgumentTypeError(f"noise:STD:HZ needs HZ > 0, got {text}")
+    return kind, numbers
+
+
+def adaptation_spec(text: str):
+    """``plain``, ``projection`` (masses in [0.1, 10] x nominal, friction >= 0),
+    ``sigma:S`` or ``deadzone:D``."""
+    kinds = {"plain": 0, "projection": 0, "sigma": 1, "deadzone": 1}
+    return _kind_and_numbers(text, kinds)
+
+
+def add_deployment_arguments(parser) -> None:
+    """The deployment options (read back by `deployment_from`): sampled-data control,
+    sensors, actuators, robust adaptation, trajectory initialization."""
+    group = parser.add_argument_group("before the robot (default: the paper's ideal loop)")
+    group.add_argument("--sample-rate", type=positive, metavar="HZ", help="ZOH controller")
+    group.add_argument("--delay-samples", type=int, default=0, metavar="K")
+    group.add_argument("--q-noise", type=non_negative, default=0.0, metavar="STD")
+    group.add_argument("--encoder-counts", type=positive_int, metavar="N")
+    group.add_argument(
+        "--velocity",
+        type=velocity_spec,
+        default=("exact", 0.0),
+        metavar="exact|difference|filtered:TAU",
+    )
+    group.add_argument("--torque-limit", type=positive, nargs="+", metavar="A")
+    group.add_argument(
+        "--disturbance", type=disturbance_spec, metavar="constant:A|sine:A:HZ|noise:STD:HZ"
+    )
+    group.add_argument(
+        "--adaptation",
+        type=adaptation_spec,
+        default=("plain", []),
+        metavar="plain|projection|sigma:S|deadzone:D",
+    )
+    group.add_argument("--init-trajectory", type=positive, metavar="SECONDS")
+
+
+def deployment_from(args, system):
+    """``(Deployment or None, adaptation or None)`` from `add_deployment_arguments`'s
+    options; **raises** `ValueError` (`main` prints it as one line) for inconsistent ones."""
+    from .._controllers import DeadZone, Projection, SigmaModification
+    from .._sim import Actuator, Deployment, Disturbance, Sensor
+
+    def refuse(message):
+        raise ValueError(message)
+
+    kind, numbers = args.adaptation
+    adaptation = {
+        "plain": lambda: None,
+        "projection": lambda: Projection.relative(system.nominal),
+        "sigma": lambda: SigmaModification(numbers[0]),
+        "deadzone": lambda: DeadZone(numbers[0]),
+    }[kind]()
+    limit = args.torque_limit
+    if limit is not None and len(limit) not in (1, system.dof):
+        refuse(f"--torque-limit takes 1 or {system.dof} values, got {len(limit)}")
+    if args.delay_samples < 0:
+        refuse(f"--delay-samples must be >= 0, got {args.delay_samples}")
+    dist = None
+    if args.disturbance is not None:
+        dkind, values = args.disturbance
+        dist = Disturbance(dkind, values[0], values[1] if len(values) > 1 else 0.0)
+    velocity, tau = args.velocity
+    sensor = Sensor(args.q_noise, args.encoder_counts, velocity, tau)
+    actuator = Actuator(None if limit is None else jnp_array(limit), dist)
+    hardware = not (sensor.ideal and actuator.ideal and args.delay_samples == 0)
+    if args.sample_rate is None and hardware:
+        refuse("sensors, actuators and delays need --sample-rate HZ")
+    if args.sample_rate is None and args.init_trajectory is None:
+        return None, adaptation
+    deployment = Deployment(
+        args.sample_rate,
+        args.delay_samples,
+        sensor,
+        actuator,
+        blend_time=args.init_trajectory,
+    )
+    return deployment, adaptation
+
+
+def jnp_array(values):
+    import jax.numpy as jnp
+
+    return jnp.asarray(values, float)

@@ -3,7 +3,9 @@
 import time
 
 from ._args import (
+    add_deployment_arguments,
     add_solver_arguments,
+    deployment_from,
     positive,
     positive_int,
     relative_spread,
@@ -33,6 +35,7 @@ def add_parser(sub) -> None:
         "--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS)
     )
     add_solver_arguments(cmp, "batch")
+    add_deployment_arguments(cmp)
     cmp.set_defaults(handler=run)
 
 
@@ -43,6 +46,7 @@ def run(args) -> int:
 
     start = time.perf_counter()
     system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    deployment, adaptation = deployment_from(args, system)
     comparison = compare(
         system,
         controllers=tuple(args.controllers),
@@ -54,6 +58,8 @@ def run(args) -> int:
         settle_tol=args.settle_tol,
         chunk=args.chunk,
         options=solver_options_from(args),
+        deployment=deployment,
+        adaptation=adaptation,
     )
     out = write_comparison(comparison, args.out)
     save(plot_comparison(comparison), out / "compare.png")

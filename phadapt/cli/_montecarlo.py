@@ -4,7 +4,9 @@ case)."""
 import pathlib
 
 from ._args import (
+    add_deployment_arguments,
     add_solver_arguments,
+    deployment_from,
     non_negative,
     positive,
     positive_int,
@@ -103,6 +105,7 @@ def add_parser(sub) -> None:
         "batch-last solve per device, faster on CPU, members share the step count",
     )
     mc.add_argument("--no-progress", action="store_true")
+    add_deployment_arguments(mc)
     mc.set_defaults(handler=run)
 
 
@@ -118,8 +121,9 @@ def _setup(args):
 
     system = planar_2r()
     trajectory, gains = paper_trajectory(), paper_gains()
+    deployment, adaptation = deployment_from(args, system)
     laws = {
-        "adaptive": AdaptivePH(system, trajectory, gains),
+        "adaptive": AdaptivePH(system, trajectory, gains, adaptation),
         "nominal": NominalTracking(system, trajectory, gains),
     }
     ybar = args.ybar0_spread is not None
@@ -130,7 +134,7 @@ def _setup(args):
         velocity="ybar" if ybar else "p",
         center=args.param_center,
     )
-    return system, laws, sampler, solver_options_from(args)
+    return system, laws, sampler, solver_options_from(args), deployment
 
 
 def run(args) -> int:
@@ -141,7 +145,7 @@ def run(args) -> int:
     if args.compare_n < 0 or args.trajectories < 0:
         raise ValueError("--compare-n and --trajectories must be >= 0.")
     out = pathlib.Path(args.out)
-    system, laws, sampler, options = _setup(args)
+    system, laws, sampler, options, deployment = _setup(args)
     main_law = "nominal" if args.nominal else "adaptive"
     other_law = "adaptive" if args.nominal else "nominal"
     common = dict(
@@ -154,6 +158,7 @@ def run(args) -> int:
         chunk=args.chunk,
         progress=not args.no_progress,
         batching=args.batching,
+        deployment=deployment,
     )
     result = monte_carlo(
         system,
@@ -228,7 +233,13 @@ def _report(summary: dict, out) -> None:
     print(
         f"{summary['controller_law']}: n={summary['n']} failed={summary['n_failed']} "
         f"not settled={summary['n_not_settled']} "
-        f"L2-bound violations={summary['l2_bound_violations']}\n"
+        + (
+            f"L2-bound violations={summary['l2_bound_violations']}\n"
+            if summary["certificate_holds"]
+            else "no certificate (balance (38) and bound (45) do not apply here)\n"
+        )
+        + f"  max saturation fraction (median)={med('saturation_fraction_max')} "
+        f"estimate-error bound (median)={med('estimate_error_max')}\n"
         f"  median ise={med('ise')} settling={med('settling_time')} s "
         f"final |qbar|={med('qbar_final_norm')} param err={med('parameter_error_final_norm')}\n"
         f"  wall {summary['wall_time_s']:.1f} s, "
