@@ -136,6 +136,75 @@ def rk4_batch(x0s, t0, h, num_steps, save_every, th_nom, th_reals, kp, kd, ka):
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def plant_2r(x, u1, u2, out, th_real):
+    """The plant (12)-(13) alone, ``out = (q', p')`` under the held torque ``u``."""
+    q2, p1, p2 = x[1], x[2], x[3]
+    m1r, m2r, d1r, d2r = th_real[0], th_real[1], th_real[2], th_real[3]
+    s, c = math.sin(q2), math.cos(q2)
+    a2 = m2r + 1.0
+    m11 = m1r + m2r + 1.0 + a2 + 2.0 * m2r * c
+    m12 = a2 + m2r * c
+    det = m11 * a2 - m12 * m12
+    v1 = (a2 * p1 - m12 * p2) / det
+    v2 = (m11 * p2 - m12 * p1) / det
+    out[0] = v1
+    out[1] = v2
+    out[2] = -d1r * v1 + u1
+    out[3] = -m2r * s * v1 * (v1 + v2) - d2r * v2 + u2
+
+
+@numba.njit(cache=True)
+def _sampled_member(x0, t0, h, num_samples, save_every, th_nom, th_real, kp, kd, ka, out):
+    """Sampled-data twin of `_rk4_member` (phadapt's `Deployment(sample_rate=1/h)` with
+    ideal sensors): at each ``t_k`` the law (33)-(34) from the exact state, ``u`` held,
+    one RK4 step of the plant, forward Euler of ``zhat``."""
+    x = x0.copy()
+    full = np.empty(NUM_STATES)
+    k1 = np.empty(4)
+    k2 = np.empty(4)
+    k3 = np.empty(4)
+    k4 = np.empty(4)
+    tmp = np.empty(4)
+    out[0, :] = x
+    j = 1
+    for step in range(num_samples):
+        t = t0 + step * h
+        rhs_2r(t, x, full, th_nom, th_real, kp, kd, ka)
+        plant_2r(x, 0.0, 0.0, k1, th_real)
+        u1, u2 = full[2] - k1[2], full[3] - k1[3]
+        plant_2r(x, u1, u2, k1, th_real)
+        for i in range(4):
+            tmp[i] = x[i] + 0.5 * h * k1[i]
+        plant_2r(tmp, u1, u2, k2, th_real)
+        for i in range(4):
+            tmp[i] = x[i] + 0.5 * h * k2[i]
+        plant_2r(tmp, u1, u2, k3, th_real)
+        for i in range(4):
+            tmp[i] = x[i] + h * k3[i]
+        plant_2r(tmp, u1, u2, k4, th_real)
+        for i in range(4):
+            x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        for i in range(4, NUM_STATES):
+            x[i] += h * full[i]
+        if (step + 1) % save_every == 0:
+            out[j, :] = x
+            j += 1
+
+
+@numba.njit(cache=True, parallel=True)
+def sampled_batch(x0s, t0, h, num_samples, save_every, th_nom, th_reals, kp, kd, ka):
+    """`_sampled_member` for every row of ``x0s``; returns ``(N, saves, 8)``."""
+    n_members = x0s.shape[0]
+    num_save = num_samples // save_every + 1
+    out = np.empty((n_members, num_save, NUM_STATES))
+    for b in numba.prange(n_members):
+        _sampled_member(
+            x0s[b], t0, h, num_samples, save_every, th_nom, th_reals[b], kp, kd, ka, out[b]
+        )
+    return out
+
+
 @numba.njit(cache=True)
 def rhs_loop(num_calls, x, th_nom, th_real, kp, kd, ka):
     """``num_calls`` right-hand-side evaluations in a row (for ns-per-evaluation)."""

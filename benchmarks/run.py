@@ -118,6 +118,51 @@ def bench_numba(x0, theta, sizes, repeats):
     return rows, ys, {"compile_s": compile_s, "rhs_per_trajectory": rhs_calls, "step": RK4_STEP}
 
 
+SAMPLE_RATE = 1000.0  # Hz: the sampled-data row (phadapt Deployment vs numba ZOH RK4)
+
+
+def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
+    """Per trajectory at ``N = n``: phadapt's sampled-data loop (`Deployment` at 1 kHz,
+    ideal sensors, one RK4 plant step per sample, ``lax.scan`` on lanes), the continuous
+    per-member solve (Tsit5 + PID) and numba's sampled twin (`numba_rk4.sampled_batch`),
+    with their final-state gap (the two sampled loops compute the same thing)."""
+    th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
+    h, samples = 1.0 / SAMPLE_RATE, int(round(t1 * SAMPLE_RATE))
+    every = samples // (NUM_SAVE - 1)
+    deployment = phadapt.Deployment(sample_rate=SAMPLE_RATE)
+    common = dict(t1=t1, num_save=NUM_SAVE, chunk=n, progress=False)
+
+    def sampled():
+        return phadapt.monte_carlo(system, controller, n, deployment=deployment, **common)
+
+    def continuous():
+        return phadapt.monte_carlo(system, controller, n, options=options(), **common)
+
+    def numba_run():
+        return numba_rk4.sampled_batch(
+            x0[:n], 0.0, h, samples, every, th_nom, theta[:n], kp, kd, ka
+        )
+
+    row = {"n": n, "sample_rate_hz": SAMPLE_RATE, "t1": t1}
+    for name, fn in (("sampled", sampled), ("continuous", continuous), ("numba", numba_run)):
+        start = time.perf_counter()
+        fn()
+        first = time.perf_counter() - start
+        seconds, out = best_of(fn, repeats)
+        row[name] = {"per_trajectory_s": seconds / n, "compile_s": max(first - seconds, 0.0)}
+        row[name + "_out"] = out
+    gap = np.abs(
+        row.pop("sampled_out").estimates_final - (th_nom + row.pop("numba_out")[:, -1, 4:])
+    )
+    row.pop("continuous_out")
+    row["max_estimate_gap_vs_numba"] = float(np.max(gap))
+    row["vs_continuous"] = (
+        row["sampled"]["per_trajectory_s"] / row["continuous"]["per_trajectory_s"]
+    )
+    row["vs_numba"] = row["sampled"]["per_trajectory_s"] / row["numba"]["per_trajectory_s"]
+    return row
+
+
 def bench_scipy(x0, theta, n, ts):
     th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
     start = time.perf_counter()
@@ -416,6 +461,9 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
     results["numba"] = {"rows": numba_rows, **numba_info}
     results["scipy"] = scipy_row
     results["phadapt"] = {"rows": ph_rows, "max_steps_checked_members": ph_steps}
+    if not only_main:
+        print("sampled-data (1 kHz) ...", flush=True)
+        results["sampled"] = bench_sampled(system, controller, x0, theta, 1024, repeats)
     for n, row in ph_rows.items():
         row["vs_numba"] = row["per_trajectory_s"] / numba_rows[n]["per_trajectory_s"]
         row["speedup_vs_scipy"] = scipy_row["per_trajectory_s"] / row["per_trajectory_s"]
@@ -623,6 +671,13 @@ def main(argv=None):
         "--chain-row", type=int, nargs=2, metavar=("K", "N"), help=argparse.SUPPRESS
     )
     parser.add_argument("--chunk", type=int, default=1024, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--sampled",
+        type=int,
+        metavar="N",
+        help="only the sampled-data row at N members (1 kHz, 40 s); writes sampled.json",
+    )
+    parser.add_argument("--t1", type=float, default=T1, help=argparse.SUPPRESS)
     parser.add_argument("--paper-ka", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.chain_row:  # one row of bench_chain, in its own process
@@ -630,6 +685,14 @@ def main(argv=None):
         return
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.sampled:
+        system, controller = paper_case()
+        x0, theta = members(system, controller, args.sampled)
+        row = bench_sampled(system, controller, x0, theta, args.sampled, 2, args.t1)
+        row["environment"] = environment()
+        (out / "sampled.json").write_text(json.dumps(row, indent=1, default=str))
+        print(json.dumps({k: v for k, v in row.items() if k != "environment"}, indent=1))
+        return
     start = time.perf_counter()
     results = run(args.quick, args.sizes, args.only_main, not args.no_variants)
     results["wall_time_s"] = time.perf_counter() - start
