@@ -10,7 +10,7 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((pathlib.Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
 
 
-def test_all_five_notebooks_exist():
+def test_all_six_notebooks_exist():
     names = [p.stem for p in NOTEBOOKS]
     assert names == [
         "01_quickstart",
@@ -18,6 +18,7 @@ def test_all_five_notebooks_exist():
         "03_monte_carlo",
         "04_gain_tuning",
         "05_your_own_robot",
+        "06_before_the_robot",
     ]
 
 

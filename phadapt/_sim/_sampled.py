@@ -44,6 +44,8 @@ from ._lanes import lane_batched
 #: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
 #: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
 NOISE_STREAM = 0x6E6F6973
+#: Samples unrolled per iteration of the inner `lax.scan` (loop overhead vs code size).
+UNROLL = 1
 
 
 class Deployment(eqx.Module):
@@ -294,7 +296,7 @@ def solve_sampled(
             t = ts[0] + (j * per + i).astype(dtype) * h
             return sample(system, controller, deployment, t, x, mem, draws[i]), None
 
-        carry, _ = jax.lax.scan(step, carry, jnp.arange(per))
+        carry, _ = jax.lax.scan(step, carry, jnp.arange(per), unroll=min(UNROLL, per))
         return carry, carry
 
     _, (xs, memories) = jax.lax.scan(interval, (x0, memory), jnp.arange(ts.shape[0] - 1))

@@ -20,6 +20,12 @@ from .._controllers import (
     paper_trajectory as paper_trajectory,
 )
 from .._systems import PAPER_CONSTANTS as PAPER_CONSTANTS, PAPER_PARAMETERS as PAPER_PARAMETERS
+from ._before_the_robot import (
+    drift_study as drift_study,
+    format_drift_table as format_drift_table,
+    format_initialization_table as format_initialization_table,
+    initialization_study as initialization_study,
+)
 from ._reproduce import (
     format_summary as format_summary,
     reproduce as reproduce,
@@ -34,9 +40,13 @@ __all__ = [
     "PAPER_PARAMETERS",
     "RadialSampler",
     "SweepResult",
+    "drift_study",
     "excitation_study",
+    "format_drift_table",
+    "format_initialization_table",
     "format_summary",
     "initial_error_sweep",
+    "initialization_study",
     "paper_gains",
     "paper_trajectory",
     "reproduce",

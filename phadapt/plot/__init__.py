@@ -14,6 +14,7 @@ from ._montecarlo import (
     plot_settling_histogram as plot_settling_histogram,
     plot_sweep as plot_sweep,
 )
+from ._robot import plot_drift as plot_drift
 from ._solution import (
     plot_energy as plot_energy,
     plot_estimates as plot_estimates,
@@ -26,6 +27,7 @@ from ._tuning import (
 
 __all__ = [
     "plot_comparison",
+    "plot_drift",
     "plot_energy",
     "plot_envelope",
     "plot_estimates",

@@ -1,0 +1,203 @@
+"""Before the robot: the parameter-drift study (issue 13, item 5) and the trajectory-
+initialization study of the paper's Sec. V remark (item 6), on the paper's 2R arm."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._batch import monte_carlo
+from .._controllers import (
+    AdaptivePH,
+    Projection,
+    SigmaModification,
+    Sinusoid,
+    paper_gains,
+    paper_trajectory,
+)
+from .._sim import Actuator, Deployment, Disturbance, Sensor, simulate
+from .._systems import planar_2r
+
+#: Scenarios of the drift study: (reference, noise on q [rad], velocity estimate,
+#: disturbance standard deviation [N m]). The slow reference is the classical
+#: low-excitation case. (A constant set point does not work for this law on the
+#: horizontal arm: with q_d' = q_d'' = 0 and no gravity the regressor (31) is identically
+#: zero, so (34) does not adapt at all.)
+DRIFT_SCENARIOS = {
+    "paper sinusoid, filtered velocity, noise 1e-3, d 0.2": ("paper", 1e-3, "filtered", 0.2),
+    "paper sinusoid, raw difference, noise 2e-3, d 0.5": ("paper", 2e-3, "difference", 0.5),
+    "slow reference, raw difference, noise 2e-3, d 0.5": ("slow", 2e-3, "difference", 0.5),
+}
+_REFERENCES = {
+    "paper": paper_trajectory,
+    "slow": lambda: Sinusoid(amplitude=(0.1, 0.1), frequency=(0.05, 0.05)),
+}
+
+
+def drift_adaptations(system, sigma: float = 0.01) -> dict:
+    """The laws compared: (34) as written, projection onto [0.1, 10] x nominal (friction
+    >= 0), and sigma-modification."""
+    return {
+        "plain (34)": None,
+        "projection": Projection.relative(system.nominal),
+        f"sigma = {sigma}": SigmaModification(sigma),
+    }
+
+
+def drift_study(
+    t1: float = 600.0,
+    *,
+    scenarios: dict | None = None,
+    sample_rate: float = 500.0,
+    num_save: int = 601,
+    sigma: float = 0.01,
+    seed: int = 0,
+) -> dict:
+    """Parameter drift of the adaptive law (33)-(34) under noise and a disturbance.
+
+    The paper's 2R arm from rest on its reference, a sampled controller at
+    `sample_rate` with Gaussian noise on q, the velocity from the backward difference
+    (``"filtered"``: through a 5 ms first-order filter) and a band-limited noise
+    disturbance torque (cutoff 2 Hz), for each scenario of `DRIFT_SCENARIOS` (or
+    `scenarios`, same form) and each law of `drift_adaptations`. Returns
+    ``{scenario: {law: {...}}}`` with the save times, ``||theta_hat - theta||(t)``,
+    ``||qbar||(t)`` and the table values.
+    """
+    system = planar_2r()
+    gains = paper_gains()
+    key = jax.random.key(seed)
+    out = {}
+    for name, (ref, q_noise, velocity, dist) in (scenarios or DRIFT_SCENARIOS).items():
+        deployment = Deployment(
+            sample_rate,
+            sensor=Sensor(q_noise, velocity=velocity, tau=0.005),
+            actuator=Actuator(disturbance=Disturbance("noise", dist, 2.0)),
+        )
+        trajectory = _REFERENCES[ref]()
+        qd, qd1, _ = trajectory.derivatives(0.0)
+        p0 = system.mass(qd, system.real) @ qd1
+        out[name] = {}
+        for law, adaptation in drift_adaptations(system, sigma).items():
+            controller = AdaptivePH(system, trajectory, gains, adaptation)
+            sol = simulate(
+                system,
+                controller,
+                q0=qd,
+                p0=p0,
+                t1=t1,
+                num_save=num_save,
+                deployment=deployment,
+                key=key,
+            )
+            out[name][law] = _drift_row(sol, system, t1)
+    return out
+
+
+def _drift_row(sol, system, t1) -> dict:
+    err = np.linalg.norm(np.asarray(sol.estimates) - np.asarray(system.real), axis=1)
+    qbar = np.linalg.norm(np.asarray(sol.qbar), axis=1)
+    ts = np.asarray(sol.ts)
+    last = ts >= 0.8 * t1
+    return {
+        "ts": ts,
+        "estimate_error": err,
+        "qbar_norm": qbar,
+        "estimate_error_at": {
+            f"{t:g}": float(np.interp(t, ts, err)) for t in (t1 / 10, t1 / 2, t1)
+        },
+        "estimate_error_max": float(np.max(err)),
+        "qbar_rms_last_20pct": float(np.sqrt(np.mean(qbar[last] ** 2))),
+        "estimates_final": np.asarray(sol.estimates[-1]).tolist(),
+    }
+
+
+def format_drift_table(study: dict) -> str:
+    """The README table of `drift_study` (markdown)."""
+    some = next(iter(next(iter(study.values())).values()))
+    times = list(some["estimate_error_at"])
+    head = ["scenario", "law", *(f"‖θ̂−θ‖ at {t} s" for t in times)]
+    head += ["max ‖θ̂−θ‖", "RMS ‖q̄‖ last 20 %"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for ref, laws in study.items():
+        for law, r in laws.items():
+            cells = [ref, law, *(f"{r['estimate_error_at'][t]:.3f}" for t in times)]
+            cells += [f"{r['estimate_error_max']:.3f}", f"{r['qbar_rms_last_20pct']:.2e}"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def initialization_study(
+    blend_times=(0.5, 1.0, 2.0, 4.0),
+    *,
+    n: int = 64,
+    t1: float = 40.0,
+    num_save: int = 401,
+    settle_tol: float = 0.01,
+    seed: int = 0,
+) -> list[dict]:
+    """The paper's Sec. V remark quantified: the Monte Carlo set (`UniformSampler`
+    defaults, the paper's law (33)-(34), continuous) without and with trajectory
+    initialization (`BlendedTrajectory`) for each blend time. Errors, ISE and settling
+    are those of the law, against the reference it tracks (q_r, equal to q_d after the
+    blend); peak torque over the save times; final parameter error ``||theta_hat -
+    theta||``. One row per case, medians over the members (and the 95th percentile of
+    the peak torque)."""
+    system = planar_2r()
+    controller = AdaptivePH(system, paper_trajectory(), paper_gains())
+    rows = []
+    for blend in (None, *blend_times):
+        deployment = None if blend is None else Deployment(blend_time=jnp.asarray(blend))
+        r = monte_carlo(
+            system,
+            controller,
+            n,
+            seed=seed,
+            t1=t1,
+            num_save=num_save,
+            settle_tol=settle_tol,
+            deployment=deployment,
+            progress=False,
+        )
+        ok = r.succeeded
+        settle = r.settling_time[ok]
+        rows.append(
+            {
+                "blend_time": blend,
+                "n": int(r.n),
+                "failures": int(np.sum(~ok)),
+                "ise_median": float(np.median(r.ise[ok])),
+                "peak_torque_median": float(np.median(r.peak_torque[ok])),
+                "peak_torque_p95": float(np.percentile(r.peak_torque[ok], 95)),
+                "settling_time_median": float(np.median(settle)),
+                "not_settled": int(np.sum(~np.isfinite(settle))),
+                "parameter_error_final_median": float(
+                    np.median(np.linalg.norm(r.parameter_error_final[ok], axis=1))
+                ),
+            }
+        )
+    return rows
+
+
+def format_initialization_table(rows: list[dict]) -> str:
+    head = [
+        "trajectory initialization",
+        "ISE med",
+        "peak |u| med",
+        "peak |u| p95",
+        "settle med [s]",
+        "unsettled",
+        "‖θ̂−θ‖(T) med",
+    ]
+    lines = ["| " + " | ".join(h.replace("|", "\\|") for h in head) + " |", "|" + "---|" * 7]
+    for r in rows:
+        name = "none (paper)" if r["blend_time"] is None else f"blend T = {r['blend_time']:g} s"
+        cells = [
+            name,
+            f"{r['ise_median']:.4f}",
+            f"{r['peak_torque_median']:.2f}",
+            f"{r['peak_torque_p95']:.2f}",
+            f"{r['settling_time_median']:.2f}",
+            f"{r['not_settled']:d}",
+            f"{r['parameter_error_final_median']:.3f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
