@@ -1,6 +1,7 @@
 """Before the robot: sampled-data control (ZOH), sensors, actuators, robust adaptation
 and trajectory initialization, against independent checks."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -172,3 +173,30 @@ def test_bad_deployments_are_refused(paper):
         phadapt.AdaptivePH(system, trajectory, gains, adaptation=Projection([0.0], [1.0]))
     with pytest.raises(ValueError, match="sample_rate"):
         Deployment(sample_rate=-5.0)
+
+
+def test_tune_through_the_sampled_loop(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    cost = phadapt.TuningCost(horizon=0.5)
+    deployment = Deployment(100.0, sensor=Sensor(q_noise=1e-3, velocity="difference"))
+    result = phadapt.tune(
+        system,
+        controller,
+        steps=1,
+        train_batch=2,
+        heldout_batch=2,
+        cost=cost,
+        deployment=deployment,
+        progress=False,
+    )
+    assert np.all(np.isfinite(result.loss_history))
+    x0s = phadapt.sample_initial_states(system, controller, cost, 2, jax.random.key(1))
+    params = phadapt.PositiveGains.from_gains(gains)
+    on_grid = deployment.on_grid([0.0, 0.5])
+    value, _, grads = phadapt.batch_cost_and_grad(
+        params, system, controller, x0s, cost, on_grid
+    )
+    leaves = jax.tree.leaves(grads)
+    assert np.isfinite(float(value)) and all(np.all(np.isfinite(g)) for g in leaves)
+    assert any(np.any(g != 0) for g in leaves)

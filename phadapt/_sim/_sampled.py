@@ -45,7 +45,7 @@ from ._lanes import lane_batched
 #: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
 NOISE_STREAM = 0x6E6F6973
 #: Samples unrolled per iteration of the inner `lax.scan` (loop overhead vs code size).
-UNROLL = 1
+UNROLL = 5
 
 
 class Deployment(eqx.Module):

@@ -14,7 +14,15 @@ import optax
 
 from .._controllers import AbstractController, Gains
 from .._custom_types import Array, Float
-from .._sim import JOB_DEFAULTS, SolverOptions, initial_state, solve_on_lanes, solver_options
+from .._sim import (
+    JOB_DEFAULTS,
+    SolverOptions,
+    check_deployment,
+    initial_state,
+    solve_deployed,
+    solve_on_lanes,
+    solver_options,
+)
 from .._systems import MechanicalSystem
 
 _TUNING = JOB_DEFAULTS["tuning"]
@@ -132,31 +140,49 @@ def solve_for_cost(system, controller, x0, ts, cost: TuningCost):
     return solve_on_lanes(system, controller, x0, ts, options=cost.options())
 
 
-def _member_costs(params, system, controller, x0s, cost: TuningCost):
+def _member_costs(params, system, controller, x0s, cost: TuningCost, deployment=None):
     controller = eqx.tree_at(lambda c: c.gains, controller, params.to_gains())
     ts = jnp.array([0.0, cost.horizon])
 
-    def one(x0):
-        sol = solve_for_cost(system, controller, x0, ts, cost)
+    def one(x0, index):
+        if deployment is None:
+            sol = solve_for_cost(system, controller, x0, ts, cost)
+        else:  # member i's sensor noise from fold_in(key(0), i): the same at every step
+            key = jax.random.fold_in(jax.random.key(0), index)
+            sol = solve_deployed(
+                system,
+                controller,
+                x0,
+                ts,
+                options=cost.options(),
+                deployment=deployment,
+                key=key,
+                lanes=False,  # lane_batched's reverse mode takes one output array only
+            )
         integral = sol.ise[-1] + cost.control_weight * sol.control_effort[-1]
         return integral / cost.horizon, sol.status
 
-    return jax.vmap(one)(x0s)
+    return jax.vmap(one)(x0s, jnp.arange(x0s.shape[0]))
 
 
 @eqx.filter_jit
-def batch_cost(params: PositiveGains, system, controller, x0s, cost: TuningCost):
-    """``(J, statuses)`` for the batch ``x0s`` (the mean of the member costs)."""
-    costs, status = _member_costs(params, system, controller, x0s, cost)
+def batch_cost(
+    params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
+):
+    """``(J, statuses)`` for the batch ``x0s`` (the mean of the member costs); under a
+    `Deployment` (on the grid ``[0, horizon]``) if given."""
+    costs, status = _member_costs(params, system, controller, x0s, cost, deployment)
     return jnp.mean(costs), status
 
 
 @eqx.filter_jit
-def batch_cost_and_grad(params: PositiveGains, system, controller, x0s, cost: TuningCost):
+def batch_cost_and_grad(
+    params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
+):
     """``(J, statuses, dJ/dparams)``: `batch_cost` and its reverse-mode gradient."""
 
     def loss(p):
-        costs, status = _member_costs(p, system, controller, x0s, cost)
+        costs, status = _member_costs(p, system, controller, x0s, cost, deployment)
         return jnp.mean(costs), status
 
     (value, status), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -236,17 +262,21 @@ def tune(
     resume: bool = False,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    deployment=None,
 ) -> TuningResult:
     """Tune the gains of `controller` by gradient descent on `cost` (Adam by default).
 
     The training batch and the held-out batch are drawn from `seed` (disjoint keys).
     With `checkpoint_dir`, the parameters, optimizer state and loss history are saved
     every `checkpoint_every` steps; ``resume=True`` continues from there and ends with
-    exactly the result of an uninterrupted run.
+    exactly the result of an uninterrupted run. `deployment`: tune the gains of the
+    sampled-data loop (a `Deployment`; the horizon a whole number of samples;
+    gradients through the scan, zero through encoder rounding).
     """
     if steps < 0 or train_batch < 1 or heldout_batch < 1:
         raise ValueError("`steps` must be >= 0 and the batch sizes >= 1.")
     cost = TuningCost() if cost is None else cost
+    deployment = check_deployment(deployment, [0.0, cost.horizon])
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
     x_train = sample_initial_states(system, controller, cost, train_batch, key_train)
@@ -273,7 +303,9 @@ def tune(
     start = time.perf_counter()
     bar = _progress(range(start_step, steps), progress, initial=start_step, total=steps)
     for step in bar:
-        value, status, grads = batch_cost_and_grad(params, system, controller, x_train, cost)
+        value, status, grads = batch_cost_and_grad(
+            params, system, controller, x_train, cost, deployment
+        )
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
             raise RuntimeError(
@@ -291,8 +323,8 @@ def tune(
         if checkpoint_dir is not None and (done % checkpoint_every == 0 or done == steps):
             _save_checkpoint(checkpoint_dir, params, opt_state, history, done, meta)
 
-    heldout_initial, _ = batch_cost(params0, system, controller, x_heldout, cost)
-    heldout_final, _ = batch_cost(params, system, controller, x_heldout, cost)
+    heldout_initial, _ = batch_cost(params0, system, controller, x_heldout, cost, deployment)
+    heldout_final, _ = batch_cost(params, system, controller, x_heldout, cost, deployment)
     return TuningResult(
         cost=cost.describe(train_batch, heldout_batch),
         initial_gains=controller.gains.diagonals(),
