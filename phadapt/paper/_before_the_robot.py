@@ -104,7 +104,7 @@ def _drift_row(sol, system, t1) -> dict:
         "estimate_error_at": {
             f"{t:g}": float(np.interp(t, ts, err)) for t in (t1 / 10, t1 / 2, t1)
         },
-        "estimate_error_max": float(np.max(err)),
+        "estimate_error_max": float(np.max(err[ts >= t1 / 10])),
         "qbar_rms_last_20pct": float(np.sqrt(np.mean(qbar[last] ** 2))),
         "estimates_final": np.asarray(sol.estimates[-1]).tolist(),
     }
@@ -115,7 +115,7 @@ def format_drift_table(study: dict) -> str:
     some = next(iter(next(iter(study.values())).values()))
     times = list(some["estimate_error_at"])
     head = ["scenario", "law", *(f"‖θ̂−θ‖ at {t} s" for t in times)]
-    head += ["max ‖θ̂−θ‖", "RMS ‖q̄‖ last 20 %"]
+    head += ["max ‖θ̂−θ‖ after T/10", "RMS ‖q̄‖ last 20 %"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for ref, laws in study.items():
         for law, r in laws.items():
