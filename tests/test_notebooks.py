@@ -13,7 +13,7 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 EXECUTED = ROOT / "build" / "docs-notebooks"
 
 
-def test_all_five_notebooks_exist():
+def test_all_six_notebooks_exist():
     names = [p.stem for p in NOTEBOOKS]
     assert names == [
         "01_quickstart",
@@ -21,6 +21,7 @@ def test_all_five_notebooks_exist():
         "03_monte_carlo",
         "04_gain_tuning",
         "05_your_own_robot",
+        "06_before_the_robot",
     ]
 
 

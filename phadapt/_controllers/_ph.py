@@ -114,7 +114,9 @@ class AdaptivePH(AbstractAdaptiveLaw):
         u = u0(q, y, t) + Delta(q, y, t) zhat,    zhat' = -Ka Delta^T ybar.
 
     Its certificate is H of eq. (36), whose rate is ``-ybar^T (D + Kd) ybar``, eq. (38),
-    exactly (`ClosedLoopSolution.energy_residual` checks it pointwise).
+    exactly (`ClosedLoopSolution.energy_residual` checks it pointwise). ``adaptation=``
+    modifies (34) (`Projection`, `SigmaModification`, `DeadZone` on ``ybar``; see
+    `phadapt._controllers._robust` for what remains of (38)).
 
     **Arguments:**
 
@@ -122,6 +124,7 @@ class AdaptivePH(AbstractAdaptiveLaw):
     - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
       ``t -> q_d(t)``.
     - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+    - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`).
 
     **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
     assumption A.4 fails (`check_affine`).
@@ -137,7 +140,8 @@ class AdaptivePH(AbstractAdaptiveLaw):
         u, pullback = jax.vjp(exact_input, system.nominal + zhat)
         ybar = y - self.trajectory.derivatives(t)[1]
         (regressor_t_ybar,) = pullback(ybar)
-        return u, -matvec(self.gains.ka, regressor_t_ybar)
+        tau = -matvec(self.gains.ka, regressor_t_ybar)
+        return u, self.adapted_rate(system, tau, zhat, ybar)
 
     def lyapunov(self, system, t, q, p, zhat):
         return ph_lyapunov(self, system, t, q, p, zhat)

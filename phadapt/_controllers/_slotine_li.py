@@ -130,6 +130,8 @@ class SlotineLi(AbstractAdaptiveLaw):
     - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
       ``t -> q_d(t)``.
     - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
+    - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`; `DeadZone` acts
+      on ``s``).
 
     **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
     assumption A.4 fails (`check_affine`).
@@ -143,7 +145,8 @@ class SlotineLi(AbstractAdaptiveLaw):
         y_theta, pullback = jax.vjp(torque, system.nominal + zhat)
         s, _, _ = reference_signals(self.trajectory, self.gains, t, q, y)
         (regressor_t_s,) = pullback(s)
-        return y_theta - self.gains.kd @ s, -self.gains.ka @ regressor_t_s
+        tau = -self.gains.ka @ regressor_t_s
+        return y_theta - self.gains.kd @ s, self.adapted_rate(system, tau, zhat, s)
 
     def lyapunov(self, system, t, q, p, zhat) -> Scalar:
         mass = system.mass(q, system.real)

@@ -22,7 +22,9 @@ from .._sim import (
     JOB_DEFAULTS,
     SolverOptions,
     Status,
+    check_deployment,
     initial_state,
+    solve_deployed,
     solve_on_lanes,
     solver_options,
 )
@@ -167,20 +169,35 @@ def solve_for_cost(system, controller, x0, ts, cost: TuningCost):
     return solve_on_lanes(system, controller, x0, ts, options=cost.options())
 
 
-def _member_costs(params, system, controller, x0s, cost: TuningCost):
+def _member_costs(params, system, controller, x0s, cost: TuningCost, deployment=None):
     controller = eqx.tree_at(lambda c: c.gains, controller, params.to_gains())
     ts = jnp.array([0.0, cost.horizon])
 
-    def one(x0):
-        sol = solve_for_cost(system, controller, x0, ts, cost)
+    def one(x0, index):
+        if deployment is None:
+            sol = solve_for_cost(system, controller, x0, ts, cost)
+        else:  # member i's sensor noise from fold_in(key(0), i): the same at every step
+            key = jax.random.fold_in(jax.random.key(0), index)
+            sol = solve_deployed(
+                system,
+                controller,
+                x0,
+                ts,
+                options=cost.options(),
+                deployment=deployment,
+                key=key,
+                lanes=False,  # lane_batched's reverse mode takes one output array only
+            )
         integral = sol.ise[-1] + cost.control_weight * sol.control_effort[-1]
         return integral / cost.horizon, sol.status
 
-    return jax.vmap(one)(x0s)
+    return jax.vmap(one)(x0s, jnp.arange(x0s.shape[0]))
 
 
 @eqx.filter_jit
-def batch_cost(params: PositiveGains, system, controller, x0s, cost: TuningCost):
+def batch_cost(
+    params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
+):
     """The tuning cost J (`TuningCost`) on a batch (the mean of the member costs).
 
     **Arguments:**
@@ -189,15 +206,19 @@ def batch_cost(params: PositiveGains, system, controller, x0s, cost: TuningCost)
     - `system`, `controller`: the closed loop (the controller's gains are replaced).
     - `x0s`: the batch of flat initial states (`sample_initial_states`).
     - `cost`: a `TuningCost`.
+    - `deployment`: a `Deployment` (sampled-data loop on the grid ``[0, horizon]``), or
+      ``None`` for the continuous loop.
 
     **Returns:** ``(J, statuses)``.
     """
-    costs, status = _member_costs(params, system, controller, x0s, cost)
+    costs, status = _member_costs(params, system, controller, x0s, cost, deployment)
     return jnp.mean(costs), status
 
 
 @eqx.filter_jit
-def batch_cost_and_grad(params: PositiveGains, system, controller, x0s, cost: TuningCost):
+def batch_cost_and_grad(
+    params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
+):
     """`batch_cost` and its reverse-mode gradient through the solve (jit-compiled).
 
     **Arguments:** as `batch_cost`.
@@ -206,7 +227,7 @@ def batch_cost_and_grad(params: PositiveGains, system, controller, x0s, cost: Tu
     """
 
     def loss(p):
-        costs, status = _member_costs(p, system, controller, x0s, cost)
+        costs, status = _member_costs(p, system, controller, x0s, cost, deployment)
         return jnp.mean(costs), status
 
     (value, status), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -372,6 +393,7 @@ def tune(
     resume: bool = False,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    deployment=None,
 ) -> TuningResult:
     """Tune the gains of `controller` by gradient descent on `cost` (Adam by default).
 
@@ -397,6 +419,9 @@ def tune(
       ``resume=True`` verifies it and continues to `steps` (which must be >= the saved
       step; a larger count continues the run), ending with exactly the result of an
       uninterrupted run of `steps` steps.
+    - `deployment`: tune the gains of the sampled-data loop (a `Deployment`; the horizon
+      a whole number of samples; gradients through the scan, zero through encoder
+      rounding).
     - `progress`: a tqdm bar; `callback`: ``callback(step, J)`` after each step.
 
     **Returns:** a `TuningResult`; its `heldout` holds the held-out cost before and after
@@ -409,6 +434,7 @@ def tune(
     """
     _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
     cost = TuningCost() if cost is None else cost
+    deployment = check_deployment(deployment, [0.0, cost.horizon])
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
     x_train = sample_initial_states(system, controller, cost, train_batch, key_train)
@@ -435,7 +461,9 @@ def tune(
     start = time.perf_counter()
     bar = _progress(range(start_step, steps), progress, initial=start_step, total=steps)
     for step in bar:
-        value, status, grads = batch_cost_and_grad(params, system, controller, x_train, cost)
+        value, status, grads = batch_cost_and_grad(
+            params, system, controller, x_train, cost, deployment
+        )
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
             raise RuntimeError(_failure(step, value, status, params, learning_rate, 0))
@@ -456,7 +484,7 @@ def tune(
     if checkpoint_dir is not None and start_step == steps and steps > 0:
         _save_checkpoint(checkpoint_dir, params, opt_state, history, steps, meta)
 
-    heldout = _heldout(params0, params, system, controller, x_heldout, cost)
+    heldout = _heldout(params0, params, system, controller, x_heldout, cost, deployment)
     return TuningResult(
         cost=cost.describe(train_batch, heldout_batch),
         initial_gains=controller.gains.diagonals(),
@@ -484,12 +512,12 @@ def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, chec
         raise ValueError(f"`learning_rate` must be positive and finite, got {learning_rate}.")
 
 
-def _heldout(params0, params, system, controller, x_heldout, cost) -> dict:
+def _heldout(params0, params, system, controller, x_heldout, cost, deployment) -> dict:
     """The held-out cost before and after, with the count of failed members (a cost
     over failed members is None: it is not a number)."""
     out = {}
     for label, p in (("initial", params0), ("final", params)):
-        value, status = batch_cost(p, system, controller, x_heldout, cost)
+        value, status = batch_cost(p, system, controller, x_heldout, cost, deployment)
         failed = int(np.sum(np.asarray(status) != Status.SUCCESS))
         value = float(value)
         out[label] = value if failed == 0 and math.isfinite(value) else None

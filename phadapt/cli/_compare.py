@@ -3,9 +3,11 @@
 import time
 
 from ._args import (
+    add_deployment_arguments,
     add_device_argument,
     add_output_arguments,
     add_solver_arguments,
+    deployment_from,
     positive,
     positive_int,
     relative_spread,
@@ -38,6 +40,7 @@ def add_parser(sub) -> None:
     )
     add_solver_arguments(cmp, "batch")
     add_device_argument(cmp)
+    add_deployment_arguments(cmp)
     cmp.set_defaults(handler=run)
 
 
@@ -50,6 +53,7 @@ def run(args) -> int:
     if args.num_save < 2:
         raise ValueError(f"--num-save must be at least 2, got {args.num_save}.")
     system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    deployment, adaptation = deployment_from(args, system)
     check_memory(system, args.n, args.num_save)
     folder = run_folder(args, "compare")
     comparison = compare(
@@ -63,6 +67,8 @@ def run(args) -> int:
         settle_tol=args.settle_tol,
         chunk=args.chunk,
         options=solver_options_from(args),
+        deployment=deployment,
+        adaptation=adaptation,
     )
     write_comparison(comparison, folder.dir, run_id=folder.run_id)
     save(plot_comparison(comparison), folder.path("compare.png"))
