@@ -29,7 +29,17 @@ from .._misc import is_concrete
 
 
 class AbstractAdaptation(eqx.Module):
-    """How an adaptive law turns its raw update ``tau`` into ``zhat'``."""
+    """How an adaptive law turns its raw update ``tau`` into ``zhat'``: the base of the
+    robust modifications of the adaptation law (34) (and of Slotine-Li's
+    ``zhat' = -Gamma Y^T s``), passed as ``adaptation=`` to `AdaptivePH` or `SlotineLi`.
+
+    A subclass implements `rate` (``zhat'`` from ``tau = -Ka Delta^T ybar``, or
+    ``-Ka Y^T s``), may override `project` (the estimate kept after a discrete step of a
+    sampled `Deployment`), and sets the class attribute `balance`, what remains of the
+    certificate (38): ``"exact"``, ``"inequality"`` (``dH/dt <= -ybar^T (D + Kd) ybar``,
+    the bound (45) holds) or ``"none"``. It reaches the solution as
+    `ClosedLoopSolution.balance`.
+    """
 
     balance: ClassVar[str]
 
@@ -51,7 +61,10 @@ class AbstractAdaptation(eqx.Module):
 
 
 class PlainAdaptation(AbstractAdaptation):
-    """The law as written: ``zhat' = tau``."""
+    """The law as written: ``zhat' = tau``, i.e. (34) ``zhat' = -Ka Delta^T ybar`` itself
+    (the default of `AdaptivePH` and `SlotineLi`). The balance (38) holds exactly
+    (``balance = "exact"``) and with it the bound (45). No arguments.
+    """
 
     balance: ClassVar[str] = "exact"
 
@@ -60,7 +73,9 @@ class PlainAdaptation(AbstractAdaptation):
 
 
 class Projection(AbstractAdaptation):
-    """Discontinuous projection onto the box ``lower <= nominal + zhat <= upper``.
+    """Discontinuous projection of the adaptation law (34) onto the box
+    ``lower <= nominal + zhat <= upper`` of the estimated parameters ``theta_hat``
+    (Ioannou and Sun, *Robust Adaptive Control*, Sec. 4.6 and 8.5; METHOD.md).
 
     A component of ``tau`` is zeroed where the estimate is on (or past) a face and the
     update points outward; for a diagonal ``Ka`` (checked when concrete) this is the
@@ -70,7 +85,21 @@ class Projection(AbstractAdaptation):
     continuous one leaves it at most by the solver's error at a face.
 
     Use `Projection.relative` for ``[low, high] x nominal`` (a zero nominal, e.g.
-    friction, gets ``[0, inf)``).
+    friction, gets ``[0, inf)``). The bounds are array fields (new ones do not
+    recompile).
+
+    ``balance = "inequality"``: ``dH/dt + dissipation <= 0`` and the bound (45) still
+    hold, provided the real parameters lie in the box.
+
+    **Arguments:**
+
+    - `lower`: the lower bound of each estimated parameter ``theta_hat_i`` (1-D, one value
+      per uncertain parameter, in the parameter's unit; ``-inf`` for none).
+    - `upper`: the upper bounds, same shape (``inf`` for none).
+
+    **Raises:** `ValueError` if `lower` and `upper` are not 1-D of the same shape, or if
+    ``lower > upper`` somewhere. At use, `ValueError` if the law's ``Ka`` is not
+    diagonal.
     """
 
     lower: ParamVector
@@ -95,7 +124,18 @@ class Projection(AbstractAdaptation):
 
     @classmethod
     def relative(cls, nominal, low: float = 0.1, high: float = 10.0) -> "Projection":
-        """The box ``[low, high] x nominal`` per parameter; ``[0, inf)`` where nominal is 0."""
+        """The box ``[low, high] x nominal`` per parameter; ``[0, inf)`` where nominal is 0.
+
+        **Arguments:**
+
+        - `nominal`: the nominal parameter values (e.g. ``system.nominal``).
+        - `low`, `high`: the relative bounds, ``0 < low <= 1 <= high`` (default 0.1 and
+          10); a negative nominal gets ``[high, low] x nominal``.
+
+        **Returns:** a `Projection`.
+
+        **Raises:** `ValueError` unless ``0 < low <= 1 <= high``.
+        """
         nominal = np.asarray(nominal, float)
         if not 0 < low <= 1 <= high:
             raise ValueError(f"Need 0 < low <= 1 <= high, got low={low}, high={high}.")
@@ -117,9 +157,25 @@ class Projection(AbstractAdaptation):
 
 
 class SigmaModification(AbstractAdaptation):
-    """``zhat' = tau - sigma Ka (zhat - z0)`` (Ioannou and Kokotovic 1984); ``z0`` is the
-    prior estimate error (default 0: trust the nominal model). Bounded estimates under a
-    bounded disturbance, at the price of a bias towards ``z0``."""
+    """Sigma-modification of the adaptation law (34) (Ioannou and Kokotovic 1984;
+    METHOD.md)::
+
+        zhat' = tau - sigma Ka (zhat - z0) = -Ka (Delta^T ybar + sigma (zhat - z0))
+
+    with ``z0`` the prior estimate error (default 0: trust the nominal model). Bounded
+    estimates under a bounded disturbance (no parameter drift), at the price of a bias
+    towards ``z0``. The balance (38) gains ``-sigma zbar^T (zhat - z0)``, which needs the
+    unknown ``z``: ``balance = "none"``, the bound (45) is not claimed.
+
+    **Fields:**
+
+    - `sigma`: the leakage ``sigma >= 0`` (``sigma Ka`` is a rate [1/s]; 0: the plain
+      law).
+    - `prior`: ``z0``, one value per uncertain parameter (default ``None``: zeros, the
+      nominal values).
+
+    **Raises:** `ValueError` if a concrete `sigma` is negative.
+    """
 
     sigma: float
     prior: ParamVector | None = None
@@ -135,8 +191,19 @@ class SigmaModification(AbstractAdaptation):
 
 
 class DeadZone(AbstractAdaptation):
-    """``zhat' = tau`` while ``||error|| > width``, else 0 (pick `width` above the noise
-    level of ``ybar``, or of ``s`` for Slotine-Li)."""
+    """Dead zone on the adaptation law (34) (METHOD.md): ``zhat' = tau`` while
+    ``||ybar|| > width`` (``||s||`` for `SlotineLi`), else 0, so that small errors
+    (noise) do not make the estimates drift. While frozen the balance (38) gains
+    ``zbar^T Ka^{-1} tau``, which needs the unknown ``z``: ``balance = "none"``, the
+    bound (45) is not claimed.
+
+    **Fields:**
+
+    - `width`: the dead-zone radius ``delta >= 0`` in the units of ``ybar`` [rad/s] (or
+      of ``s``); pick it above the noise level of the error.
+
+    **Raises:** `ValueError` if a concrete `width` is negative.
+    """
 
     width: float
     balance: ClassVar[str] = "none"

@@ -104,9 +104,23 @@ class BlendedTrajectory(AbstractTrajectory):
         q_r(t) = q_d(t) + phi(t / T) (e0 + t e1),   e0 = q(0) - q_d(0), e1 = q'(0) - q_d'(0)
 
     with the quintic `quintic_blend` ``phi``: ``q_r(0) = q(0)``, ``q_r'(0) = q'(0)``, C^2,
-    and ``q_r = q_d`` from ``t = T`` on. A law tracking it starts with qbar(0) = ybar(0) = 0.
-    The blend is anchored at ``t = 0``. Fields are arrays: a new initial state or blend
-    time does not recompile.
+    and ``q_r = q_d`` from ``t = T`` on. A law tracking it starts with qbar(0) = ybar(0) = 0:
+    the law (30), (33) starts without a tracking error and H(0) (36) holds only the
+    parameter error; a short `blend_time` costs torque, since q_r must reach q_d fast
+    (`phadapt.paper.initialization_study` quantifies both). The blend is anchored at
+    ``t = 0``. Fields are arrays: a new initial state or blend time does not recompile.
+    ``Deployment(blend_time=T)`` builds one per member from its own initial state.
+
+    **Arguments:**
+
+    - `desired`: the desired motion ``q_d``, an `AbstractTrajectory` or a function
+      ``t -> q_d(t)``.
+    - `q0`: the initial position ``q(0)`` [rad], one value per joint.
+    - `qdot0`: the initial velocity ``q'(0)`` [rad/s], one value per joint.
+    - `blend_time`: ``T`` [s], the time after which ``q_r = q_d``.
+
+    **Raises:** `ValueError` if `q0` or `qdot0` does not have the trajectory's shape, or
+    if a concrete `blend_time` is not positive.
     """
 
     desired: AbstractTrajectory

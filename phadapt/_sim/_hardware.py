@@ -25,16 +25,35 @@ def _check_non_negative(name, value):
 
 
 class Sensor(eqx.Module):
-    """Joint encoders and the velocity the controller uses.
+    """Joint encoders and the velocity the controller uses, for a sampled `Deployment`.
 
-    - `q_noise`: standard deviation of additive Gaussian noise on each measured q [rad].
-    - `encoder_counts`: counts per revolution (``None``: no quantisation); the measured q
-      is rounded to the nearest multiple of ``2 pi / counts`` (after the noise).
-    - `velocity`: ``"exact"`` (the plant's q', a "perfect" tachometer), ``"difference"``
-      (backward difference ``(q_k - q_{k-1}) / h`` of the measured q, zero at the first
-      sample) or ``"filtered"`` (that difference through a first-order low-pass of time
-      constant `tau`, discretised by backward Euler: ``v_k = v_{k-1} + h / (tau + h)
-      (dq_k - v_{k-1})``).
+    At each sample the measured q is the true one plus Gaussian noise, then rounded to the
+    encoder resolution; the controller's velocity is the plant's q', a backward difference
+    of the measured q, or that difference low-pass filtered. The amplitudes `q_noise` and
+    `tau` are array fields (new values do not recompile); `encoder_counts` and `velocity`
+    are static. ``Sensor()`` is the ideal sensor (exact q and q').
+
+    **Arguments:**
+
+    - `q_noise`: standard deviation of additive Gaussian noise on each measured q [rad]
+      (default 0). The draws come from the simulation's `key`, a stream of their own per
+      member, so the same key gives the same noise at any batch size.
+    - `encoder_counts`: counts per revolution (default ``None``: no quantisation); the
+      measured q is rounded to the nearest multiple of ``2 pi / encoder_counts`` [rad]
+      (after the noise).
+    - `velocity`: the velocity estimate ``v_k`` the controller uses (default ``"exact"``):
+        - ``"exact"``: the plant's q' (a perfect tachometer; noise and quantisation then
+          act on q only);
+        - ``"difference"``: the backward difference ``(q_k - q_{k-1}) / h`` of the
+          measured q (zero at the first sample);
+        - ``"filtered"``: that difference through a first-order low-pass of time constant
+          `tau`, discretised by backward Euler:
+          ``v_k = v_{k-1} + h / (tau + h) (dq_k - v_{k-1})``.
+    - `tau`: the filter's time constant [s] (default 0; must be > 0 for ``"filtered"``,
+      unused otherwise).
+
+    **Raises:** `ValueError` for an unknown `velocity`, ``encoder_counts < 1``, a negative
+    or non-finite `q_noise` or `tau`, or a ``"filtered"`` velocity without ``tau > 0``.
     """
 
     q_noise: Float[Array, ""]
@@ -83,15 +102,31 @@ class Sensor(eqx.Module):
 
 
 class Disturbance(eqx.Module):
-    """A bounded external torque added to the plant's input, per joint.
+    """A bounded external torque ``d(t)`` added to the plant's input, per joint (the
+    plant sees ``u + d``, after the `Actuator`'s torque limit): held by an `Actuator` of a
+    sampled `Deployment`. The controller does not know it, so the balance (38) is not
+    claimed (`ClosedLoopSolution.energy_residual` is then the power it does not account
+    for). `amplitude` and `frequency` are array fields; `kind` is static.
 
-    - ``"constant"``: ``d = amplitude``;
-    - ``"sine"``: ``d = amplitude sin(2 pi frequency t)``;
-    - ``"noise"``: band-limited noise: unit Gaussian draws per sample through the
-      first-order filter ``d_{k+1} = a d_k + sqrt(1 - a^2) amplitude w_k``,
-      ``a = exp(-2 pi frequency h)`` (stationary standard deviation `amplitude`, cutoff
-      `frequency` [Hz]), clipped to ``+-3 amplitude`` so that it is bounded; held
-      between samples.
+    **Arguments:**
+
+    - `kind`: the form of ``d``:
+        - ``"constant"``: ``d = amplitude``;
+        - ``"sine"``: ``d = amplitude sin(2 pi frequency t)``;
+        - ``"noise"``: band-limited noise: unit Gaussian draws ``w_k`` per sample through
+          the first-order filter ``d_{k+1} = a d_k + sqrt(1 - a^2) amplitude w_k``,
+          ``a = exp(-2 pi frequency h)`` (stationary standard deviation `amplitude`,
+          cutoff `frequency`), starting from ``d_0 = 0``, clipped to ``+-3 amplitude`` so
+          that it is bounded, and held between samples. Its draws come from the
+          simulation's `key`.
+    - `amplitude`: [N m] (or the joint's force unit), a scalar or one value per joint:
+      the constant value, the sine's amplitude or the noise's standard deviation.
+    - `frequency`: [Hz] the sine's frequency or the noise's cutoff (default 0; unused for
+      ``"constant"``).
+
+    **Raises:** `ValueError` for an unknown `kind`, an `amplitude` that is neither a
+    scalar nor a vector, or a negative or non-finite `frequency` (``"sine"``,
+    ``"noise"``).
     """
 
     amplitude: Vector
@@ -129,8 +164,22 @@ class Disturbance(eqx.Module):
 
 
 class Actuator(eqx.Module):
-    """Per-joint torque limits (``|u_i| <= torque_limit_i``, ``None``: unlimited) and an
-    optional external `Disturbance` torque."""
+    """The joints' actuators in a sampled `Deployment`: torque limits and an external
+    disturbance. ``Actuator()`` is the ideal one (unlimited, no disturbance).
+
+    The held command ``u_k`` is clipped to ``|u_i| <= torque_limit_i`` before it reaches
+    the plant; the fraction of samples at which joint ``i``'s command hit its limit is the
+    solution's ``saturation_fraction``. The `disturbance` is added after the limit.
+
+    **Fields:**
+
+    - `torque_limit`: the per-joint limits [N m] (or the joint's force unit), a positive
+      scalar or one value per joint (default ``None``: unlimited).
+    - `disturbance`: a `Disturbance` torque added to the plant's input (default ``None``:
+      none).
+
+    **Raises:** `ValueError` if a concrete `torque_limit` is not positive.
+    """
 
     torque_limit: Vector | None = None
     disturbance: Disturbance | None = None

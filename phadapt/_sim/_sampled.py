@@ -52,19 +52,47 @@ class Deployment(eqx.Module):
     """How the controller is deployed: passed as ``deployment=`` to `simulate`,
     `monte_carlo`, `compare` and `tune` (``None``: the paper's continuous loop).
 
-    - `sample_rate`: ``f_s`` [Hz] of the controller with zero-order hold (``None``:
-      continuous control; then `sensor` and `actuator` must be ideal).
-    - `delay_samples`: computation delay: ``u_k`` is applied on ``[t_{k+K}, t_{k+K+1})``
-      (zero torque before).
-    - `sensor`: a `Sensor` (default: exact q and q').
-    - `actuator`: an `Actuator` (default: unlimited, no disturbance).
-    - `substeps`: RK4 steps of the plant per sample (default 1).
-    - `blend_time`: trajectory initialization: each member tracks
-      ``BlendedTrajectory(q_d, q(0), q'(0), blend_time)`` instead of ``q_d`` (``None``:
-      off).
+    With a `sample_rate` the controller runs on a computer at ``f_s`` with zero-order
+    hold: at ``t_k = t0 + k h`` (``h = 1 / f_s``) it reads the `sensor`, computes
+    ``u_k = u0 + Delta zhat_k`` (33) and updates its estimates by forward Euler with the
+    held regressor, ``zhat_{k+1} = project(zhat_k + h zhat'_k)`` (34) (``project`` clips
+    onto a `Projection` box, identity otherwise); ``u_k`` goes through the `actuator` and
+    is held on ``[t_k, t_{k+1})`` while the plant (its real parameters, plus the
+    disturbance torque) is integrated by classical RK4, `substeps` steps per sample, no
+    step crossing a sample instant. With ideal sensors and actuators this converges to
+    the continuous loop at first order in ``h``. A sampled loop reports
+    ``balance = "none"``: the certificate (38) and the bound (45) are not claimed, and
+    `ClosedLoopSolution.energy_residual` is the power (38) does not account for (input
+    mismatch, disturbance), taken along the held-input flow.
 
-    The save times must be equally spaced from the start, a whole number of samples
-    apart (``(t1 - t0) f_s / (num_save - 1)`` an integer).
+    Without a `sample_rate` the loop is the continuous one (the solver of `options`),
+    with at most trajectory initialization (`blend_time`).
+
+    **Fields:**
+
+    - `sample_rate`: ``f_s`` [Hz] of the controller (default ``None``: continuous
+      control; then `sensor` and `actuator` must be ideal and `delay_samples` 0).
+    - `delay_samples`: ``K``, the computation delay in samples (default 0): ``u_k`` is
+      applied on ``[t_{k+K}, t_{k+K+1})``, with zero torque before.
+    - `sensor`: a `Sensor` (default ``Sensor()``: exact q and q').
+    - `actuator`: an `Actuator` (default ``Actuator()``: unlimited, no disturbance).
+    - `substeps`: RK4 steps of the plant per sample (default 1).
+    - `blend_time`: ``T`` [s], trajectory initialization: each member tracks
+      ``BlendedTrajectory(q_d, q(0), q'(0), T)``, which starts at its own initial state
+      (``qbar(0) = ybar(0) = 0``) and equals ``q_d`` from ``t = T`` on (default ``None``:
+      off, the paper's law tracks ``q_d`` itself). An array field: a new blend time does
+      not recompile.
+    - `samples_per_save`: set by `on_grid` from the save times (leave it ``None``).
+
+    `sample_rate`, `delay_samples`, `substeps` and the sensor's and actuator's kinds are
+    static (a new value compiles anew); the amplitudes are arrays. The save times must be
+    equally spaced from the start, a whole number of samples apart
+    (``(t1 - t0) f_s / (num_save - 1)`` an integer).
+
+    **Raises:** `ValueError` for a non-positive or non-finite `sample_rate`, a negative
+    or non-integer `delay_samples`, ``substeps < 1``, a `sensor` or `actuator` of the
+    wrong type, a non-ideal sensor, actuator or delay without a `sample_rate`, or a
+    non-positive `blend_time`.
     """
 
     sample_rate: float | None = eqx.field(static=True, default=None)
@@ -104,8 +132,17 @@ class Deployment(eqx.Module):
 
     def on_grid(self, ts) -> "Deployment":
         """This deployment with the number of samples between the save times `ts`
-        (concrete, equally spaced). **Raises** `ValueError` if they are not a whole number
-        of samples apart."""
+        (concrete, equally spaced); the deployment itself when it is continuous.
+
+        **Arguments:**
+
+        - `ts`: the save times [s], concrete and equally spaced.
+
+        **Returns:** a `Deployment` with `samples_per_save` set.
+
+        **Raises:** `ValueError` if the save times are not a whole number (>= 1) of
+        samples apart.
+        """
         if not self.sampled:
             return self
         ts = np.asarray(ts, float)

@@ -52,15 +52,36 @@ def drift_study(
     sigma: float = 0.01,
     seed: int = 0,
 ) -> dict:
-    """Parameter drift of the adaptive law (33)-(34) under noise and a disturbance.
+    """Parameter drift of the adaptive law (33)-(34) under noise and a disturbance (the
+    README's "Parameter drift" table, `format_drift_table`, and figure,
+    `phadapt.plot.plot_drift`).
 
-    The paper's 2R arm from rest on its reference, a sampled controller at
-    `sample_rate` with Gaussian noise on q, the velocity from the backward difference
-    (``"filtered"``: through a 5 ms first-order filter) and a band-limited noise
-    disturbance torque (cutoff 2 Hz), for each scenario of `DRIFT_SCENARIOS` (or
-    `scenarios`, same form) and each law of `drift_adaptations`. Returns
-    ``{scenario: {law: {...}}}`` with the save times, ``||theta_hat - theta||(t)``,
-    ``||qbar||(t)`` and the table values.
+    The paper's 2R arm, starting on its reference (``q(0) = q_d(0)``,
+    ``p(0) = M(q_d(0)) q_d'(0)`` with the real parameters, the estimates at the nominal
+    values), a sampled controller at `sample_rate` (a `Deployment`) with Gaussian noise on
+    q, the velocity from the backward difference (``"filtered"``: through a 5 ms
+    first-order filter) and a band-limited noise `Disturbance` torque (cutoff 2 Hz), for
+    each scenario and each law of `drift_adaptations`: (34) as written, `Projection`
+    onto ``[0.1, 10] x nominal`` and `SigmaModification`. Every run shares one noise key.
+
+    **Arguments:**
+
+    - `t1`: the horizon [s] (default 600).
+    - `scenarios`: ``{name: (reference, q_noise [rad], velocity, disturbance std
+      [N m])}``, with reference ``"paper"`` (the paper's sinusoid (42)-(43)) or
+      ``"slow"`` (``0.1 sin(0.05 t)``) and velocity a `Sensor` velocity (default
+      `DRIFT_SCENARIOS`).
+    - `sample_rate`: ``f_s`` of the controller [Hz] (default 500).
+    - `num_save`: the number of save times on ``[0, t1]`` (default 601; ``t1 f_s /
+      (num_save - 1)`` must be an integer).
+    - `sigma`: the leakage of the `SigmaModification` law (default 0.01).
+    - `seed`: the seed of the sensor noise and the disturbance (default 0).
+
+    **Returns:** ``{scenario: {law: row}}``; each row a dict with ``"ts"`` (the save
+    times), ``"estimate_error"`` (``||theta_hat - theta||`` at them), ``"qbar_norm"``
+    (``||qbar||`` [rad]), ``"estimate_error_at"`` (at ``t1/10``, ``t1/2`` and ``t1``),
+    ``"estimate_error_max"`` (after ``t1/10``), ``"qbar_rms_last_20pct"`` (RMS of
+    ``||qbar||`` over the last 20 % of the horizon) and ``"estimates_final"``.
     """
     system = planar_2r()
     gains = paper_gains()
@@ -111,7 +132,16 @@ def _drift_row(sol, system, t1) -> dict:
 
 
 def format_drift_table(study: dict) -> str:
-    """The README table of `drift_study` (markdown)."""
+    """The README table of `drift_study`: one row per scenario and law, the estimate
+    error at ``t1/10``, ``t1/2`` and ``t1``, its maximum after ``t1/10`` and the RMS
+    tracking error over the last 20 %.
+
+    **Arguments:**
+
+    - `study`: the result of `drift_study`.
+
+    **Returns:** the table as a markdown string.
+    """
     some = next(iter(next(iter(study.values())).values()))
     times = list(some["estimate_error_at"])
     head = ["scenario", "law", *(f"‖θ̂−θ‖ at {t} s" for t in times)]
@@ -135,12 +165,30 @@ def initialization_study(
     seed: int = 0,
 ) -> list[dict]:
     """The paper's Sec. V remark quantified: the Monte Carlo set (`UniformSampler`
-    defaults, the paper's law (33)-(34), continuous) without and with trajectory
-    initialization (`BlendedTrajectory`) for each blend time. Errors, ISE and settling
-    are those of the law, against the reference it tracks (q_r, equal to q_d after the
-    blend); peak torque over the save times; final parameter error ``||theta_hat -
-    theta||``. One row per case, medians over the members (and the 95th percentile of
-    the peak torque)."""
+    defaults, the paper's 2R arm, gains and law (33)-(34), continuous) without and with
+    trajectory initialization (`BlendedTrajectory`, through ``Deployment(blend_time=T)``)
+    for each blend time. Errors, ISE and settling are those of the law, against the
+    reference it tracks (q_r, equal to q_d after the blend); peak torque over the save
+    times; final parameter error ``||theta_hat - theta||``. Medians over the members that
+    succeeded (and the 95th percentile of the peak torque). The README's "Trajectory
+    initialization" table is `format_initialization_table` of it.
+
+    **Arguments:**
+
+    - `blend_times`: the blend times ``T`` [s] to compare with the paper's law (default
+      0.5, 1, 2 and 4 s).
+    - `n`: members of the Monte Carlo set (default 64).
+    - `t1`: the horizon [s] (default 40).
+    - `num_save`: the number of save times on ``[0, t1]`` (default 401).
+    - `settle_tol`: the settling tolerance on ``||qbar||`` [rad] (default 0.01).
+    - `seed`: the seed of the Monte Carlo draws (default 0; the same set for every case).
+
+    **Returns:** a list of dicts, one per case (first the paper's, ``"blend_time":
+    None``), with ``"blend_time"``, ``"n"``, ``"failures"``, ``"ise_median"``,
+    ``"peak_torque_median"``, ``"peak_torque_p95"``, ``"settling_time_median"``,
+    ``"not_settled"`` (members that never settle) and
+    ``"parameter_error_final_median"``.
+    """
     system = planar_2r()
     controller = AdaptivePH(system, paper_trajectory(), paper_gains())
     rows = []
@@ -178,6 +226,16 @@ def initialization_study(
 
 
 def format_initialization_table(rows: list[dict]) -> str:
+    """The README table of `initialization_study`: one row per case, the median ISE,
+    peak torque (median and 95th percentile), median settling time, the number of
+    members that never settle and the median final parameter error.
+
+    **Arguments:**
+
+    - `rows`: the result of `initialization_study`.
+
+    **Returns:** the table as a markdown string.
+    """
     head = [
         "trajectory initialization",
         "ISE med",

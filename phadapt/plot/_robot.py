@@ -4,8 +4,16 @@ import matplotlib.pyplot as plt
 
 
 def plot_drift(study: dict):
-    """Estimate error ``||theta_hat - theta||(t)`` (top) and ``||qbar||(t)`` (bottom) of
-    each law, one column per reference of `phadapt.paper.drift_study`."""
+    """Parameter drift: the estimate error ``||theta_hat - theta||(t)`` (top) and the
+    tracking error ``||qbar||(t)`` (bottom, log scale) of each law, one column per
+    scenario of `phadapt.paper.drift_study` (the README's drift figure).
+
+    **Arguments:**
+
+    - `study`: the result of `phadapt.paper.drift_study`.
+
+    **Returns:** a matplotlib `Figure`.
+    """
     fig, axes = plt.subplots(
         2, len(study), figsize=(4.8 * len(study), 6), squeeze=False, constrained_layout=True
     )
