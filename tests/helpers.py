@@ -4,8 +4,6 @@ Everything here is written out by hand with numpy and no autodiff, as an indepen
 reference for phadapt's autodiff-based terms. Link constants are all one.
 """
 
-import importlib.metadata
-
 import numpy as np
 
 
@@ -75,9 +73,7 @@ def closed_loop_rhs_2r(t, x, theta_nominal, theta_real, kp, kd, ka, adaptive=Tru
 
 
 def robot_path(relative: str) -> str:
-    """A URDF shipped by the example-robot-data wheel (share/example-robot-data/robots)."""
-    dist = importlib.metadata.distribution("example-robot-data")
-    for f in dist.files:
-        if str(f).endswith("example-robot-data/robots/" + relative):
-            return str(dist.locate_file(f))
-    raise FileNotFoundError(relative)
+    """A URDF shipped by the example-robot-data wheel (the library's lookup)."""
+    from phadapt._robots import robot_path as library_robot_path
+
+    return library_robot_path(relative)

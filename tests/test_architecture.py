@@ -19,6 +19,7 @@ LAYERS = [
     {"_controllers", "_robots"},
     {"_sim"},
     {"_analysis", "_batch", "_tuning"},
+    {"_cases"},
     {"plot", "robots"},
     {"paper"},
     {"cli"},

@@ -4,6 +4,13 @@ Private subpackage; the names below are its interface.
 """
 
 from ._build import RobotModel as RobotModel, from_urdf as from_urdf, load_robot as load_robot
+from ._catalog import (
+    ROBOTS as ROBOTS,
+    RobotSpec as RobotSpec,
+    robot as robot,
+    robot_path as robot_path,
+    robot_spec as robot_spec,
+)
 from ._identifiability import (
     Identifiability as Identifiability,
     identifiability as identifiability,

@@ -101,7 +101,7 @@ def load_urdf(path):
         import yourdfpy
     except ImportError as error:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "from_urdf needs yourdfpy: pip install 'phadapt[robots]' (or yourdfpy)."
+            'Reading a URDF needs yourdfpy: pip install "phadapt[robots]" (or yourdfpy).'
         ) from error
     return yourdfpy.URDF.load(
         str(path),

@@ -23,8 +23,9 @@ def quadratic(x: Vector, a: Matrix, y: Vector) -> Scalar:
     return jnp.sum(x[:, None] * a * y[None, :])
 
 
-#: Up to this size, `solve_spd` eliminates in unrolled scalar operations.
-SMALL_SOLVE = 4
+#: Up to this size, `solve_spd` eliminates in unrolled scalar operations (8: a 7-DoF arm
+#: stays on the lanes fast path, which cannot unroll loops).
+SMALL_SOLVE = 8
 
 
 def solve_spd(a: Matrix, b: Vector) -> Vector:

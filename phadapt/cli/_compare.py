@@ -9,6 +9,7 @@ from ._args import (
     relative_spread,
     solver_options_from,
 )
+from ._systems import add_system_arguments, case_from
 
 
 def add_parser(sub) -> None:
@@ -20,7 +21,8 @@ def add_parser(sub) -> None:
         "shared Monte Carlo set (the paper's 2R case by default)",
     )
     cmp.add_argument("--out", required=True, help="output folder")
-    cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), default="planar_2r")
+    add_system_arguments(cmp)
+    cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), help="as --system")
     cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
     cmp.add_argument("--seed", type=int, default=0)
     cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
@@ -37,14 +39,17 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import UniformSampler, compare, format_table, planar_2r, vertical_2r
+    from .. import UniformSampler, compare, format_table
     from .._batch import write_comparison
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()
-    system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r}[args.model]()
+    args.system = args.model or args.system
+    chosen = case_from(args)
     comparison = compare(
-        system,
+        chosen.system,
+        chosen.trajectory,
+        chosen.gains,
         controllers=tuple(args.controllers),
         n=args.n,
         seed=args.seed,

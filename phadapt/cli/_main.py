@@ -6,10 +6,10 @@ import argparse
 import os
 import sys
 
-from . import _compare, _montecarlo, _reproduce, _tune
+from . import _compare, _montecarlo, _reproduce, _systems, _tune
 
 #: The subcommand modules, in the order shown by ``phadapt --help``.
-COMMANDS = (_reproduce, _tune, _montecarlo, _compare)
+COMMANDS = (_reproduce, _tune, _montecarlo, _compare, _systems)
 
 
 class Parser(argparse.ArgumentParser):
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
-    except (ValueError, RuntimeError, OSError) as err:
+    except (ValueError, RuntimeError, OSError, ImportError) as err:
         print(f"phadapt: error: {err}", file=sys.stderr)
         return 1
 

@@ -1,5 +1,5 @@
 """``phadapt montecarlo``: a batch over initial errors and real parameters (the paper's 2R
-case)."""
+case by default, any ``--system``)."""
 
 import pathlib
 
@@ -11,6 +11,7 @@ from ._args import (
     relative_spread,
     solver_options_from,
 )
+from ._systems import add_system_arguments, case_from
 
 
 def add_parser(sub) -> None:
@@ -21,6 +22,7 @@ def add_parser(sub) -> None:
         "parameters; writes results.npz, summary.json and figures into --out.",
     )
     mc.add_argument("--out", required=True, help="output folder")
+    add_system_arguments(mc)
     mc.add_argument("--n", type=positive_int, default=4096, help="members (default 4096)")
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument(
@@ -107,17 +109,10 @@ def add_parser(sub) -> None:
 
 
 def _setup(args):
-    from .. import (
-        AdaptivePH,
-        NominalTracking,
-        UniformSampler,
-        paper_gains,
-        paper_trajectory,
-        planar_2r,
-    )
+    from .. import AdaptivePH, NominalTracking, UniformSampler
 
-    system = planar_2r()
-    trajectory, gains = paper_trajectory(), paper_gains()
+    chosen = case_from(args)
+    system, trajectory, gains = chosen.system, chosen.trajectory, chosen.gains
     laws = {
         "adaptive": AdaptivePH(system, trajectory, gains),
         "nominal": NominalTracking(system, trajectory, gains),

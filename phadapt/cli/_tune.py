@@ -1,14 +1,16 @@
-"""``phadapt tune``: gradient tuning of the paper's case, the gradient-free baseline,
-tuning.json and figures."""
+"""``phadapt tune``: gradient tuning of the paper's case (or any ``--system``), the
+gradient-free baseline, tuning.json and figures."""
 
 import pathlib
 import time
 
 from ._args import positive, positive_int
+from ._systems import add_system_arguments, case_from
 
 
 def run_tuning(args) -> dict:
-    """The paper's 2R case: tune from the paper's gains and write DIR/tuning.json etc."""
+    """Tune ``--system`` (default the paper's 2R case) from its default gains and write
+    DIR/tuning.json etc."""
     import jax
     import numpy as np
 
@@ -19,9 +21,6 @@ def run_tuning(args) -> dict:
         batch_cost,
         error_envelope,
         nelder_mead_tune,
-        paper_gains,
-        paper_trajectory,
-        planar_2r,
         sample_initial_states,
         tune,
     )
@@ -32,8 +31,9 @@ def run_tuning(args) -> dict:
     horizon, resume, baseline = args.t1, args.resume, not args.no_baseline
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    system, trajectory = planar_2r(), paper_trajectory()
-    controller = AdaptivePH(system, trajectory, paper_gains())
+    chosen = case_from(args)
+    system, trajectory = chosen.system, chosen.trajectory
+    controller = AdaptivePH(system, trajectory, chosen.gains)
     cost = TuningCost(horizon=horizon)
     times, start = [], time.perf_counter()
     checkpoint_dir = out if resume is None else pathlib.Path(resume)
@@ -94,6 +94,7 @@ def run_tuning(args) -> dict:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("tune", help="tune Kp, Kd, Ka by gradient descent through the solve")
+    add_system_arguments(p)
     p.add_argument("--steps", type=positive_int, default=200, help="optimizer steps")
     p.add_argument("--batch", type=positive_int, default=64, help="training batch size")
     p.add_argument("--heldout", type=positive_int, default=256, help="held-out batch size")

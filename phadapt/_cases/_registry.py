@@ -1,0 +1,295 @@
+"""``case(name)``: the system, desired trajectory and gains the command line runs.
+
+Names: the paper's ``planar_2r`` (the default everywhere), ``vertical_2r``, ``pendulum``,
+``chain:K`` (`planar_chain`), the catalog arms ``panda``, ``ur5``, ``kinova``
+(`phadapt._robots._catalog`), or any URDF serial chain (``urdf=PATH``).
+
+For robots, ``uncertain`` is the compact text of ``--uncertain`` (`parse_uncertain`):
+comma-separated ``NAME`` or ``NAME=NOMINAL:REAL``; a NAME is a parameter
+(``payload.m``, ``panda_link7.izz``, ``d3``) or a whole body (``payload``,
+``panda_link7``: its 10 inertial parameters). A bare payload name is unknown with
+nominal 0 (no payload) and the stated payload as real value; any other bare name keeps
+its model value for both (a Monte Carlo spread then varies the real one).
+"""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._batch import Sample
+from .._controllers import Gains, Sinusoid, paper_gains, paper_trajectory
+from .._custom_types import Array, Float
+from .._robots import ROBOTS, Payload, RobotModel, load_robot, parameter_names, robot_spec
+from .._robots._catalog import robot_path
+from .._robots._urdf import load_urdf, parse_chain
+from .._systems import MechanicalSystem, pendulum, planar_2r, planar_chain, vertical_2r
+
+#: ``name: description`` of every built-in name (`case`); ``chain:K`` stands for any K.
+SYSTEMS = {
+    "planar_2r": "the paper's 2R arm in the horizontal plane, Table I (default)",
+    "vertical_2r": "the 2R arm in a vertical plane (gravity)",
+    "pendulum": "a 1-DoF pendulum with viscous friction",
+    "chain:K": "a K-link planar chain (e.g. chain:4), masses and dampers uncertain",
+} | {name: spec.title + ", payload unknown" for name, spec in ROBOTS.items()}
+
+# Adaptation gains by kind of parameter (mass, first moment, inertia, friction).
+_KA_BY_SUFFIX = {"m": 2.0, "mcx": 0.2, "mcy": 0.2, "mcz": 0.2}
+_KA_INERTIA, _KA_FRICTION = 0.02, 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """What `case` returns: ready for `AdaptivePH(case.system, case.trajectory,
+    case.gains)` and friends.
+
+    `torque_limits`: per joint (N m) for robots, else ``None``. `robot`: the
+    `RobotModel` (chain, frames) for robots, else ``None``. `build_seconds`: wall clock
+    of building the system.
+    """
+
+    name: str
+    description: str
+    system: MechanicalSystem
+    trajectory: object
+    gains: Gains
+    torque_limits: np.ndarray | None = None
+    robot: RobotModel | None = None
+    build_seconds: float = 0.0
+
+
+def parse_uncertain(text: str | None) -> dict:
+    """``"payload,d1=0:0.5"`` -> ``{"payload": None, "d1": (0.0, 0.5)}`` (module
+    docstring). **Raises** `ValueError` naming the bad item."""
+    out = {}
+    for item in (text or "").split(","):
+        item = item.strip()
+        if not item:
+            continue
+        name, sep, values = item.partition("=")
+        if not sep:
+            out[name] = None
+            continue
+        try:
+            nominal, real = (float(v) for v in values.split(":"))
+        except ValueError:
+            raise ValueError(
+                f"--uncertain item {item!r}: write NAME or NAME=NOMINAL:REAL "
+                "(e.g. payload.m=0:1.5)."
+            ) from None
+        out[name.strip()] = (nominal, real)
+    return out
+
+
+def _ka(name: str) -> float:
+    if "." not in name:
+        return _KA_FRICTION
+    suffix = name.rsplit(".", 1)[1]
+    return _KA_BY_SUFFIX.get(suffix, _KA_INERTIA)
+
+
+def _robot_uncertain(uncertain: dict | None, payload: Payload | None) -> dict:
+    """`load_robot`'s ``uncertain`` from `parse_uncertain`'s dict."""
+    if uncertain is None:
+        uncertain = {} if payload is None else {payload.name: None}
+    pairs = {}
+    payload_names = () if payload is None else parameter_names(payload.name)
+    for name, pair in uncertain.items():
+        if pair is not None:
+            pairs[name] = pair
+        elif payload is not None and name == payload.name:
+            pairs[name] = (np.zeros(10), None)
+        elif name in payload_names:
+            pairs[name] = (0.0, None)
+        else:
+            pairs[name] = (None, None)
+    return pairs
+
+
+def _robot_case(name, description, model, torque_limits, home, amplitude, frequency, kp, kd):
+    system = model.system
+    ka = [_ka(n) for n in system.parameter_names]
+    if not ka:
+        raise ValueError(
+            f"{name}: nothing is uncertain; give a payload or --uncertain (e.g. payload,d1)."
+        )
+    trajectory = Sinusoid(amplitude=amplitude, frequency=frequency, offset=home)
+    return Case(
+        name=name,
+        description=description,
+        system=system,
+        trajectory=trajectory,
+        gains=Gains.diagonal(kp, kd, ka),
+        torque_limits=None if torque_limits is None else np.asarray(torque_limits, float),
+        robot=model,
+        build_seconds=model.build_seconds,
+    )
+
+
+def case(
+    name: str = "planar_2r",
+    *,
+    urdf=None,
+    payload_mass: float | None = None,
+    uncertain: dict | str | None = None,
+) -> Case:
+    """The `Case` called `name` (`SYSTEMS`), or of the URDF at `urdf` (then `name` is
+    only its label).
+
+    **Robot arguments** (catalog arms and `urdf`): `payload_mass` (kg) replaces the
+    default payload's mass (catalog: the spec's payload; URDF: a point mass 5 cm along
+    the tip frame's z, 1 kg by default); `uncertain` (module docstring; text or
+    `parse_uncertain`'s dict), default the payload's 10 parameters.
+
+    **Raises** `ValueError` for an unknown name, and robot arguments given to a
+    built-in model; `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when a
+    robot needs the missing extra.
+    """
+    if isinstance(uncertain, str):
+        uncertain = parse_uncertain(uncertain)
+    if urdf is not None:
+        return _urdf_case(urdf, payload_mass, uncertain)
+    if name in ROBOTS:
+        spec = robot_spec(name)
+        payload = spec.payload
+        if payload_mass is not None:
+            payload = dataclasses.replace(payload, mass=float(payload_mass))
+        model = load_robot(
+            robot_path(spec.urdf),
+            tip_link=spec.tip_link,
+            locked_joints=spec.locked_joints,
+            payload=payload,
+            uncertain=_robot_uncertain(uncertain, payload),
+        )
+        return _robot_case(
+            name,
+            SYSTEMS[name],
+            model,
+            spec.torque_limits,
+            spec.home,
+            spec.amplitude,
+            spec.frequency,
+            spec.kp,
+            spec.kd,
+        )
+    if payload_mass is not None or uncertain:
+        raise ValueError(
+            f"--payload and --uncertain apply to robots (panda, ur5, kinova, --urdf), "
+            f"not to {name!r}."
+        )
+    if name in ("planar_2r", "vertical_2r", "pendulum"):
+        system = {"planar_2r": planar_2r, "vertical_2r": vertical_2r, "pendulum": pendulum}[
+            name
+        ]()
+        k = system.dof
+        if k == 2:
+            trajectory, gains = paper_trajectory(), paper_gains()
+        else:
+            trajectory = Sinusoid(amplitude=(0.5,), frequency=(1.0,))
+            gains = Gains.diagonal((20.0,), (10.0,), (3.0, 10.0))
+        return Case(name, SYSTEMS[name], system, trajectory, gains)
+    if name.startswith("chain:"):
+        try:
+            k = int(name.split(":", 1)[1])
+        except ValueError:
+            k = 0
+        if k < 1:
+            raise ValueError(f"{name!r}: write chain:K with a positive integer K.")
+        system = planar_chain(k)
+        trajectory = Sinusoid(amplitude=[1.0 / (1 + j) for j in range(k)], frequency=[1.0] * k)
+        gains = Gains.diagonal([20.0] * k, [10.0] * k, [3.0] * k + [10.0] * k)
+        return Case(name, SYSTEMS["chain:K"], system, trajectory, gains)
+    raise ValueError(
+        f"Unknown system {name!r}; choose from {sorted(SYSTEMS)} or give --urdf PATH "
+        "(list them with `phadapt systems`)."
+    )
+
+
+def _urdf_case(path, payload_mass, uncertain) -> Case:
+    chain = parse_chain(load_urdf(path))
+    payload = Payload(chain.tip_link, mass=1.0 if payload_mass is None else payload_mass)
+    payload = dataclasses.replace(payload, com=(0.0, 0.0, 0.05))
+    model = load_robot(path, payload=payload, uncertain=_robot_uncertain(uncertain, payload))
+    limits = chain.limits
+    finite = np.all(np.isfinite(limits), axis=1)
+    home = np.where(finite, limits.mean(axis=1), 0.0)
+    span = np.where(finite, limits[:, 1] - limits[:, 0], 2 * np.pi)
+    k = chain.dof
+    amplitude = np.minimum(0.3, 0.25 * span)
+    frequency = 0.6 + 0.1 * np.arange(k)
+    return _robot_case(
+        f"urdf:{path}",
+        f"{k}-joint chain of {path}, {payload.mass} kg payload at {chain.tip_link}",
+        model,
+        None,
+        home,
+        amplitude,
+        frequency,
+        [100.0] * k,
+        [20.0] * k,
+    )
+
+
+def _point_payload(mass, com):
+    """The 10 parameters of a point mass at `com` (JAX, traceable)."""
+    c = com
+    inertia = mass * (jnp.dot(c, c) * jnp.eye(3) - jnp.outer(c, c))
+    return jnp.stack(
+        [
+            mass,
+            mass * c[0],
+            mass * c[1],
+            mass * c[2],
+            inertia[0, 0],
+            inertia[0, 1],
+            inertia[1, 1],
+            inertia[0, 2],
+            inertia[1, 2],
+            inertia[2, 2],
+        ]
+    )
+
+
+class PayloadSampler(eqx.Module):
+    """Members carrying a random point-mass payload: mass ``U(mass_range)`` (kg), centre
+    of mass uniform in the cube ``|c_i| <= com_offset`` (m) of the payload frame, the
+    payload's 10 parameters (`payload`) set accordingly and all others at their real
+    values; ``qbar(0)_i ~ U(-q0_spread, q0_spread)``, ``p0 = 0``.
+
+    `payload`: the payload's name (its parameters must all be uncertain).
+    """
+
+    mass_low: Float[Array, ""]
+    mass_high: Float[Array, ""]
+    com_offset: Float[Array, ""]
+    q0_spread: Float[Array, ""]
+    payload: str = eqx.field(static=True)
+
+    def __init__(
+        self, mass_range=(0.0, 3.0), com_offset=0.1, q0_spread=0.05, payload="payload"
+    ):
+        dtype = jnp.result_type(float)
+        self.mass_low, self.mass_high = (jnp.asarray(v, dtype) for v in mass_range)
+        self.com_offset = jnp.asarray(com_offset, dtype)
+        self.q0_spread = jnp.asarray(q0_spread, dtype)
+        self.payload = payload
+
+    def __call__(self, key, index, system, controller) -> Sample:
+        del index
+        names = list(system.parameter_names)
+        wanted = parameter_names(self.payload)
+        missing = [n for n in wanted if n not in names]
+        if missing:
+            raise ValueError(f"PayloadSampler: {missing} are not uncertain parameters.")
+        km, kc, kq = jax.random.split(key, 3)
+        dtype = system.real.dtype
+        mass = jax.random.uniform(km, (), dtype, self.mass_low, self.mass_high)
+        com = self.com_offset * jax.random.uniform(kc, (3,), dtype, -1.0, 1.0)
+        theta = system.real.at[jnp.asarray([names.index(n) for n in wanted])].set(
+            _point_payload(mass, com)
+        )
+        qd = controller.trajectory.derivatives(0.0)[0]
+        q0 = qd + self.q0_spread * jax.random.uniform(kq, (system.dof,), dtype, -1.0, 1.0)
+        return Sample(q0=q0, p0=jnp.zeros(system.dof, dtype), theta=theta)

@@ -1,0 +1,167 @@
+"""A catalog of real arms from ``example-robot-data``: Franka Panda, UR5, Kinova Jaco.
+
+Each `RobotSpec` states what a user would otherwise look up: the URDF, the flange (tool)
+frame, the gripper joints locked and where, the published joint torque limits, a home
+configuration, a smooth joint-space reference around it, gains, and a default payload.
+`robot(name)` builds the `RobotModel` with the payload's 10 parameters uncertain
+(nominal: no payload; real: the stated one). The controller objects themselves are made
+one layer up (``phadapt._cases``); here everything is plain numbers.
+
+Torque limits:
+
+- Panda: 87, 87, 87, 87, 12, 12, 12 N m (Franka's published limits; they equal the
+  URDF's ``<limit effort>``).
+- UR5: 150, 150, 150, 28, 28, 28 N m (Universal Robots' sizes 3-3-3-1-1-1; equal to the
+  URDF's ``effort``).
+- Kinova Jaco 2 (``j2s6s200``): 40, 80, 40, 20, 20, 20 N m, read from the URDF's
+  ``<limit effort=...>`` (Kinova publishes peak torques per actuator size; the URDF's
+  values are what the description ships and what we use).
+"""
+
+import dataclasses
+import importlib.metadata
+
+import numpy as np
+
+from ._build import RobotModel, load_robot
+from ._parameters import Payload
+
+INSTALL_HINT = 'pip install "phadapt[robots]"'
+
+
+def robot_path(relative: str) -> str:
+    """The absolute path of a file shipped by the ``example-robot-data`` wheel
+    (``share/example-robot-data/robots/<relative>``), e.g.
+    ``"panda_description/urdf/panda.urdf"``.
+
+    **Raises** `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when the
+    package is missing; `FileNotFoundError` for a file it does not ship.
+    """
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        raise ModuleNotFoundError(
+            f"The robot catalog needs example-robot-data (and yourdfpy): {INSTALL_HINT}."
+        ) from None
+    for f in dist.files or ():
+        if str(f).endswith("example-robot-data/robots/" + relative):
+            return str(dist.locate_file(f))
+    raise FileNotFoundError(f"example-robot-data ships no {relative!r}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotSpec:
+    """One catalog arm (module docstring). Angles in rad, torques in N m.
+
+    - `urdf`: path inside example-robot-data's ``robots/`` folder.
+    - `tip_link`: the flange (tool) frame; the payload is fixed there.
+    - `locked_joints`: ``{joint: position}`` (the gripper, held open at this width).
+    - `torque_limits`: per joint, chain order.
+    - `home`: the reference's centre; `amplitude`, `frequency` (rad/s): the reference
+      ``q_d(t) = home + amplitude sin(frequency t)`` per joint (distinct frequencies
+      excite the payload parameters).
+    - `kp`, `kd`: diagonal gains (N m/rad, N m s/rad); `ka_payload`: the adaptation gain
+      of the 10 payload parameters (m, m c, I about the flange).
+    - `payload`: the default payload (mass, COM offset from the flange).
+    """
+
+    name: str
+    title: str
+    urdf: str
+    tip_link: str
+    locked_joints: dict
+    torque_limits: tuple
+    home: tuple
+    amplitude: tuple
+    frequency: tuple
+    kp: tuple
+    kd: tuple
+    ka_payload: tuple
+    payload: Payload
+
+    @property
+    def dof(self) -> int:
+        return len(self.home)
+
+
+# Payload adaptation gain: mass, first moments (kg m), inertia about the flange (kg m^2).
+_KA_PAYLOAD = (2.0, 0.2, 0.2, 0.2, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
+
+ROBOTS = {
+    "panda": RobotSpec(
+        name="panda",
+        title="Franka Emika Panda (7 DoF), fingers locked at 0.02 m each, flange panda_link8",
+        urdf="panda_description/urdf/panda.urdf",
+        tip_link="panda_link8",
+        locked_joints={"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02},
+        torque_limits=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0),
+        home=(0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4),
+        amplitude=(0.4, 0.3, 0.4, 0.3, 0.5, 0.4, 0.6),
+        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.0, 1.3),
+        kp=(200.0, 200.0, 200.0, 200.0, 40.0, 40.0, 20.0),
+        kd=(40.0, 40.0, 40.0, 40.0, 8.0, 8.0, 4.0),
+        ka_payload=_KA_PAYLOAD,
+        payload=Payload("panda_link8", mass=1.5, com=(0.02, -0.03, 0.06)),
+    ),
+    "ur5": RobotSpec(
+        name="ur5",
+        title="Universal Robots UR5 (6 DoF), flange tool0",
+        urdf="ur_description/urdf/ur5_robot.urdf",
+        tip_link="tool0",
+        locked_joints={},
+        torque_limits=(150.0, 150.0, 150.0, 28.0, 28.0, 28.0),
+        home=(0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0),
+        amplitude=(0.4, 0.3, 0.4, 0.5, 0.5, 0.6),
+        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.3),
+        kp=(400.0, 400.0, 400.0, 60.0, 60.0, 30.0),
+        kd=(80.0, 80.0, 80.0, 12.0, 12.0, 6.0),
+        ka_payload=_KA_PAYLOAD,
+        payload=Payload("tool0", mass=2.0, com=(0.0, 0.03, 0.08)),
+    ),
+    "kinova": RobotSpec(
+        name="kinova",
+        title="Kinova Jaco 2 j2s6s200 (6 DoF), flange j2s6s200_end_effector",
+        urdf="kinova_description/robots/kinova.urdf",
+        tip_link="j2s6s200_end_effector",
+        locked_joints={},
+        torque_limits=(40.0, 80.0, 40.0, 20.0, 20.0, 20.0),
+        # Kinova's "home" (275, 175, 78, 243, 83, 75 degrees).
+        home=(4.80, 3.05, 1.36, 4.24, 1.45, 1.31),
+        amplitude=(0.4, 0.3, 0.4, 0.5, 0.5, 0.6),
+        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.3),
+        kp=(100.0, 200.0, 100.0, 20.0, 20.0, 20.0),
+        kd=(20.0, 40.0, 20.0, 4.0, 4.0, 4.0),
+        ka_payload=_KA_PAYLOAD,
+        payload=Payload("j2s6s200_end_effector", mass=0.8, com=(0.0, 0.0, 0.05)),
+    ),
+}
+
+
+def robot_spec(name: str) -> RobotSpec:
+    """The catalog entry `name` (``"panda"``, ``"ur5"``, ``"kinova"``)."""
+    if name not in ROBOTS:
+        raise ValueError(f"Unknown robot {name!r}; the catalog has {sorted(ROBOTS)}.")
+    return ROBOTS[name]
+
+
+def robot(
+    name: str, *, payload: Payload | None = None, uncertain=None, friction=None
+) -> RobotModel:
+    """The catalog arm `name` as a `RobotModel`, its gripper locked and the payload
+    (default: the spec's) fixed at the flange.
+
+    `uncertain` as `load_robot`; default ``{payload.name: (zeros, None)}``: the payload's
+    10 parameters unknown, nominal 0 (no payload), real the stated payload.
+    """
+    spec = robot_spec(name)
+    payload = spec.payload if payload is None else payload
+    if uncertain is None:
+        uncertain = {payload.name: (np.zeros(10), None)}
+    return load_robot(
+        robot_path(spec.urdf),
+        tip_link=spec.tip_link,
+        locked_joints=spec.locked_joints,
+        payload=payload,
+        uncertain=uncertain,
+        friction=friction,
+    )
