@@ -624,7 +624,26 @@ def main(argv=None):
     )
     parser.add_argument("--chunk", type=int, default=1024, help=argparse.SUPPRESS)
     parser.add_argument("--paper-ka", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--only", choices=("panda",), help="run one section alone")
+    parser.add_argument(
+        "--panda",
+        type=float,
+        nargs=3,
+        metavar=("N", "T1", "SCIPY_N"),
+        default=(256, 40.0, 2),
+        help="Panda section sizes",
+    )
     args = parser.parse_args(argv)
+    if args.only == "panda":  # benchmarks/panda.py
+        import panda
+
+        n, t1, scipy_n = args.panda
+        row = panda.bench_panda(int(n), t1, int(scipy_n))
+        out = pathlib.Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "panda.json").write_text(json.dumps(row, indent=1))
+        print(json.dumps(row, indent=1))
+        return
     if args.chain_row:  # one row of bench_chain, in its own process
         print(json.dumps(chain_row(*args.chain_row, args.chunk, not args.paper_ka)))
         return

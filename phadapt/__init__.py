@@ -32,6 +32,7 @@ from ._batch import (
     settling_time as settling_time,
     summarize as summarize,
 )
+from ._cases import SYSTEMS as SYSTEMS, Case as Case, case as case
 from ._controllers import (
     AbstractAdaptiveLaw as AbstractAdaptiveLaw,
     AbstractController as AbstractController,
@@ -112,6 +113,10 @@ __all__ = [
     "planar_2r",
     "planar_chain",
     "vertical_2r",
+    # named cases: system + desired motion + gains ("planar_2r", "chain:4", "panda", ...)
+    "SYSTEMS",
+    "Case",
+    "case",
     # robots from URDF (all robot names: phadapt.robots)
     "Friction",
     "Payload",

@@ -34,6 +34,7 @@ SYSTEMS = {
     "pendulum": "a 1-DoF pendulum with viscous friction",
     "chain:K": "a K-link planar chain (e.g. chain:4), masses and dampers uncertain",
 } | {name: spec.title + ", payload unknown" for name, spec in ROBOTS.items()}
+SYSTEMS["panda:K"] = "the Panda with only joints 1..K moving, the rest locked at home"
 
 # Adaptation gains by kind of parameter (mass, first moment, inertia, friction).
 _KA_BY_SUFFIX = {"m": 2.0, "mcx": 0.2, "mcy": 0.2, "mcz": 0.2}
@@ -134,6 +135,7 @@ def case(
     urdf=None,
     payload_mass: float | None = None,
     uncertain: dict | str | None = None,
+    joints: int | None = None,
 ) -> Case:
     """The `Case` called `name` (`SYSTEMS`), or of the URDF at `urdf` (then `name` is
     only its label).
@@ -141,7 +143,9 @@ def case(
     **Robot arguments** (catalog arms and `urdf`): `payload_mass` (kg) replaces the
     default payload's mass (catalog: the spec's payload; URDF: a point mass 5 cm along
     the tip frame's z, 1 kg by default); `uncertain` (module docstring; text or
-    `parse_uncertain`'s dict), default the payload's 10 parameters.
+    `parse_uncertain`'s dict), default the payload's 10 parameters. `joints` (catalog
+    arms): only the first ones move, the rest locked at home (``panda`` with
+    ``joints=2``: a 2-DoF Panda shoulder carrying the rest of the arm and the payload).
 
     **Raises** `ValueError` for an unknown name, and robot arguments given to a
     built-in model; `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when a
@@ -151,8 +155,13 @@ def case(
         uncertain = parse_uncertain(uncertain)
     if urdf is not None:
         return _urdf_case(urdf, payload_mass, uncertain)
+    robot_name, _, count = name.partition(":")
+    if robot_name in ROBOTS and count:
+        if not count.isdigit():
+            raise ValueError(f"{name!r}: write {robot_name}:K with K the joints to keep.")
+        name, joints = robot_name, int(count)
     if name in ROBOTS:
-        spec = robot_spec(name)
+        spec = robot_spec(name, joints)
         payload = spec.payload
         if payload_mass is not None:
             payload = dataclasses.replace(payload, mass=float(payload_mass))
@@ -164,8 +173,8 @@ def case(
             uncertain=_robot_uncertain(uncertain, payload),
         )
         return _robot_case(
-            name,
-            SYSTEMS[name],
+            name if joints is None else f"{name}:{spec.dof}",
+            spec.title + ", payload unknown",
             model,
             spec.torque_limits,
             spec.home,
@@ -174,9 +183,9 @@ def case(
             spec.kp,
             spec.kd,
         )
-    if payload_mass is not None or uncertain:
+    if payload_mass is not None or uncertain or joints is not None:
         raise ValueError(
-            f"--payload and --uncertain apply to robots (panda, ur5, kinova, --urdf), "
+            f"--payload, --uncertain and joints apply to robots (panda, ur5, kinova, --urdf), "
             f"not to {name!r}."
         )
     if name in ("planar_2r", "vertical_2r", "pendulum"):

@@ -53,7 +53,8 @@ def robot_path(relative: str) -> str:
 class RobotSpec:
     """One catalog arm (module docstring). Angles in rad, torques in N m.
 
-    - `urdf`: path inside example-robot-data's ``robots/`` folder.
+    - `urdf`: path inside example-robot-data's ``robots/`` folder; `joints`: its arm
+      joints, base to flange.
     - `tip_link`: the flange (tool) frame; the payload is fixed there.
     - `locked_joints`: ``{joint: position}`` (the gripper, held open at this width).
     - `torque_limits`: per joint, chain order.
@@ -68,6 +69,7 @@ class RobotSpec:
     name: str
     title: str
     urdf: str
+    joints: tuple
     tip_link: str
     locked_joints: dict
     torque_limits: tuple
@@ -83,6 +85,22 @@ class RobotSpec:
     def dof(self) -> int:
         return len(self.home)
 
+    def first_joints(self, k: int) -> "RobotSpec":
+        """The same arm with only its first `k` joints moving: the others are locked at
+        `home` (their links ride on joint k's body), every per-joint field truncated.
+        For small studies and for measuring how cost grows with the number of joints."""
+        if not 1 <= k <= self.dof:
+            raise ValueError(f"{self.name} has {self.dof} joints; cannot keep {k}.")
+        if k == self.dof:
+            return self
+        locked = dict(self.locked_joints)
+        locked |= {self.joints[j]: float(self.home[j]) for j in range(k, self.dof)}
+        cut = {f: getattr(self, f)[:k] for f in _PER_JOINT}
+        title = f"{self.title}; joints {k + 1}-{self.dof} locked at home"
+        return dataclasses.replace(self, locked_joints=locked, title=title, **cut)
+
+
+_PER_JOINT = ("joints", "torque_limits", "home", "amplitude", "frequency", "kp", "kd")
 
 # Payload adaptation gain: mass, first moments (kg m), inertia about the flange (kg m^2).
 _KA_PAYLOAD = (2.0, 0.2, 0.2, 0.2, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
@@ -92,14 +110,18 @@ ROBOTS = {
         name="panda",
         title="Franka Emika Panda (7 DoF), fingers locked at 0.02 m each, flange panda_link8",
         urdf="panda_description/urdf/panda.urdf",
+        joints=tuple(f"panda_joint{j}" for j in range(1, 8)),
         tip_link="panda_link8",
         locked_joints={"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02},
         torque_limits=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0),
         home=(0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4),
         amplitude=(0.4, 0.3, 0.4, 0.3, 0.5, 0.4, 0.6),
         frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.0, 1.3),
-        kp=(200.0, 200.0, 200.0, 200.0, 40.0, 40.0, 20.0),
-        kd=(40.0, 40.0, 40.0, 40.0, 8.0, 8.0, 4.0),
+        # About 15-35 rad/s closed-loop bandwidth per joint for M(home)'s diagonal
+        # (0.71, 1.79, 1.20, 1.35, 0.085, 0.12, 0.0086 kg m^2), damped near critically;
+        # Kd / M stays ~100/s so explicit steps are not limited by stiffness.
+        kp=(400.0, 400.0, 400.0, 400.0, 40.0, 40.0, 10.0),
+        kd=(40.0, 40.0, 40.0, 40.0, 4.0, 4.0, 1.0),
         ka_payload=_KA_PAYLOAD,
         payload=Payload("panda_link8", mass=1.5, com=(0.02, -0.03, 0.06)),
     ),
@@ -107,6 +129,14 @@ ROBOTS = {
         name="ur5",
         title="Universal Robots UR5 (6 DoF), flange tool0",
         urdf="ur_description/urdf/ur5_robot.urdf",
+        joints=(
+            "shoulder_pan_joint",
+            "shoulder_lift_joint",
+            "elbow_joint",
+            "wrist_1_joint",
+            "wrist_2_joint",
+            "wrist_3_joint",
+        ),
         tip_link="tool0",
         locked_joints={},
         torque_limits=(150.0, 150.0, 150.0, 28.0, 28.0, 28.0),
@@ -122,6 +152,7 @@ ROBOTS = {
         name="kinova",
         title="Kinova Jaco 2 j2s6s200 (6 DoF), flange j2s6s200_end_effector",
         urdf="kinova_description/robots/kinova.urdf",
+        joints=tuple(f"j2s6s200_joint_{j}" for j in range(1, 7)),
         tip_link="j2s6s200_end_effector",
         locked_joints={},
         torque_limits=(40.0, 80.0, 40.0, 20.0, 20.0, 20.0),
@@ -137,23 +168,31 @@ ROBOTS = {
 }
 
 
-def robot_spec(name: str) -> RobotSpec:
-    """The catalog entry `name` (``"panda"``, ``"ur5"``, ``"kinova"``)."""
+def robot_spec(name: str, joints: int | None = None) -> RobotSpec:
+    """The catalog entry `name` (``"panda"``, ``"ur5"``, ``"kinova"``), with only its
+    first `joints` moving if given (`RobotSpec.first_joints`)."""
     if name not in ROBOTS:
         raise ValueError(f"Unknown robot {name!r}; the catalog has {sorted(ROBOTS)}.")
-    return ROBOTS[name]
+    spec = ROBOTS[name]
+    return spec if joints is None else spec.first_joints(joints)
 
 
 def robot(
-    name: str, *, payload: Payload | None = None, uncertain=None, friction=None
+    name: str,
+    *,
+    payload: Payload | None = None,
+    uncertain=None,
+    friction=None,
+    joints: int | None = None,
 ) -> RobotModel:
     """The catalog arm `name` as a `RobotModel`, its gripper locked and the payload
     (default: the spec's) fixed at the flange.
 
     `uncertain` as `load_robot`; default ``{payload.name: (zeros, None)}``: the payload's
-    10 parameters unknown, nominal 0 (no payload), real the stated payload.
+    10 parameters unknown, nominal 0 (no payload), real the stated payload. `joints`:
+    keep only the first ones moving (`RobotSpec.first_joints`).
     """
-    spec = robot_spec(name)
+    spec = robot_spec(name, joints)
     payload = spec.payload if payload is None else payload
     if uncertain is None:
         uncertain = {payload.name: (np.zeros(10), None)}

@@ -9,16 +9,22 @@ parameter combinations a motion can identify.
                                     payload=phadapt.robots.Payload("panda_link8", mass=1.0))
     system = arm.system   # a MechanicalSystem: simulate, Monte Carlo, tune as any other
 
+    panda = phadapt.robots.robot("panda")   # the catalog: panda, ur5, kinova
+    case = phadapt.case("panda")            # system + reference + gains + torque limits
+
 Parsing needs the ``[robots]`` extra (``pip install "phadapt[robots]"``).
 """
 
+from .._cases import PayloadSampler as PayloadSampler
 from .._robots import (
     INERTIAL_NAMES as INERTIAL_NAMES,
+    ROBOTS as ROBOTS,
     Chain as Chain,
     Friction as Friction,
     Identifiability as Identifiability,
     Payload as Payload,
     RobotModel as RobotModel,
+    RobotSpec as RobotSpec,
     from_com as from_com,
     from_urdf as from_urdf,
     identifiability as identifiability,
@@ -28,6 +34,9 @@ from .._robots import (
     parameter_names as parameter_names,
     parse_chain as parse_chain,
     pose_from_xyz_rpy as pose_from_xyz_rpy,
+    robot as robot,
+    robot_path as robot_path,
+    robot_spec as robot_spec,
     torque_regressor as torque_regressor,
     transform as transform,
 )
@@ -38,7 +47,10 @@ __all__ = [
     "Friction",
     "Identifiability",
     "Payload",
+    "PayloadSampler",
+    "ROBOTS",
     "RobotModel",
+    "RobotSpec",
     "from_com",
     "from_urdf",
     "identifiability",
@@ -48,6 +60,9 @@ __all__ = [
     "parameter_names",
     "parse_chain",
     "pose_from_xyz_rpy",
+    "robot",
+    "robot_path",
+    "robot_spec",
     "torque_regressor",
     "transform",
 ]
