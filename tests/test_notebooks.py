@@ -18,6 +18,7 @@ def test_all_five_notebooks_exist():
         "03_monte_carlo",
         "04_gain_tuning",
         "05_your_own_robot",
+        "07_panda_payload",
     ]
 
 

@@ -570,8 +570,16 @@ _RULES |= {name: _reduce for name in _REDUCTION_TO_BINARY}
 _RULES |= {name: _cumulative for name in _CUMULATIVE_TO_BINARY}
 
 
+#: Above this many scalar operations per member, `lane_vmap` gives up (`NotLaneable`).
+#: Measured right-hand sides of the adaptive closed loop: planar_2r 163, chain:4 2890,
+#: chain:7 11769, a 2-joint Panda (URDF kinematics) 5136. Unrolled, that Panda chunk
+#: exhausted 8 GB while compiling (2 cores, load 6-9); under vmap it compiled at 1.4 GB.
+#: So the fast path is for small hand-sized models, where it wins most.
+MAX_SCALAR_OPS = 4_000
+
+
 def lane_vmap(
-    fn: Callable, in_axes: Sequence[int | None], max_scalar_ops: int = 20_000
+    fn: Callable, in_axes: Sequence[int | None], max_scalar_ops: int = MAX_SCALAR_OPS
 ) -> Callable:
     """``jax.vmap(fn, in_axes, out_axes=-1)`` for batch-last lanes, unrolled by element.
 

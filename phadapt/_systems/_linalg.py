@@ -23,9 +23,11 @@ def quadratic(x: Vector, a: Matrix, y: Vector) -> Scalar:
     return jnp.sum(x[:, None] * a * y[None, :])
 
 
-#: Up to this size, `solve_spd` eliminates in unrolled scalar operations (8: a 7-DoF arm
-#: stays on the lanes fast path, which cannot unroll loops).
-SMALL_SOLVE = 8
+#: Up to this size, `solve_spd` eliminates in unrolled scalar operations. Not raised to 8
+#: for 7-DoF arms: their closed loop is far beyond what the lanes fast path unrolls
+#: (`phadapt._sim._lanes.MAX_SCALAR_OPS`), so they run under vmap either way (measured on
+#: the Panda: unrolled on lanes its right-hand side did not compile in 6 minutes).
+SMALL_SOLVE = 4
 
 
 def solve_spd(a: Matrix, b: Vector) -> Vector:
