@@ -46,6 +46,7 @@ from ._batch import (
     settling_time as settling_time,
     summarize as summarize,
 )
+from ._cases import SYSTEMS as SYSTEMS, Case as Case, case as case
 from ._controllers import (
     AbstractAdaptation as AbstractAdaptation,
     AbstractAdaptiveLaw as AbstractAdaptiveLaw,
@@ -137,6 +138,10 @@ __all__ = [
     "planar_2r",
     "planar_chain",
     "vertical_2r",
+    # named cases: system + desired motion + gains ("planar_2r", "chain:4", "panda", ...)
+    "SYSTEMS",
+    "Case",
+    "case",
     # robots from URDF (all robot names: phadapt.robots)
     "Friction",
     "Payload",

@@ -22,6 +22,7 @@ def test_all_six_notebooks_exist():
         "04_gain_tuning",
         "05_your_own_robot",
         "06_before_the_robot",
+        "07_panda_payload",
     ]
 
 

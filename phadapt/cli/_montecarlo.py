@@ -1,5 +1,5 @@
 """``phadapt montecarlo``: a batch over initial errors and real parameters (the paper's 2R
-case)."""
+case by default, any ``--system``)."""
 
 from ._args import (
     add_deployment_arguments,
@@ -15,6 +15,7 @@ from ._args import (
     seed,
     solver_options_from,
 )
+from ._systems import add_system_arguments, case_from
 
 
 def add_parser(sub) -> None:
@@ -25,6 +26,7 @@ def add_parser(sub) -> None:
         "parameters; writes results.npz, summary.json and figures into --out.",
     )
     add_output_arguments(mc, resume=True)
+    add_system_arguments(mc)
     mc.add_argument("--n", type=positive_int, default=4096, help="members (default 4096)")
     mc.add_argument("--seed", type=seed, default=0)
     mc.add_argument(
@@ -113,17 +115,10 @@ def add_parser(sub) -> None:
 
 
 def _setup(args):
-    from .. import (
-        AdaptivePH,
-        NominalTracking,
-        UniformSampler,
-        paper_gains,
-        paper_trajectory,
-        planar_2r,
-    )
+    from .. import AdaptivePH, NominalTracking, UniformSampler
 
-    system = planar_2r()
-    trajectory, gains = paper_trajectory(), paper_gains()
+    chosen = case_from(args)
+    system, trajectory, gains = chosen.system, chosen.trajectory, chosen.gains
     deployment, adaptation = deployment_from(args, system)
     laws = {
         "adaptive": AdaptivePH(system, trajectory, gains, adaptation),
