@@ -34,6 +34,11 @@ SYSTEMS = {
     "pendulum": "a 1-DoF pendulum with viscous friction",
     "chain:K": "a K-link planar chain (e.g. chain:4), masses and dampers uncertain",
 } | {name: spec.title + ", payload unknown" for name, spec in ROBOTS.items()}
+"""``{name: description}`` of every name `case` (and ``--system``) accepts, as
+``phadapt systems`` lists them: ``planar_2r`` (the default), ``vertical_2r``,
+``pendulum``, ``chain:K`` (any positive K), the catalog arms ``panda``, ``ur5``,
+``kinova`` (`phadapt.robots.ROBOTS`) and ``panda:K``.
+"""
 SYSTEMS["panda:K"] = "the Panda with only joints 1..K moving, the rest locked at home"
 
 # Adaptation gains by kind of parameter (mass, first moment, inertia, friction).
@@ -43,12 +48,24 @@ _KA_INERTIA, _KA_FRICTION = 0.02, 1.0
 
 @dataclasses.dataclass(frozen=True)
 class Case:
-    """What `case` returns: ready for `AdaptivePH(case.system, case.trajectory,
-    case.gains)` and friends.
+    """A named system with its default desired motion and gains, as `case` returns it:
+    ready for ``AdaptivePH(case.system, case.trajectory, case.gains)`` and friends.
 
-    `torque_limits`: per joint (N m) for robots, else ``None``. `robot`: the
-    `RobotModel` (chain, frames) for robots, else ``None``. `build_seconds`: wall clock
-    of building the system.
+    **Fields:**
+
+    - `name`: the name it was built from (``"planar_2r"``, ``"chain:4"``, ``"panda:2"``,
+      ``"urdf:<path>"``, ...).
+    - `description`: one line, as in `SYSTEMS`.
+    - `system`: the `MechanicalSystem`.
+    - `trajectory`: the desired motion: the paper's reference (42)-(43) for the 2-DoF
+      models, otherwise a `Sinusoid` (for robots, around the home configuration).
+    - `gains`: the `Gains` (diagonal; for robots, the adaptation gain by kind of
+      parameter: mass, first moment, inertia, friction).
+    - `torque_limits`: per joint (N m) for the catalog arms; ``None`` for the built-in
+      models and `urdf` chains (default ``None``).
+    - `robot`: the `phadapt.robots.RobotModel` (chain, frames, forward kinematics) for
+      robots, else ``None`` (default).
+    - `build_seconds`: wall clock of building a robot's system (s; default 0.0).
     """
 
     name: str
@@ -137,18 +154,36 @@ def case(
     uncertain: dict | str | None = None,
     joints: int | None = None,
 ) -> Case:
-    """The `Case` called `name` (`SYSTEMS`), or of the URDF at `urdf` (then `name` is
-    only its label).
+    """The system called `name` (a key of `SYSTEMS`), or the URDF chain at `urdf`, with
+    its default desired motion and gains: what ``--system`` / ``--urdf`` run.
 
-    **Robot arguments** (catalog arms and `urdf`): `payload_mass` (kg) replaces the
-    default payload's mass (catalog: the spec's payload; URDF: a point mass 5 cm along
-    the tip frame's z, 1 kg by default); `uncertain` (module docstring; text or
-    `parse_uncertain`'s dict), default the payload's 10 parameters. `joints` (catalog
-    arms): only the first ones move, the rest locked at home (``panda`` with
-    ``joints=2``: a 2-DoF Panda shoulder carrying the rest of the arm and the payload).
+    **Arguments:**
 
-    **Raises** `ValueError` for an unknown name, and robot arguments given to a
-    built-in model; `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when a
+    - `name`: ``"planar_2r"`` (default), ``"vertical_2r"``, ``"pendulum"``,
+      ``"chain:K"``, a catalog arm ``"panda"``, ``"ur5"``, ``"kinova"``, or
+      ``"panda:K"`` (any catalog arm, only its first K joints moving). Ignored when
+      `urdf` is given.
+    - `urdf`: the path of any URDF serial chain, used instead of `name` (the case is
+      named ``"urdf:<path>"``); its payload is a point mass 5 cm along the tip frame's z.
+    - `payload_mass`: robots only: the payload's mass (kg), replacing the default (the
+      catalog spec's payload; 1 kg for `urdf`).
+    - `uncertain`: robots only: the unknown parameters, as the text of ``--uncertain``
+      (comma-separated ``NAME`` or ``NAME=NOMINAL:REAL``, e.g. ``"payload.m,d1=0:0.5"``)
+      or that text parsed, ``{name: None | (nominal, real)}``. A NAME is a parameter
+      (``payload.m``, ``panda_link7.izz``, ``d3``) or a whole body (its 10 inertial
+      parameters); a bare payload name is unknown with nominal 0 (no payload) and the
+      stated payload as real value, any other bare name keeps its model value for both.
+      Default: the payload's 10 parameters.
+    - `joints`: catalog arms only: keep only the first `joints` moving, the rest locked
+      at home (``"panda"`` with ``joints=2``: a 2-DoF Panda shoulder carrying the rest of
+      the arm and the payload); default all.
+
+    **Returns:** a `Case`: system, trajectory, gains, and for robots the torque limits
+    and the `phadapt.robots.RobotModel`.
+
+    **Raises:** `ValueError` for an unknown name, a malformed ``chain:K``, ``panda:K`` or
+    `uncertain` item, robot arguments given to a built-in model, or a robot with nothing
+    uncertain; `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when a
     robot needs the missing extra.
     """
     if isinstance(uncertain, str):
@@ -262,12 +297,22 @@ def _point_payload(mass, com):
 
 
 class PayloadSampler(eqx.Module):
-    """Members carrying a random point-mass payload: mass ``U(mass_range)`` (kg), centre
-    of mass uniform in the cube ``|c_i| <= com_offset`` (m) of the payload frame, the
-    payload's 10 parameters (`payload`) set accordingly and all others at their real
-    values; ``qbar(0)_i ~ U(-q0_spread, q0_spread)``, ``p0 = 0``.
+    """A Monte Carlo sampler (as `Sampler`) of members carrying a random point-mass
+    payload: mass ``U(mass_range)``, centre of mass uniform in the cube
+    ``|c_i| <= com_offset`` of the payload frame, the payload's 10 parameters set
+    accordingly and all other parameters at their real values; the initial error
+    ``qbar(0)_i ~ U(-q0_spread, q0_spread)`` about ``q_d(0)``, and ``p0 = 0``.
 
-    `payload`: the payload's name (its parameters must all be uncertain).
+    **Fields:**
+
+    - `mass_range`: ``(low, high)`` of the payload mass (kg); default ``(0.0, 3.0)``.
+    - `com_offset`: half-width of the centre-of-mass cube (m); default 0.1.
+    - `q0_spread`: half-width of the initial position error (rad or m); default 0.05.
+    - `payload`: the payload's name; its 10 parameters (``"<payload>.m"``, ...) must all
+      be uncertain. Default ``"payload"``.
+
+    **Raises:** `ValueError`, when called, if some of the payload's parameters are not
+    uncertain parameters of the system.
     """
 
     mass_low: Float[Array, ""]

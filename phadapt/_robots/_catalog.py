@@ -30,12 +30,18 @@ INSTALL_HINT = 'pip install "phadapt[robots]"'
 
 
 def robot_path(relative: str) -> str:
-    """The absolute path of a file shipped by the ``example-robot-data`` wheel
-    (``share/example-robot-data/robots/<relative>``), e.g.
-    ``"panda_description/urdf/panda.urdf"``.
+    """The absolute path of a file shipped by the ``example-robot-data`` wheel, which
+    the catalog's URDFs come from.
 
-    **Raises** `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when the
-    package is missing; `FileNotFoundError` for a file it does not ship.
+    **Arguments:**
+
+    - `relative`: the path inside its ``share/example-robot-data/robots/`` folder, e.g.
+      ``"panda_description/urdf/panda.urdf"`` (a `RobotSpec`'s `urdf`).
+
+    **Returns:** the absolute path (a `str`) of the installed file.
+
+    **Raises:** `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when
+    example-robot-data is not installed; `FileNotFoundError` for a file it does not ship.
     """
     try:
         dist = importlib.metadata.distribution("example-robot-data")
@@ -51,19 +57,34 @@ def robot_path(relative: str) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class RobotSpec:
-    """One catalog arm (module docstring). Angles in rad, torques in N m.
+    """One arm of the catalog (`ROBOTS`): everything a user would otherwise look up to
+    control it. Angles in rad, torques in N m, per-joint tuples in chain order (base to
+    flange).
 
-    - `urdf`: path inside example-robot-data's ``robots/`` folder; `joints`: its arm
-      joints, base to flange.
+    **Fields:**
+
+    - `name`: its catalog key (``"panda"``, ``"ur5"``, ``"kinova"``); `title`: one line
+      describing it (as ``phadapt systems`` prints it).
+    - `urdf`: path inside example-robot-data's ``robots/`` folder (see `robot_path`).
+    - `joints`: its arm joints, base to flange.
     - `tip_link`: the flange (tool) frame; the payload is fixed there.
-    - `locked_joints`: ``{joint: position}`` (the gripper, held open at this width).
-    - `torque_limits`: per joint, chain order.
-    - `home`: the reference's centre; `amplitude`, `frequency` (rad/s): the reference
+    - `locked_joints`: ``{joint: position}`` held fixed (the gripper, held open at this
+      width, in m).
+    - `torque_limits`: the published joint torque limits (N m): Panda 87, 87, 87, 87, 12,
+      12, 12; UR5 150, 150, 150, 28, 28, 28; Kinova Jaco 2 40, 80, 40, 20, 20, 20 (the
+      URDF's ``<limit effort>``).
+    - `home`: the reference's centre (rad).
+    - `amplitude` (rad), `frequency` (rad/s): the reference
       ``q_d(t) = home + amplitude sin(frequency t)`` per joint (distinct frequencies
       excite the payload parameters).
-    - `kp`, `kd`: diagonal gains (N m/rad, N m s/rad); `ka_payload`: the adaptation gain
-      of the 10 payload parameters (m, m c, I about the flange).
-    - `payload`: the default payload (mass, COM offset from the flange).
+    - `kp`, `kd`: diagonal gains (N m/rad, N m s/rad).
+    - `ka_payload`: the adaptation gains of the 10 payload parameters (mass, first
+      moments m c, inertia about the flange).
+    - `payload`: the default `Payload` (mass in kg, centre-of-mass offset from the flange
+      in m).
+
+    `dof` is the number of moving joints; `first_joints(k)` the same arm with only its
+    first `k` joints moving.
     """
 
     name: str
@@ -88,7 +109,16 @@ class RobotSpec:
     def first_joints(self, k: int) -> "RobotSpec":
         """The same arm with only its first `k` joints moving: the others are locked at
         `home` (their links ride on joint k's body), every per-joint field truncated.
-        For small studies and for measuring how cost grows with the number of joints."""
+        For small studies and for measuring how cost grows with the number of joints.
+
+        **Arguments:**
+
+        - `k`: the number of joints kept moving, ``1 <= k <= dof``.
+
+        **Returns:** a `RobotSpec` (this one when ``k == dof``).
+
+        **Raises:** `ValueError` if `k` is out of range.
+        """
         if not 1 <= k <= self.dof:
             raise ValueError(f"{self.name} has {self.dof} joints; cannot keep {k}.")
         if k == self.dof:
@@ -166,11 +196,26 @@ ROBOTS = {
         payload=Payload("j2s6s200_end_effector", mass=0.8, com=(0.0, 0.0, 0.05)),
     ),
 }
+"""``{name: RobotSpec}`` of the catalog: ``"panda"`` (Franka Emika Panda, 7 DoF),
+``"ur5"`` (Universal Robots UR5, 6 DoF) and ``"kinova"`` (Kinova Jaco 2 ``j2s6s200``,
+6 DoF), from ``example-robot-data``; see `RobotSpec`, `robot` and `phadapt.case`.
+"""
 
 
 def robot_spec(name: str, joints: int | None = None) -> RobotSpec:
-    """The catalog entry `name` (``"panda"``, ``"ur5"``, ``"kinova"``), with only its
-    first `joints` moving if given (`RobotSpec.first_joints`)."""
+    """The catalog entry called `name`, optionally cut to its first joints.
+
+    **Arguments:**
+
+    - `name`: a key of `ROBOTS`: ``"panda"``, ``"ur5"``, ``"kinova"``.
+    - `joints`: keep only the first `joints` moving (`RobotSpec.first_joints`); default
+      ``None``, all of them.
+
+    **Returns:** the `RobotSpec`.
+
+    **Raises:** `ValueError` for a name not in the catalog, or `joints` outside
+    ``1..dof``.
+    """
     if name not in ROBOTS:
         raise ValueError(f"Unknown robot {name!r}; the catalog has {sorted(ROBOTS)}.")
     spec = ROBOTS[name]
@@ -185,12 +230,26 @@ def robot(
     friction=None,
     joints: int | None = None,
 ) -> RobotModel:
-    """The catalog arm `name` as a `RobotModel`, its gripper locked and the payload
-    (default: the spec's) fixed at the flange.
+    """The catalog arm `name` as a `RobotModel` (`load_robot` on its URDF), its gripper
+    locked and the payload fixed at the flange.
 
-    `uncertain` as `load_robot`; default ``{payload.name: (zeros, None)}``: the payload's
-    10 parameters unknown, nominal 0 (no payload), real the stated payload. `joints`:
-    keep only the first ones moving (`RobotSpec.first_joints`).
+    **Arguments:**
+
+    - `name`: a key of `ROBOTS`: ``"panda"``, ``"ur5"``, ``"kinova"``.
+    - `payload`: a `Payload` at the flange; default the spec's (`RobotSpec.payload`).
+    - `uncertain`: as `load_robot`'s; default ``{payload.name: (zeros(10), None)}``: the
+      payload's 10 parameters unknown, nominal 0 (no payload), real the stated payload.
+    - `friction`: as `load_robot`'s (a `Friction`, or its `viscous` argument alone);
+      default ``None``: zero viscous friction (the ``d1..dk`` parameters at 0).
+    - `joints`: keep only the first `joints` moving, the rest locked at home
+      (`RobotSpec.first_joints`); default ``None``, all of them.
+
+    **Returns:** a `RobotModel`: the `system`, the static `chain`, the payload, forward
+    kinematics and the build time.
+
+    **Raises:** `ValueError` for a name not in the catalog, `joints` out of range, or
+    unknown parameter names in `uncertain` (see `load_robot`); `ModuleNotFoundError`
+    naming ``pip install "phadapt[robots]"`` when the extra is missing.
     """
     spec = robot_spec(name, joints)
     payload = spec.payload if payload is None else payload
