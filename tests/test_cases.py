@@ -92,12 +92,16 @@ def test_systems_subcommand(capsys):
         assert name in out
 
 
-def test_montecarlo_on_a_robot(tmp_path, capsys):
-    """The one robot closed loop of this file: the Panda shoulder (joints 3-7 locked)."""
+def test_system_flags_on_the_command_line(tmp_path, capsys):
+    """--system reaches the Monte Carlo (a 2-link chain: the robot closed loop is the
+    notebook's, which the suite also runs); robot flags fail with one clear line."""
     out = tmp_path / "mc"
-    args = ["montecarlo", "--system", "panda:2", "--out", str(out), "--n", "2"]
+    args = ["montecarlo", "--system", "chain:2", "--out", str(out), "--n", "2"]
     args += ["--t1", "0.2", "--num-save", "5", "--compare-n", "0", "--no-progress"]
     assert main(args) == 0
     assert (out / "summary.json").exists()
     assert main(["montecarlo", "--system", "nope", "--out", str(out)]) == 1
     assert "Unknown system" in capsys.readouterr().err
+    bad = ["compare", "--system", "panda", "--uncertain", "d1=0", "--out", str(out)]
+    assert main(bad) == 1
+    assert "NAME=NOMINAL:REAL" in capsys.readouterr().err
