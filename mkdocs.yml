@@ -73,12 +73,15 @@ nav:
       - Systems: systems.md
       - Controllers: controllers.md
       - Simulation and solver options: simulation.md
+      - Before the robot: before_the_robot.md
+      - "A real arm: the Panda": robots.md
       - Monte Carlo: monte_carlo.md
       - Tuning: tuning.md
       - Comparison: comparison.md
       - Command line: cli.md
       - Benchmarks: benchmarks.md
       - FAQ: faq.md
+      - For developers: developers.md
   # Filled by docs/_hooks.py with every notebooks/*.ipynb, in file-name order.
   - Examples: []
   - API reference:
