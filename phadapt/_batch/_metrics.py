@@ -3,7 +3,7 @@
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._custom_types import Array, Float, Int, ParamVector, Vector
+from .._custom_types import Array, Float, Int, ParamVector, Scalar, Vector
 from .._sim import ClosedLoopSolution, Status
 from ._samplers import Sample
 
@@ -33,28 +33,34 @@ class Metrics(eqx.Module):
       only).
     """
 
+    # inputs and outcome
     q0: Vector
     p0: Vector
     params_real: ParamVector
     status: Int[Array, ""]
     num_steps: Int[Array, ""]
+    # tracking
     qbar_final: Vector
-    qbar_final_norm: Float[Array, ""]
-    qbar_max: Float[Array, ""]
-    settling_time: Float[Array, ""]
-    ise: Float[Array, ""]
-    ybar_l2_squared: Float[Array, ""]
-    control_effort: Float[Array, ""]
-    lyapunov_initial: Float[Array, ""]
-    l2_bound: Float[Array, ""]
-    energy_residual: Float[Array, ""]
+    qbar_final_norm: Scalar
+    qbar_max: Scalar
+    settling_time: Scalar
+    qbar_norm: Float[Array, " t"]
+    # integrals accumulated in the ODE
+    ise: Scalar
+    ybar_l2_squared: Scalar
+    control_effort: Scalar
+    # the certificate: H(0) (36), the bound (45), the balance (38)
+    lyapunov_initial: Scalar
+    l2_bound: Scalar
+    energy_residual: Scalar
+    lyapunov_max_increase: Scalar
+    # estimates
     estimates_final: ParamVector
     parameter_error_final: ParamVector
-    peak_torque: Float[Array, ""]
-    lyapunov_max_increase: Float[Array, ""]
+    estimate_error_max: Scalar
+    # actuation
+    peak_torque: Scalar
     saturation_fraction: Vector
-    estimate_error_max: Float[Array, ""]
-    qbar_norm: Float[Array, " t"]
 
 
 def settling_time(ts, error_norm, tol):

@@ -24,6 +24,7 @@ from .._controllers import Gains, Sinusoid, paper_gains, paper_trajectory
 from .._custom_types import Array, Float
 from .._robots import ROBOTS, Payload, RobotModel, load_robot, parameter_names, robot_spec
 from .._robots._catalog import robot_path
+from .._robots._parameters import pack
 from .._robots._urdf import load_urdf, parse_chain
 from .._systems import MechanicalSystem, pendulum, planar_2r, planar_chain, vertical_2r
 
@@ -279,22 +280,8 @@ def _urdf_case(path, payload_mass, uncertain) -> Case:
 
 def _point_payload(mass, com):
     """The 10 parameters of a point mass at `com` (JAX, traceable)."""
-    c = com
-    inertia = mass * (jnp.dot(c, c) * jnp.eye(3) - jnp.outer(c, c))
-    return jnp.stack(
-        [
-            mass,
-            mass * c[0],
-            mass * c[1],
-            mass * c[2],
-            inertia[0, 0],
-            inertia[0, 1],
-            inertia[1, 1],
-            inertia[0, 2],
-            inertia[1, 2],
-            inertia[2, 2],
-        ]
-    )
+    inertia = mass * (jnp.dot(com, com) * jnp.eye(3) - jnp.outer(com, com))
+    return pack(mass, mass * com, inertia)
 
 
 class PayloadSampler(eqx.Module):

@@ -264,3 +264,10 @@ class AbstractAdaptiveLaw(AbstractController):
 
     def estimates(self, system, zhat):
         return system.nominal + zhat
+
+
+def parameter_jacobian(torque, system, trajectory, gains, t, q, y):
+    """``d torque / d theta`` at the nominal parameters: the regressor of an input that is
+    affine in the parameters under A.4 (``torque(system, theta, trajectory, gains, t, q,
+    y)``, e.g. (30) for eq. (31))."""
+    return jax.jacfwd(lambda th: torque(system, th, trajectory, gains, t, q, y))(system.nominal)

@@ -5,7 +5,13 @@ import jax
 
 from .._custom_types import ParamVector, Regressor, ScalarLike, Vector
 from .._systems import MechanicalSystem, matvec, quadratic
-from ._base import AbstractAdaptiveLaw, AbstractNominalLaw, ph_dissipation, ph_lyapunov
+from ._base import (
+    AbstractAdaptiveLaw,
+    AbstractNominalLaw,
+    parameter_jacobian,
+    ph_dissipation,
+    ph_lyapunov,
+)
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
 
@@ -85,9 +91,7 @@ def regressor(
 
     **Returns:** ``Delta``, shape ``(k, m)`` (columns: ``system.parameter_names``).
     """
-    return jax.jacfwd(lambda th: tracking_input(system, th, trajectory, gains, t, q, y))(
-        system.nominal
-    )
+    return parameter_jacobian(tracking_input, system, trajectory, gains, t, q, y)
 
 
 class NominalTracking(AbstractNominalLaw):

@@ -21,9 +21,9 @@ the PH laws (30) and (33).
 import jax
 import jax.numpy as jnp
 
-from .._custom_types import Matrix, ParamVector, Regressor, Scalar, ScalarLike, Vector
-from .._systems import MechanicalSystem, coriolis, solve_spd
-from ._base import AbstractAdaptiveLaw
+from .._custom_types import Matrix, Regressor, Scalar, Vector
+from .._systems import inverse_dynamics, solve_spd
+from ._base import AbstractAdaptiveLaw, parameter_jacobian
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
 
@@ -42,15 +42,7 @@ def reference_signals(trajectory: AbstractTrajectory, gains: Gains, t, q, y):
     return ybar + lam @ qbar, qd1 - lam @ qbar, qd2 - lam @ ybar
 
 
-def reference_torque(
-    system: MechanicalSystem,
-    theta: ParamVector,
-    trajectory: AbstractTrajectory,
-    gains: Gains,
-    t: ScalarLike,
-    q: Vector,
-    y: Vector,
-) -> Vector:
+def reference_torque(system, theta, trajectory, gains, t, q, y) -> Vector:
     """``Y(q, q', q_r', q_r'') theta = M q_r'' + C(q, q') q_r' + D(q, q') q_r' + rho(q)``,
     with ``q_r' = q_d' - Lambda qbar``, ``q_r'' = q_d'' - Lambda ybar`` and
     ``Lambda = Kd^{-1} Kp``: the Slotine-Li reference torque.
@@ -65,38 +57,18 @@ def reference_torque(
     **Returns:** the torque, shape ``(k,)``.
     """
     _, qr1, qr2 = reference_signals(trajectory, gains, t, q, y)
-    params = system.params(theta)
-    return (
-        system.mass_matrix(q, params) @ qr2
-        + coriolis(system, theta, q, y, qr1)
-        + system.damping(q, y, params) @ qr1
-        + system.rho(q, theta)
-    )
+    return inverse_dynamics(system, theta, q, y, qr2, v=qr1)
 
 
-def slotine_li_regressor(
-    system: MechanicalSystem,
-    trajectory: AbstractTrajectory,
-    gains: Gains,
-    t: ScalarLike,
-    q: Vector,
-    y: Vector,
-) -> Regressor:
-    """The Slotine-Li regressor ``Y``: ``d/dtheta`` of `reference_torque` (exact under A.4,
-    where the reference torque is affine in the parameters).
+def slotine_li_regressor(system, trajectory, gains, t, q, y) -> Regressor:
+    """The Slotine-Li regressor ``Y``: ``d/dtheta`` of `reference_torque` (exact under
+    A.4, where the reference torque is affine in the parameters).
 
-    **Arguments:**
-
-    - `system`: the `MechanicalSystem`.
-    - `trajectory`: the desired motion (an `AbstractTrajectory`).
-    - `gains`: a `Gains`.
-    - `t`, `q`, `y`: the time, the configuration and the measured velocity ``y = q'``.
+    **Arguments:** as `phadapt.regressor`.
 
     **Returns:** ``Y``, shape ``(k, m)``.
     """
-    return jax.jacfwd(lambda th: reference_torque(system, th, trajectory, gains, t, q, y))(
-        system.nominal
-    )
+    return parameter_jacobian(reference_torque, system, trajectory, gains, t, q, y)
 
 
 class SlotineLi(AbstractAdaptiveLaw):

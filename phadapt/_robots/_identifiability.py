@@ -25,28 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from .._systems import MechanicalSystem, coriolis
-
-
-def inverse_dynamics(system: MechanicalSystem, theta, q, qdot, qddot):
-    """``tau = M(q) q'' + C(q, q') q' + D(q, q') q' + rho(q)``: the input that produces
-    ``q''`` (eq. (12)-(13) with ``p = M q'``; ``C`` the Christoffel matrix of `coriolis`).
-
-    **Arguments:**
-
-    - `system`: the `MechanicalSystem`.
-    - `theta`: the uncertain parameter values.
-    - `q`, `qdot`, `qddot`: one sample, shape ``(k,)`` each.
-
-    **Returns:** ``tau``, shape ``(k,)``.
-    """
-    params = system.params(theta)
-    return (
-        system.mass_matrix(q, params) @ qddot
-        + coriolis(system, theta, q, qdot, qdot)
-        + system.damping(q, qdot, params) @ qdot
-        + system.rho(q, theta)
-    )
+from .._systems import MechanicalSystem, inverse_dynamics
 
 
 def torque_regressor(system: MechanicalSystem, q, qdot, qddot, theta=None):

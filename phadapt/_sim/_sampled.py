@@ -291,16 +291,7 @@ def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Obse
     )
 
 
-def solve_sampled(
-    system: MechanicalSystem,
-    controller: AbstractController,
-    x0: Float[Array, " n"],
-    ts: Float[Array, " t"],
-    *,
-    deployment: Deployment,
-    key,
-    lanes: bool = False,
-):
+def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, lanes=False):
     """The sampled-data closed loop (module docstring) from `x0`, saved at `ts`.
 
     `deployment` must be `Deployment.on_grid` of `ts` (the samples per save interval are

@@ -9,7 +9,7 @@ from ._linalg import (
     smallest_eigenvalue as smallest_eigenvalue,
     solve_spd as solve_spd,
 )
-from ._mechanics import coriolis as coriolis
+from ._mechanics import coriolis as coriolis, inverse_dynamics as inverse_dynamics
 from ._models import (
     GRAVITY as GRAVITY,
     PAPER_CONSTANTS as PAPER_CONSTANTS,

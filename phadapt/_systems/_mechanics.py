@@ -36,3 +36,28 @@ def coriolis(
     _, rate_along_v = jax.jvp(mass_of, (q,), (v,))
     grad_cross = jax.grad(lambda q_: qdot @ mass_of(q_) @ v)(q)
     return 0.5 * (rate_along_qdot @ v + rate_along_v @ qdot - grad_cross)
+
+
+def inverse_dynamics(system: MechanicalSystem, theta: ParamVector, q, qdot, qddot, v=None):
+    """``tau = M(q) q'' + C(q, q') v + D(q, q') v + rho(q)``, ``v = q'`` by default: the
+    input that produces ``q''`` (eq. (12)-(13) with ``p = M q'``; ``C`` the Christoffel
+    matrix of `coriolis`). With another `v` (Slotine-Li's ``q_r'``) it is the reference
+    torque of a passivity-based law.
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`.
+    - `theta`: the uncertain parameter values.
+    - `q`, `qdot`, `qddot`: one sample, shape ``(k,)`` each.
+    - `v`: the velocity that ``C`` and ``D`` multiply (default `qdot`).
+
+    **Returns:** ``tau``, shape ``(k,)``.
+    """
+    v = qdot if v is None else v
+    params = system.params(theta)
+    return (
+        system.mass_matrix(q, params) @ qddot
+        + coriolis(system, theta, q, qdot, v)
+        + system.damping(q, qdot, params) @ v
+        + system.rho(q, theta)
+    )

@@ -60,21 +60,19 @@ def run(args) -> int:
     deployment, adaptation = deployment_from(args, system)
     check_memory(system, args.n, args.num_save)
     folder = run_folder(args, "compare")
+    grid = {name: getattr(args, name) for name in ("n", "seed", "t1", "num_save", "settle_tol")}
+    sampler = UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread)
     comparison = compare(
         chosen.system,
         chosen.trajectory,
         chosen.gains,
         controllers=tuple(args.controllers),
-        n=args.n,
-        seed=args.seed,
-        sampler=UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread),
-        t1=args.t1,
-        num_save=args.num_save,
-        settle_tol=args.settle_tol,
+        sampler=sampler,
         chunk=args.chunk,
         options=solver_options_from(args),
         deployment=deployment,
         adaptation=adaptation,
+        **grid,
     )
     write_comparison(comparison, folder.dir, run_id=folder.run_id)
     save(plot_comparison(comparison), folder.path("compare.png"))

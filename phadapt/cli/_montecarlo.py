@@ -96,18 +96,14 @@ def add_parser(sub) -> None:
         metavar="K",
         help="keep full trajectories of the first K members (trajectories.npz)",
     )
-    mc.add_argument(
-        "--sweep",
-        action="store_true",
-        help="also run the Sec. V sweep of ||qbar(0)|| (sweep.png, sweep.json)",
+    sweep_help = "also run the Sec. V sweep of ||qbar(0)|| (sweep.png, sweep.json)"
+    mc.add_argument("--sweep", action="store_true", help=sweep_help)
+    batching_help = (
+        "per-member: each member its own adaptive solve (default); shared-step: one "
+        "batch-last solve per device, faster on CPU, members share the step count"
     )
-    mc.add_argument(
-        "--batching",
-        choices=("per-member", "shared-step"),
-        default="per-member",
-        help="per-member: each member its own adaptive solve (default); shared-step: one "
-        "batch-last solve per device, faster on CPU, members share the step count",
-    )
+    batching = ("per-member", "shared-step")
+    mc.add_argument("--batching", choices=batching, default="per-member", help=batching_help)
     mc.add_argument("--no-progress", action="store_true")
     add_device_argument(mc)
     add_deployment_arguments(mc)

@@ -27,16 +27,8 @@ def run(args) -> int:
 
     start = time.perf_counter()
     folder = run_folder(args, "reproduce")
-    summary = reproduce(
-        folder.dir,
-        t1=args.t1,
-        q0=args.q0,
-        p0=args.p0,
-        kp=args.kp,
-        kd=args.kd,
-        ka=args.ka,
-        run_id=folder.run_id,
-    )
+    case = {name: getattr(args, name) for name in ("t1", "q0", "p0", "kp", "kd", "ka")}
+    summary = reproduce(folder.dir, run_id=folder.run_id, **case)
     final = folder.commit()
     print(format_summary(summary))
     print(

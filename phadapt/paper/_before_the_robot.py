@@ -99,16 +99,8 @@ def drift_study(
         out[name] = {}
         for law, adaptation in drift_adaptations(system, sigma).items():
             controller = AdaptivePH(system, trajectory, gains, adaptation)
-            sol = simulate(
-                system,
-                controller,
-                q0=qd,
-                p0=p0,
-                t1=t1,
-                num_save=num_save,
-                deployment=deployment,
-                key=key,
-            )
+            start = dict(q0=qd, p0=p0, t1=t1, num_save=num_save)
+            sol = simulate(system, controller, deployment=deployment, key=key, **start)
             out[name][law] = _drift_row(sol, system, t1)
     return out
 
@@ -194,16 +186,9 @@ def initialization_study(
     rows = []
     for blend in (None, *blend_times):
         deployment = None if blend is None else Deployment(blend_time=jnp.asarray(blend))
+        grid = dict(t1=t1, num_save=num_save, settle_tol=settle_tol)
         r = monte_carlo(
-            system,
-            controller,
-            n,
-            seed=seed,
-            t1=t1,
-            num_save=num_save,
-            settle_tol=settle_tol,
-            deployment=deployment,
-            progress=False,
+            system, controller, n, seed=seed, deployment=deployment, progress=False, **grid
         )
         ok = r.succeeded
         settle = r.settling_time[ok]
