@@ -41,10 +41,12 @@ def _digest(leaves) -> str:
 
 def fingerprint(args, n: int, size: int, devices: int, batching: str) -> dict:
     """What a run's numbers depend on (JSON): `args` is monte_carlo's tuple
-    ``(system, controller, sampler, key, ts, options, settle_tol)``."""
-    system, controller, sampler, key, ts, options, tol = args
+    ``(system, controller, sampler, key, ts, options, settle_tol, deployment)``; the
+    deployment's arrays are in the digest and its type among the types."""
+    system, controller, sampler, key, ts, options, tol, deployment = args
     dynamic, static = eqx.partition(args, eqx.is_array)
     types = [type(x).__name__ for x in (system, controller, sampler, options.solver)]
+    types.append(type(deployment).__name__)
     return {
         "n": int(n),
         "chunk": int(size),
