@@ -61,7 +61,6 @@ def _compilation_cache() -> str | None:
     if not folder:
         return None
     import jax
-
     from jax.experimental.compilation_cache import compilation_cache
 
     jax.config.update("jax_compilation_cache_dir", folder)
