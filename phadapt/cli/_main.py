@@ -64,7 +64,7 @@ def _compilation_cache() -> str | None:
     from jax.experimental.compilation_cache import compilation_cache
 
     jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     # Importing phadapt may have compiled small programs already, which fixes the cache
     # as "off" for the process; start it afresh with the folder.
     compilation_cache.reset_cache()
