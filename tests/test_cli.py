@@ -55,7 +55,9 @@ def test_command_line_keeps_compiled_programs(tmp_path):
             env=env,
         )
         assert proc.returncode == 0, proc.stderr
-        summaries.append(json.loads((out / "summary.json").read_text()))
+        summary = json.loads((out / "summary.json").read_text())
+        summary.pop("run_id")  # each run has its own
+        summaries.append(summary)
         assert any((tmp_path / "cache").iterdir())
     assert summaries[0] == summaries[1]
 
