@@ -25,20 +25,28 @@ import numpy as np
 NUM_STATES = 8
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
-def rhs_2r(t, x, out, th_nom, th_real, kp, kd, ka):
-    """Closed-loop right-hand side (12)-(13) + (33)-(34), written into ``out``."""
-    q1, q2, p1, p2 = x[0], x[1], x[2], x[3]
-    m1r, m2r, d1r, d2r = th_real[0], th_real[1], th_real[2], th_real[3]
+@numba.njit(cache=True, inline="always")
+def velocity_2r(q2, p1, p2, th_real):
+    """``q' = M(q)^{-1} p`` with the real parameters (Cramer) and ``dH/dq_2``, eq. (41)."""
+    m1r, m2r = th_real[0], th_real[1]
     s, c = math.sin(q2), math.cos(q2)
-    # Plant: M(q) with the real parameters, q' = M^{-1} p (Cramer), dH/dq.
     a2 = m2r + 1.0
     m11 = m1r + m2r + 1.0 + a2 + 2.0 * m2r * c
     m12 = a2 + m2r * c
     det = m11 * a2 - m12 * m12
     v1 = (a2 * p1 - m12 * p2) / det
     v2 = (m11 * p2 - m12 * p1) / det
-    dhdq2 = m2r * s * v1 * (v1 + v2)
+    return v1, v2, m2r * s * v1 * (v1 + v2)
+
+
+@numba.njit(cache=True, fastmath=False, inline="always")
+def rhs_2r(t, x, out, th_nom, th_real, kp, kd, ka):
+    """Closed-loop right-hand side (12)-(13) + (33)-(34), written into ``out``."""
+    q1, q2, p1, p2 = x[0], x[1], x[2], x[3]
+    d1r, d2r = th_real[2], th_real[3]
+    s, c = math.sin(q2), math.cos(q2)
+    # Plant: M(q) with the real parameters, q' = M^{-1} p (Cramer), dH/dq.
+    v1, v2, dhdq2 = velocity_2r(q2, p1, p2, th_real)
     # Desired motion qd = (sin t, sin t).
     st, ct = math.sin(t), math.cos(t)
     qb1, qb2 = q1 - st, q2 - st
@@ -139,19 +147,11 @@ def rk4_batch(x0s, t0, h, num_steps, save_every, th_nom, th_reals, kp, kd, ka):
 @numba.njit(cache=True, inline="always")
 def plant_2r(x, u1, u2, out, th_real):
     """The plant (12)-(13) alone, ``out = (q', p')`` under the held torque ``u``."""
-    q2, p1, p2 = x[1], x[2], x[3]
-    m1r, m2r, d1r, d2r = th_real[0], th_real[1], th_real[2], th_real[3]
-    s, c = math.sin(q2), math.cos(q2)
-    a2 = m2r + 1.0
-    m11 = m1r + m2r + 1.0 + a2 + 2.0 * m2r * c
-    m12 = a2 + m2r * c
-    det = m11 * a2 - m12 * m12
-    v1 = (a2 * p1 - m12 * p2) / det
-    v2 = (m11 * p2 - m12 * p1) / det
+    v1, v2, dhdq2 = velocity_2r(x[1], x[2], x[3], th_real)
     out[0] = v1
     out[1] = v2
-    out[2] = -d1r * v1 + u1
-    out[3] = -m2r * s * v1 * (v1 + v2) - d2r * v2 + u2
+    out[2] = -th_real[2] * v1 + u1
+    out[3] = -dhdq2 - th_real[3] * v2 + u2
 
 
 @numba.njit(cache=True)
