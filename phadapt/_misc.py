@@ -1,5 +1,8 @@
 """Small helpers shared by every layer."""
 
+import contextlib
+import functools
+
 import jax
 
 
@@ -45,3 +48,69 @@ def warn_if_float32(where: str) -> None:
             UserWarning,
             stacklevel=3,
         )
+
+
+def _user_chose_on_error() -> bool:
+    import os
+
+    return "EQX_ON_ERROR" in os.environ
+
+
+@functools.cache
+def _nan_mode_check():
+    """equinox's jitted check body, traced in ``"nan"`` mode (its own trace cache, so the
+    mode never leaks into checks traced outside `checks_without_callbacks`)."""
+    import equinox as eqx
+    import equinox._errors as errors
+
+    def check(x, pred, index, msgs, *, on_error):
+        on_error = "nan" if on_error == "default" else on_error
+        return errors.branched_error_if_impl(x, pred, index, msgs, on_error=on_error)
+
+    return eqx.filter_jit(check)
+
+
+@contextlib.contextmanager
+def checks_without_callbacks():
+    """Trace equinox's runtime checks (``eqx.error_if``) in its ``"nan"`` mode.
+
+    For calls whose inputs were checked on the host already: diffrax checks ``t0``,
+    ``t1``, ``dt0`` and the save times with ``error_if``, which under jit is a host
+    callback, and JAX's persistent compilation cache never stores a program holding one,
+    so every invocation of a command would compile its solves again. In ``"nan"`` mode a
+    check that fails makes its value NaN (the member is then flagged as failed) instead of
+    raising. Left alone where the user set ``EQX_ON_ERROR`` themselves.
+    """
+    import equinox._errors as errors  # private: equinox has no public switch
+
+    if _user_chose_on_error() or not hasattr(errors, "branched_error_if_impl_jit"):
+        yield
+        return
+    before = errors.branched_error_if_impl_jit
+    errors.branched_error_if_impl_jit = _nan_mode_check()
+    try:
+        yield
+    finally:
+        errors.branched_error_if_impl_jit = before
+
+
+def host_checked_jit(fn):
+    """``eqx.filter_jit(fn)``, traced under `checks_without_callbacks` when every array
+    argument is concrete (called from the host, inputs validated there); inside another
+    trace the checks keep the user's mode."""
+    import equinox as eqx
+
+    # Two compiled twins: their traces are cached, so one mode must not leak into the other.
+    # (equinox caches per function object, hence the second, distinct wrapper).
+    from_host = eqx.filter_jit(fn)
+    in_trace = eqx.filter_jit(functools.wraps(fn)(lambda *args, **kwargs: fn(*args, **kwargs)))
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if is_concrete(args, kwargs):
+            with checks_without_callbacks():
+                return from_host(*args, **kwargs)
+        return in_trace(*args, **kwargs)
+
+    call.jitted = from_host
+    return call

@@ -41,8 +41,9 @@ def test_bad_arguments_give_one_line(tmp_path):
 
 
 def test_command_line_keeps_compiled_programs(tmp_path):
-    """The persistent compilation cache: a run leaves compiled programs in the cache
-    folder, and a second run from them writes the same summary."""
+    """The persistent compilation cache: a run leaves its compiled solves in the cache
+    folder (reproduce's two, a Monte Carlo chunk), and a second run from them writes the
+    same summary."""
     env = {**os.environ, "PHADAPT_CACHE_DIR": str(tmp_path / "cache")}
     summaries = []
     for run in ("first", "second"):
@@ -58,8 +59,23 @@ def test_command_line_keeps_compiled_programs(tmp_path):
         summary = json.loads((out / "summary.json").read_text())
         summary.pop("run_id")  # each run has its own
         summaries.append(summary)
-        assert any((tmp_path / "cache").iterdir())
+        cached = [entry.name for entry in (tmp_path / "cache").iterdir()]
+        # The solves themselves, not only small helpers: a program holding a host
+        # callback (an equinox check under jit) would never be stored.
+        assert sum(name.startswith("jit_solve_deployed") for name in cached) == 2, cached
     assert summaries[0] == summaries[1]
+    args = ["montecarlo", "--out", str(tmp_path / "mc"), "--n", "2", "--chunk", "2"]
+    args += ["--t1", "0.5", "--num-save", "6", "--compare-n", "0", "--no-progress"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "phadapt", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    cached = [entry.name for entry in (tmp_path / "cache").iterdir()]
+    assert any(name.startswith("jit__chunk") for name in cached), cached
 
 
 def test_deployment_options_reach_the_files(tmp_path):

@@ -80,3 +80,26 @@ def test_nan_initial_state(paper):
 def test_gains_must_be_positive_definite():
     with pytest.raises(ValueError, match="`kd` must be positive definite"):
         phadapt.Gains.diagonal([1.0, 1.0], [-1.0, 1.0], [1.0])
+
+
+def test_host_checked_jit_keeps_checks_without_host_callbacks():
+    """Called from the host, an equinox check compiles to a NaN (no host callback, so the
+    program can be cached); inside the user's own trace it still raises."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from phadapt._misc import host_checked_jit
+
+    checked = host_checked_jit(lambda x: eqx.error_if(x, x > 0, "x must not be positive"))
+    assert float(checked(jnp.array(-1.0))) == -1.0
+    assert np.isnan(float(checked(jnp.array(1.0))))
+    text = checked.jitted.lower(jnp.array(1.0)).as_text()
+    assert "callback" not in text
+    with pytest.raises(Exception, match="x must not be positive"):
+        jax.block_until_ready(jax.jit(checked)(jnp.array(1.0)))
+    # The NaN mode does not leak into checks traced elsewhere with the same shapes.
+    plain = eqx.filter_jit(lambda x: eqx.error_if(x, x > 0, "still raises"))
+    with pytest.raises(Exception, match="still raises"):
+        jax.block_until_ready(plain(jnp.array(1.0)))

@@ -12,6 +12,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .._misc import host_checked_jit
 from .._sim import NOISE_STREAM, SolverOptions, initial_state, solve_batch, solve_deployed
 from ._metrics import Metrics, member_metrics
 from ._samplers import Sample, member_inputs
@@ -86,7 +87,7 @@ def _chunk(dynamic, static, indices, mesh, full, batching="per-member"):
 
 # One compiled entry point per chunk shape; trace counting lets the tests prove it.
 _traced_chunk = eqx.debug.assert_max_traces(_chunk, max_traces=None)
-_chunk_jit = eqx.filter_jit(_traced_chunk)
+_chunk_jit = host_checked_jit(_traced_chunk)
 
 
 def mesh_of(devices) -> Mesh:

@@ -23,6 +23,7 @@ indices) raise `NotLaneable`; callers then fall back to ``jax.vmap``. So do func
 whose element count makes unrolling unreasonable (`max_scalar_ops`).
 """
 
+import collections
 import math
 from collections.abc import Callable, Sequence
 
@@ -686,31 +687,65 @@ def lane_batched(fn: Callable) -> Callable:
     ``custom_vjp``; `phadapt.solve` therefore keeps the plain functions.
     """
 
+    cache = collections.OrderedDict()
+
     def wrapped(*args):
         dynamic, static = eqx.partition(args, eqx.is_array)
         leaves, treedef = jax.tree.flatten(dynamic)
-        num = len(leaves)
-
-        def call(*flat):
-            return fn(*eqx.combine(jax.tree.unflatten(treedef, flat), static))
-
-        def pullback(*flat_and_cotangent):
-            flat, cotangent = flat_and_cotangent[:num], flat_and_cotangent[num]
-            return jax.vjp(call, *flat)[1](cotangent)
-
-        forward, backward = _vmapped_on_lanes(call), _vmapped_on_lanes(pullback)
-
-        @jax.custom_vjp
-        def differentiable(*flat):
-            return forward(*flat)
-
-        def fwd(*flat):
-            return forward(*flat), flat
-
-        def bwd(flat, cotangent):
-            return tuple(backward(*flat, cotangent))
-
-        differentiable.defvjp(fwd, bwd)
+        key = _static_key(treedef, static)
+        differentiable = cache.get(key) if key is not None else None
+        if differentiable is None:
+            differentiable = _differentiable_on_lanes(fn, treedef, static, len(leaves))
+            if key is not None:
+                cache[key] = differentiable
+                if len(cache) > _CACHE_SIZE:
+                    cache.popitem(last=False)
         return differentiable(*leaves)
 
     return wrapped
+
+
+#: Compiled-function handles kept per wrapped function (systems and controllers in use).
+_CACHE_SIZE = 32
+
+
+def _static_key(treedef, static):
+    """A hashable key of the call's structure and non-array arguments, or None."""
+    static_leaves, static_def = jax.tree.flatten(static)
+    key = (treedef, static_def, tuple(static_leaves))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _differentiable_on_lanes(fn, treedef, static, num):
+    """`fn` on the flat array leaves: lane-batched under vmap, with its reverse mode.
+
+    Wrapped in ``jax.jit`` and kept per call structure, so that the solver's repeated
+    uses of the same right-hand side (its stages, the initial rate, the observation)
+    reuse one trace, and vmap's batching of it, instead of unrolling it on lanes again.
+    """
+
+    def call(*flat):
+        return fn(*eqx.combine(jax.tree.unflatten(treedef, flat), static))
+
+    def pullback(*flat_and_cotangent):
+        flat, cotangent = flat_and_cotangent[:num], flat_and_cotangent[num]
+        return jax.vjp(call, *flat)[1](cotangent)
+
+    forward, backward = _vmapped_on_lanes(call), _vmapped_on_lanes(pullback)
+
+    @jax.custom_vjp
+    def differentiable(*flat):
+        return forward(*flat)
+
+    def fwd(*flat):
+        return forward(*flat), flat
+
+    def bwd(flat, cotangent):
+        return tuple(backward(*flat, cotangent))
+
+    differentiable.defvjp(fwd, bwd)
+    return jax.jit(differentiable)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
-from .._misc import is_concrete, warn_if_float32
+from .._misc import host_checked_jit, is_concrete, warn_if_float32
 from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
@@ -110,7 +110,7 @@ def check_deployment(deployment, ts):
 
 # Trace counting lets the tests prove that new gains or states do not recompile.
 _traced_solve = eqx.debug.assert_max_traces(solve_deployed, max_traces=None)
-_solve_jit = eqx.filter_jit(_traced_solve)
+_solve_jit = host_checked_jit(_traced_solve)
 
 
 def simulate(

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._misc import host_checked_jit
 from ._gradient import TuningCost, solve_for_cost
 
 
@@ -26,7 +27,7 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)
 
 
-@eqx.filter_jit
+@host_checked_jit
 def _error_norms(system, controller, x0s, ts, cost):
     # One compile per system and controller type: new gains or states reuse it.
     def one(x0):

@@ -18,6 +18,7 @@ import optax
 from .._controllers import AbstractController, Gains
 from .._custom_types import Array, Float
 from .._io import json_safe, write_atomic
+from .._misc import host_checked_jit
 from .._sim import (
     JOB_DEFAULTS,
     SolverOptions,
@@ -194,7 +195,7 @@ def _member_costs(params, system, controller, x0s, cost: TuningCost, deployment=
     return jax.vmap(one)(x0s, jnp.arange(x0s.shape[0]))
 
 
-@eqx.filter_jit
+@host_checked_jit
 def batch_cost(
     params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
 ):
@@ -215,7 +216,7 @@ def batch_cost(
     return jnp.mean(costs), status
 
 
-@eqx.filter_jit
+@host_checked_jit
 def batch_cost_and_grad(
     params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
 ):
