@@ -7,6 +7,12 @@ setting, which only takes effect before the backend starts. It is left alone whe
 user chose already: ``jax_num_cpu_devices`` set, ``--xla_force_host_platform_device_count``
 in ``XLA_FLAGS``, or ``PHADAPT_CPU_DEVICES`` in the environment (a number; ``0`` keeps
 JAX's default).
+
+For the same reason (XLA reads its flags when the backend starts) importing phadapt also
+turns off XLA:CPU's multithreaded Eigen pool unless ``XLA_FLAGS`` names it: that pool has
+been seen to stall for good on these batches (every thread idle; benchmarks/README.md),
+and the closed loops are elementwise code that does not use it. The command line, the
+Python API and the benchmarks therefore run with the same configuration.
 """
 
 import os
@@ -67,8 +73,18 @@ def use_cpu_devices(count: int | None = None) -> int | None:
     return count
 
 
+def avoid_xla_cpu_stalls() -> None:
+    """``--xla_cpu_multi_thread_eigen=false`` in ``XLA_FLAGS`` unless the user set it, and
+    only before the backend starts (see the module docstring)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags and not _backend_started():
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
+
+
 def configure_at_import() -> None:
-    """One device per core unless the user chose otherwise (see the module docstring)."""
+    """One device per core and no Eigen pool, unless the user chose otherwise (see the
+    module docstring)."""
+    avoid_xla_cpu_stalls()
     wanted = os.environ.get(ENV_VAR)
     if wanted is not None:
         try:

@@ -28,6 +28,13 @@ def test_default_is_one_device_per_core():
     assert _devices({}) == str(cpu_cores())
 
 
+def test_import_turns_off_the_eigen_pool_unless_chosen():
+    script = "import os, phadapt; print(os.environ['XLA_FLAGS'])"
+    assert _devices({}, script) == "--xla_cpu_multi_thread_eigen=false"
+    chosen = "--xla_cpu_multi_thread_eigen=true"
+    assert _devices({"XLA_FLAGS": chosen}, script) == chosen
+
+
 def test_the_users_choice_wins():
     assert _devices({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}) == "3"
     assert _devices({"PHADAPT_CPU_DEVICES": "3"}) == "3"

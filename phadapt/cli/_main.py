@@ -34,20 +34,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _avoid_xla_cpu_stalls() -> None:
-    """Turn off XLA:CPU's multithreaded Eigen pool unless the user chose otherwise.
-
-    That pool has been seen to stall for good on these batches (every thread idle; see
-    benchmarks/README.md); the closed loops are elementwise loops that do not use it. XLA
-    reads the flag when the backend starts, which importing phadapt does not do, so
-    setting it here works for the command line (a Python session must set ``XLA_FLAGS``
-    before its first jax call).
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
-
-
 def _compilation_cache() -> str | None:
     """Keep compiled programs between invocations (JAX's persistent compilation cache), in
     ``$PHADAPT_CACHE_DIR`` or the user's cache folder; ``PHADAPT_CACHE_DIR=""`` turns it
@@ -75,8 +61,8 @@ def main(argv=None) -> int:
     """Run the ``phadapt`` command line (the ``phadapt`` console script and
     ``python -m phadapt``).
 
-    Sets ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` unless that flag is already
-    chosen (see the FAQ), then runs the subcommand. Errors (`ValueError`, `RuntimeError`,
+    Keeps compiled programs in the persistent compilation cache, then runs the
+    subcommand (XLA's configuration is the one importing phadapt sets). Errors (`ValueError`, `RuntimeError`,
     `OSError`) are printed as one line on stderr instead of a traceback.
 
     **Arguments:**
@@ -86,7 +72,6 @@ def main(argv=None) -> int:
     **Returns:** the exit status: 0 on success, 1 on an error, 2 for a usage error (from
     argparse, which exits).
     """
-    _avoid_xla_cpu_stalls()
     args = build_parser().parse_args(argv)
     try:
         _compilation_cache()
