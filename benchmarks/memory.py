@@ -4,13 +4,11 @@
     python benchmarks/memory.py --n 100000 --chunk 1024
 
 Prints one JSON line: the peak resident set size (``ru_maxrss``, which includes the
-Python + XLA runtime itself) and the resident size right after importing phadapt and
-compiling nothing, so the difference is what the batch costs. Same setup as run.py.
+Python + XLA runtime itself), the resident size right after importing phadapt and
+compiling nothing, and the peak after a first one-chunk run (compile included), so the
+differences are what compiling and what the batch cost. `monte_carlo` with its defaults
+(401 saves), as run.py times it.
 """
-
-from _xla_env import configure  # noqa: I001 (sets XLA_FLAGS before jax)
-
-configure()
 
 import argparse
 import json
@@ -39,20 +37,18 @@ def main(argv=None):
     system = phadapt.planar_2r()
     controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
     baseline = rss_gib()
+
+    def run(n):
+        return phadapt.monte_carlo(
+            system, controller, n, chunk=args.chunk, progress=False, batching=args.batching
+        )
+
+    run(args.chunk)
+    compiled = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     start = time.perf_counter()
-    result = phadapt.monte_carlo(
-        system,
-        controller,
-        args.n,
-        t1=40.0,
-        num_save=41,
-        options=phadapt.solver_options(rtol=1e-6, atol=1e-8),
-        chunk=args.chunk,
-        progress=False,
-        batching=args.batching,
-    )
+    result = run(args.n)
     wall = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(
         json.dumps(
             {
@@ -61,6 +57,7 @@ def main(argv=None):
                 "batching": args.batching,
                 "peak_rss_gib": peak,
                 "baseline_rss_gib": baseline,
+                "peak_after_compile_gib": compiled,
                 "wall_s": wall,
                 "per_trajectory_s": wall / args.n,
                 "all_succeeded": bool(result.succeeded.all()),

@@ -14,24 +14,19 @@ parameters within +-20 %), and the same members go to every method. Each method'
 state is checked against a tight reference (scipy DOP853, rtol = atol = 1e-12, on the
 hand-written right-hand side): all must be within 1e-6.
 
-Device-agnostic: phadapt runs on ``jax.devices()`` (on CPU the runner exposes one host
-device per core, as numba uses one thread per core); the same command records GPU
-numbers on a CUDA machine.
+phadapt is timed as a user gets it: its public entry points with their defaults and the
+configuration ``import phadapt`` sets (one host device per core, as numba uses one thread
+per core; no Eigen pool; phadapt/_devices.py), no flags of the runner's own. The same
+command records GPU numbers on a CUDA machine.
 """
-
-import os
-import sys
-
-from _xla_env import configure  # noqa: I001 (sets XLA_FLAGS before jax)
-
-configure()
-os.environ.setdefault("EQX_ON_ERROR", "nan")  # diffrax's FAQ: no runtime checks when timing
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -39,6 +34,7 @@ import numpy as np
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numba_rk4
@@ -172,26 +168,20 @@ def bench_scipy(x0, theta, n, ts):
 
 
 def options():
-    return phadapt.solver_options(rtol=RTOL, atol=ATOL)
+    """`monte_carlo`'s own default (the ``"batch"`` job: Tsit5 + PID at RTOL, ATOL)."""
+    return phadapt.solver_options("batch")
 
 
-def bench_phadapt(system, controller, sizes, repeats, chunk, opts=None, batching="per-member"):
-    opts = options() if opts is None else opts
+def bench_phadapt(system, controller, sizes, repeats, **overrides):
+    """``phadapt.monte_carlo(system, controller, n)`` with its defaults (Tsit5 + PID at
+    the Monte Carlo tolerances, 401 saves over 40 s, chunks of 1024 over every device)
+    except `overrides`, per trajectory at each size; the first call apart (trace +
+    compile + run)."""
     rows = {}
     for n in sizes:
 
         def run(n=n):
-            return phadapt.monte_carlo(
-                system,
-                controller,
-                n,
-                t1=T1,
-                num_save=NUM_SAVE,
-                options=opts,
-                chunk=chunk,
-                progress=False,
-                batching=batching,
-            )
+            return phadapt.monte_carlo(system, controller, n, progress=False, **overrides)
 
         start = time.perf_counter()
         result = run()
@@ -203,7 +193,9 @@ def bench_phadapt(system, controller, sizes, repeats, chunk, opts=None, batching
             "first_call_s": first,
             "compile_s": max(first - seconds, 0.0),
             "max_steps_taken": int(np.max(result.num_steps)),
+            "median_steps": float(np.median(result.num_steps)),
             "all_succeeded": bool(np.all(result.succeeded)),
+            "devices": result.devices if hasattr(result, "devices") else len(jax.devices()),
         }
     return rows
 
@@ -247,9 +239,8 @@ def bench_shared(system, controller, x0, theta, ts, kind, sizes, repeats, n_chec
     """``monte_carlo(..., batching="shared-step")`` (the same members as every method);
     the accuracy check solves the first members as their own shared-step batch (fewer
     members -> larger shared steps: the check is conservative)."""
-    rows = bench_phadapt(
-        system, controller, sizes, repeats, chunk, shared_options(kind), "shared-step"
-    )
+    fixed = {} if kind is None else {"options": shared_options(kind)}
+    rows = bench_phadapt(system, controller, sizes, repeats, batching="shared-step", **fixed)
     fn = shared_step_fn(system, controller, kind, ts)
     n = -(-n_check // len(jax.devices())) * len(jax.devices())
     state = jax.vmap(
@@ -274,6 +265,106 @@ def phadapt_finals(system, controller, x0, theta, ts):
 
     finals, steps = jax.jit(jax.vmap(one))(jnp.asarray(x0), jnp.asarray(theta))
     return np.asarray(finals), int(np.max(steps))
+
+
+def bench_cli(n=1024):
+    """The commands a user types, as a user gets them (fresh processes): ``phadapt
+    montecarlo --n N --compare-n 0`` and ``phadapt reproduce``, each first with an empty
+    persistent compilation cache (cold) and then again from it (warm). Reports the whole
+    command's wall time, and for montecarlo its own ``wall`` line (trace + compile + solve,
+    no import or figures)."""
+    import re
+    import tempfile
+
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "PHADAPT_CACHE_DIR": os.path.join(tmp, "cache")}
+        commands = {
+            "montecarlo": ["montecarlo", "--n", str(n), "--compare-n", "0", "--no-progress"],
+            "reproduce": ["reproduce"],
+        }
+        for name, args in commands.items():
+            for run in ("cold", "warm"):
+                out = os.path.join(tmp, f"{name}-{run}")
+                start = time.perf_counter()
+                proc = subprocess.run(
+                    [sys.executable, "-m", "phadapt", *args, "--out", out],
+                    capture_output=True,
+                    text=True,
+                    env=env,
+                )
+                wall = time.perf_counter() - start
+                row = {"command_s": wall, "ok": proc.returncode == 0}
+                solve = re.search(r"wall ([0-9.]+) s", proc.stdout)
+                if solve:
+                    row["solve_wall_s"] = float(solve.group(1))
+                rows[f"{name} {run}"] = row
+                print(f"  phadapt {name} ({run} cache): {row}", flush=True)
+    return rows
+
+
+class _Reordered(eqx.Module):
+    """Member ``i`` of the run is member ``order[i]`` of the default sampler's stream."""
+
+    order: jax.Array
+    key: jax.Array
+    base: phadapt.UniformSampler
+
+    def __init__(self, order, seed=0):
+        self.order, self.key = jnp.asarray(order), jax.random.key(seed)
+        self.base = phadapt.UniformSampler()
+
+    def __call__(self, key, index, system, controller):
+        j = self.order[index]
+        return self.base(jax.random.fold_in(self.key, j), j, system, controller)
+
+
+def bench_stragglers(system, controller, n, repeats):
+    """Straggler cost of the per-member path: under vmap every member of a device's share
+    of a chunk steps until the slowest is done (jax issue 2586). Measures the spread of
+    step counts per share in a default run and the idle fraction it implies, then the
+    same members reordered by their step count (an oracle grouping: the best any
+    ordering by expected difficulty could do), timed side by side."""
+    devices = len(jax.devices())
+    chunk = 1024
+    share = chunk // devices
+
+    def run(sampler=None):
+        return phadapt.monte_carlo(
+            system, controller, n, chunk=chunk, progress=False, sampler=sampler
+        )
+
+    base = run()
+    steps = np.asarray(base.num_steps)
+
+    def idle(order):
+        grouped = steps[order].reshape(-1, share)
+        return 1.0 - grouped.sum() / (grouped.max(axis=1).sum() * share)
+
+    order = np.argsort(steps, kind="stable")
+    reordered = _Reordered(order)
+    run(reordered)  # compile
+    t_default, _ = best_of(run, repeats)
+    t_sorted, sorted_result = best_of(lambda: run(reordered), repeats)
+    same = np.array_equal(np.asarray(sorted_result.num_steps), steps[order])
+    qbar0 = np.asarray(base.qbar_norm)[:, 0]
+    corr = float(
+        np.corrcoef(np.argsort(np.argsort(qbar0)), np.argsort(np.argsort(steps)))[0, 1]
+    )
+    row = {
+        "n": n,
+        "share": share,
+        "steps_min_median_max": [int(steps.min()), float(np.median(steps)), int(steps.max())],
+        "idle_fraction_default": float(idle(np.arange(n))),
+        "idle_fraction_sorted": float(idle(order)),
+        "seconds_default": t_default,
+        "seconds_sorted": t_sorted,
+        "saving": 1.0 - t_sorted / t_default,
+        "same_members": bool(same),
+        "spearman_steps_vs_initial_error": corr,
+    }
+    print(f"  stragglers: {row}", flush=True)
+    return row
 
 
 def bench_gradient(system, controller, n, repeats):
@@ -348,7 +439,7 @@ def bench_chain(ks, n, chunk, scale_ka=True):
 
 def chain_row(k, n, chunk, scale_ka=True):
     system, controller = chain_case(k, scale_ka)
-    row = bench_phadapt(system, controller, [n], 1, chunk)[n]
+    row = bench_phadapt(system, controller, [n], 1, chunk=chunk, num_save=NUM_SAVE)[n]
     row["ka_scale"] = (2.0 / k) ** 3 if scale_ka else 1.0
     return row
 
@@ -403,9 +494,10 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
             "system": "planar_2r (paper Sec. IV)",
             "controller": "AdaptivePH (33)-(34)",
             "t1": T1,
-            "num_save": NUM_SAVE,
+            "num_save": "phadapt: monte_carlo's default (401); numba and scipy: 41",
             "sampler": "phadapt UniformSampler defaults",
-            "phadapt_solver": f"Tsit5 + PID rtol={RTOL} atol={ATOL} dt0=0.01 (float64)",
+            "phadapt_solver": f"monte_carlo defaults: Tsit5 + PID rtol={RTOL} atol={ATOL} "
+            "dt0=0.01 (float64)",
             "numba_solver": f"classical RK4, fixed step {RK4_STEP}",
             "scipy_solver": "solve_ivp RK45 rtol=1e-6 atol=1e-8",
         },
@@ -425,7 +517,11 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
     scipy_row, scipy_ys = bench_scipy(x0, theta, 4 if quick else 16, ts)
     scipy_err = float(np.max(np.abs(scipy_ys[:n_check, -1] - ref)))
     print("phadapt ...", flush=True)
-    ph_rows = bench_phadapt(system, controller, sizes, repeats, chunk=1024)
+    ph_rows = bench_phadapt(system, controller, sizes, repeats)
+    print("phadapt, 41 saves (numba's) ...", flush=True)
+    ph41_rows = bench_phadapt(
+        system, controller, [n for n in sizes if n >= 1024], repeats, num_save=NUM_SAVE
+    )
     ph_final, ph_steps = phadapt_finals(system, controller, x0[:n_check], theta[:n_check], ts)
     ph_err = float(np.max(np.abs(ph_final - ref)))
     shared, shared_err = {}, {}
@@ -461,10 +557,11 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
     results["numba"] = {"rows": numba_rows, **numba_info}
     results["scipy"] = scipy_row
     results["phadapt"] = {"rows": ph_rows, "max_steps_checked_members": ph_steps}
+    results["phadapt_41_saves"] = {"rows": ph41_rows}
     if not only_main:
         print("sampled-data (1 kHz) ...", flush=True)
         results["sampled"] = bench_sampled(system, controller, x0, theta, 1024, repeats)
-    for n, row in ph_rows.items():
+    for n, row in [*ph_rows.items(), *ph41_rows.items()]:
         row["vs_numba"] = row["per_trajectory_s"] / numba_rows[n]["per_trajectory_s"]
         row["speedup_vs_scipy"] = scipy_row["per_trajectory_s"] / row["per_trajectory_s"]
         print(
@@ -482,6 +579,10 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
         results["memory_shared_step"] = {}
         results["targets"] = targets(results)
         return results
+    print("stragglers ...", flush=True)
+    results["stragglers"] = bench_stragglers(system, controller, 2048 if quick else 8192, 2)
+    print("the commands, cold and warm cache ...", flush=True)
+    results["cli"] = bench_cli()
     print("gradient vs forward ...", flush=True)
     results["gradient"] = bench_gradient(system, controller, 32 if quick else 256, repeats)
     print("chain scaling ...", flush=True)
@@ -501,49 +602,59 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
 
 
 def targets(r):
-    """Each target from the best phadapt row at N >= 1024 (per-member or a shared-step
-    variant); `row` names which one."""
-    big = [(f"per-member N={n}", row) for n, row in r["phadapt"]["rows"].items() if n >= 1024]
+    """The targets of the speed issues, each from the row it names: the default path is
+    `monte_carlo` with every default (per-member, 401 saves); "best" is the fastest row
+    at N >= 1024 (any batching or save count)."""
+    default = r["phadapt"]["rows"]
+    big = [(f"default N={n}", row) for n, row in default.items() if n >= 1024]
+    big += [(f"41 saves N={n}", row) for n, row in r["phadapt_41_saves"]["rows"].items()]
     big += [
         (f"{label} N={n}", row)
         for label, v in r.get("shared_step", {}).items()
         for n, row in v["rows"].items()
     ]
-    at_1024 = [(name, row) for name, row in big if name.endswith("N=1024")]
-    numba_name, numba_row = min(big, key=lambda item: item[1]["vs_numba"])
+    best_name, best_row = min(big, key=lambda item: item[1]["vs_numba"])
     scipy_name, scipy_row = max(big, key=lambda item: item[1]["speedup_vs_scipy"])
-    first_name, first_row = min(at_1024, key=lambda item: item[1]["first_call_s"])
-    vs_numba, vs_scipy = numba_row["vs_numba"], scipy_row["speedup_vs_scipy"]
-    compile_s = first_row["first_call_s"]
+    worst_default = max(
+        (row["vs_numba"], n) for n, row in default.items() if n in (1024, 16384)
+    )
+    first = default[1024]["first_call_s"]
     mems = [
         m for key in ("memory", "memory_shared_step") for m in [r.get(key, {}).get("100000")]
     ]
     mems = [m for m in mems if m is not None]
     mem = max(mems, key=lambda m: m["peak_rss_gib"]) if mems else None
     grad = r["gradient"]["ratio"] if r["gradient"] else None
+    warm = (r.get("cli") or {}).get("montecarlo warm", {}).get("solve_wall_s")
     return {
-        "within_2x_numba_at_N>=1024": {
-            "value": vs_numba,
-            "met": vs_numba <= 2.0,
-            "row": numba_name,
+        "default_path_at_most_numba_at_N=1024_and_16384": {
+            "value": worst_default[0],
+            "met": worst_default[0] <= 1.0,
+            "row": f"default N={worst_default[1]} (the slower of the two)",
+        },
+        "best_path_0.5x_numba_(goal)": {
+            "value": best_row["vs_numba"],
+            "met": best_row["vs_numba"] <= 0.5,
+            "row": best_name,
         },
         "300x_faster_than_scipy": {
-            "value": vs_scipy,
-            "met": vs_scipy >= 300.0,
+            "value": scipy_row["speedup_vs_scipy"],
+            "met": scipy_row["speedup_vs_scipy"] >= 300.0,
             "row": scipy_name,
         },
-        "first_call_under_10s": {
-            "value": compile_s,
-            "met": compile_s < 10.0,
-            "row": first_name,
+        "first_call_under_5s": {"value": first, "met": first < 5.0, "row": "default N=1024"},
+        "second_invocation_solve_wall_(warm_cache)": {
+            "value": warm,
+            "met": None if warm is None else warm < 5.0,
+            "row": "phadapt montecarlo --n 1024, warm cache",
         },
-        "gradient_under_5x_forward": {
+        "gradient_under_3x_forward": {
             "value": grad,
-            "met": None if grad is None else grad < 5.0,
+            "met": None if grad is None else grad < 3.0,
         },
-        "N=100000_under_4GiB": {
+        "N=100000_under_1.2GiB": {
             "value": None if mem is None else mem["peak_rss_gib"],
-            "met": None if mem is None else mem["peak_rss_gib"] < 4.0,
+            "met": None if mem is None else mem["peak_rss_gib"] < 1.2,
         },
     }
 
@@ -569,11 +680,15 @@ def markdown(r) -> str:
             f"| numba RK4, prange (hand-derived) | {n} | {row['per_trajectory_s'] * 1e6:.0f} us"
             f" | 1x | {s['per_trajectory_s'] / row['per_trajectory_s']:.0f}x |"
         )
-    for n, row in r["phadapt"]["rows"].items():
-        lines.append(
-            f"| phadapt `monte_carlo` (Tsit5+PID) | {n} | {row['per_trajectory_s'] * 1e6:.0f} us"
-            f" | {row['vs_numba']:.2f}x | {row['speedup_vs_scipy']:.0f}x |"
-        )
+    for label, key in (
+        ("phadapt `monte_carlo`, every default (per-member, 401 saves)", "phadapt"),
+        ("phadapt `monte_carlo`, 41 saves (as numba)", "phadapt_41_saves"),
+    ):
+        for n, row in r[key]["rows"].items():
+            lines.append(
+                f"| {label} | {n} | {row['per_trajectory_s'] * 1e6:.0f} us"
+                f" | {row['vs_numba']:.2f}x | {row['speedup_vs_scipy']:.0f}x |"
+            )
     for label, v in r.get("shared_step", {}).items():
         for n, row in v["rows"].items():
             lines.append(
@@ -593,6 +708,27 @@ def markdown(r) -> str:
         f"Gradient of the Monte Carlo cost (all gains, reverse mode, N={g['n']}): "
         f"{g['ratio']:.2f}x the forward solve.",
         "",
+        "| command (fresh process) | cache | whole command | its solve (`wall`) |",
+        "|---|---|---|---|",
+    ]
+    for name, row in (r.get("cli") or {}).items():
+        command, cache = name.rsplit(" ", 1)
+        solve = f"{row['solve_wall_s']:.1f} s" if "solve_wall_s" in row else ""
+        lines.append(f"| `phadapt {command}` | {cache} | {row['command_s']:.1f} s | {solve} |")
+    st = r.get("stragglers")
+    if st:
+        lines += [
+            "",
+            f"Stragglers (N = {st['n']}, {st['share']} members per device and chunk): steps "
+            f"min/median/max {st['steps_min_median_max']}; idle member-steps "
+            f"{st['idle_fraction_default']:.1%} in the default order, "
+            f"{st['idle_fraction_sorted']:.1%} with members grouped by their own step count "
+            f"(oracle); time {st['seconds_default']:.2f} s vs {st['seconds_sorted']:.2f} s "
+            f"({st['saving']:+.1%}); rank correlation of steps with the initial error "
+            f"{st['spearman_steps_vs_initial_error']:+.2f}.",
+        ]
+    lines += [
+        "",
         f"| chain links k | per trajectory (N={r['chain_n']}) | compile | max steps "
         "| all succeeded | host devices |",
         "|---|---|---|---|---|---|",
@@ -608,14 +744,16 @@ def markdown(r) -> str:
         )
     lines += [
         "",
-        "| N (chunk 1024) | batching | peak RSS | baseline RSS after import | wall |",
-        "|---|---|---|---|---|",
+        "| N (chunk 1024) | batching | peak RSS | baseline RSS after import "
+        "| peak after compiling (one chunk) | wall |",
+        "|---|---|---|---|---|---|",
     ]
     for key in ("memory", "memory_shared_step"):
         for n, m in r.get(key, {}).items():
             lines.append(
                 f"| {n} | {m.get('batching', 'per-member')} | {m['peak_rss_gib']:.2f} GiB "
-                f"| {m['baseline_rss_gib']:.2f} GiB | {m['wall_s']:.0f} s |"
+                f"| {m['baseline_rss_gib']:.2f} GiB | {m.get('peak_after_compile_gib', 0):.2f} GiB "
+                f"| {m['wall_s']:.0f} s |"
             )
     lines += ["", "| target | value | met | best row |", "|---|---|---|---|"]
     for name, t in r["targets"].items():

@@ -69,6 +69,7 @@ def run_tuning(args) -> dict:
     )
     report = result.to_json()
     report["run_id"] = folder.run_id
+    report["devices"], report["backend"] = jax.device_count(), jax.default_backend()
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
     x_heldout = sample_initial_states(system, controller, cost, heldout, key_heldout)
     nm_history = []
