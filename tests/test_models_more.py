@@ -329,3 +329,24 @@ def test_large_spd_solve_without_lapack(k):
     )
     jaxpr = str(jax.make_jaxpr(jax.vmap(solve_spd))(a, b))
     assert "lu" not in jaxpr.split() and "triangular_solve" not in jaxpr
+
+
+def test_affine_check_runs_once_per_system(monkeypatch):
+    """Every adaptive law runs A.4 when built; for the same system (same functions and
+    parameter values) the check is not repeated, and a changed system is checked again."""
+    import phadapt._systems._affine as affine
+
+    calls = []
+    original = affine.sample_points
+    monkeypatch.setattr(
+        affine, "sample_points", lambda *a, **k: calls.append(1) or original(*a, **k)
+    )
+    monkeypatch.setattr(affine, "_PASSED", type(affine._PASSED)())
+    system = phadapt.planar_2r()
+    gains, trajectory = phadapt.paper_gains(), phadapt.paper_trajectory()
+    phadapt.AdaptivePH(system, trajectory, gains)
+    phadapt.SlotineLi(system, trajectory, gains)
+    phadapt.AdaptivePH(phadapt.planar_2r(), trajectory, gains)
+    assert len(calls) == 1
+    phadapt.AdaptivePH(system.with_real(system.real * 1.1), trajectory, gains)
+    assert len(calls) == 2

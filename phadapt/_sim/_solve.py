@@ -65,12 +65,32 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
 
     **Returns:** a `ClosedLoopSolution`.
     """
-    return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
+    return _solve(
+        system, controller, x0, ts, options, _lane_vector_field, _lane_observe, by_time=True
+    )
 
 
-def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
+#: Saved times observed together on lanes (`solve_on_lanes`): a vmap over all of them
+#: would make every intermediate of the observation an array over (times x members).
+OBSERVE_TIMES_PER_STEP = 32
+
+
+def _solve(
+    system, controller, x0, ts, options: SolverOptions, field, observation, by_time=False
+):
     sol = integrate(field, x0, ts, (system, controller), options)
-    obs = jax.vmap(lambda t, x: observation(t, x, system, controller))(ts, sol.ys)
+
+    def observe_at(t, x):
+        return observation(t, x, system, controller)
+
+    if by_time:
+        # A loop over groups of saved times, each observed for all members at once: its
+        # intermediates stay a few member-wide vectors (cache-sized), not times x members.
+        obs = jax.lax.map(
+            lambda tx: observe_at(*tx), (ts, sol.ys), batch_size=OBSERVE_TIMES_PER_STEP
+        )
+    else:
+        obs = jax.vmap(observe_at)(ts, sol.ys)
     out = solution_from_states(
         system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
     )

@@ -1,5 +1,7 @@
 """Assumption A.4: M, D and rho affine in the uncertain parameters, eq. (25)."""
 
+import collections
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,25 @@ import numpy as np
 from ._system import MechanicalSystem, sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
+
+#: Systems that passed, so that every law built for one system checks it once.
+_PASSED: collections.OrderedDict = collections.OrderedDict()
+_PASSED_SIZE = 64
+
+
+def _system_key(system: MechanicalSystem, rtol: float):
+    """The system's functions and static fields with the bytes of its arrays, or None."""
+    leaves, treedef = jax.tree.flatten(system)
+    try:
+        key = (treedef, tuple(np.asarray(leaf).tobytes() for leaf in leaves), float(rtol))
+        hash(key)
+    except (
+        TypeError,
+        jax.errors.ConcretizationTypeError,
+        jax.errors.TracerArrayConversionError,
+    ):
+        return None
+    return key
 
 
 def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
@@ -29,6 +50,9 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
     """
     m = system.num_parameters
     if m == 0:
+        return
+    key = _system_key(system, rtol)
+    if key is not None and key in _PASSED:
         return
     qs, qdots = sample_points(system, seed=1)
     # Evaluate at the midpoint of nominal and real, away from special values like zero.
@@ -65,3 +89,7 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
                     "parameters constants, or reparameterize (e.g. use a lumped inertia "
                     "such as a1 = m1 r1^2 + m2 l1^2 + I1 as the uncertain parameter)."
                 )
+    if key is not None:
+        _PASSED[key] = True
+        if len(_PASSED) > _PASSED_SIZE:
+            _PASSED.popitem(last=False)
