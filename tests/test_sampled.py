@@ -200,3 +200,27 @@ def test_tune_through_the_sampled_loop(paper):
     leaves = jax.tree.leaves(grads)
     assert np.isfinite(float(value)) and all(np.all(np.isfinite(g)) for g in leaves)
     assert any(np.any(g != 0) for g in leaves)
+
+
+def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
+    """Zero sensor noise skips the draws (statically, or by a branch on a traced
+    `q_noise`): the same loop as with the draws read as ``0 * w``; a traced nonzero
+    `q_noise` still draws."""
+    from phadapt._sim import solve_sampled
+
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    ts = jnp.linspace(0.0, 0.2, 5)
+    x0 = phadapt.initial_state(system, controller, jnp.array([0.2, -0.1]))
+    key = jax.random.key(3)
+
+    def final(q_noise):
+        deployment = Deployment(200.0, sensor=Sensor(q_noise)).on_grid(ts)
+        sol = solve_sampled(system, controller, x0, ts, deployment=deployment, key=key)
+        return sol.q[-1]
+
+    static = final(0.0)
+    np.testing.assert_allclose(jax.jit(final)(0.0), static, rtol=1e-13, atol=1e-15)
+    noisy = jax.jit(final)(1e-3)
+    np.testing.assert_allclose(noisy, final(1e-3), rtol=1e-13, atol=1e-15)
+    assert np.max(np.abs(noisy - static)) > 1e-6

@@ -291,6 +291,29 @@ def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Obse
     )
 
 
+def _draws(deployment: Deployment, key, shape, dtype):
+    """The standard normal draws of one save interval, or zeros where nothing reads them.
+
+    Draw ``[i, 0]`` is the sensor noise of sample ``i`` (read as ``q_noise * draw``),
+    ``[i, 1]`` the noise disturbance's. The draws cost more than the rest of a sample, so
+    they are skipped when no disturbance is ``"noise"`` and `q_noise` is zero: statically
+    when it is concrete, else behind a `lax.cond` on it (not batched when `q_noise` is
+    shared, so a real branch under vmap). Skipping changes no value: ``q + 0 * w = q``.
+    """
+    disturbance = deployment.actuator.disturbance
+    if disturbance is not None and disturbance.kind == "noise":
+        return jax.random.normal(key, shape, dtype)
+    q_noise = deployment.sensor.q_noise
+    if is_concrete(q_noise) and not np.any(np.asarray(q_noise)):
+        return jnp.zeros(shape, dtype)
+    return jax.lax.cond(
+        jnp.all(q_noise == 0),
+        lambda k_: jnp.zeros(shape, dtype),
+        lambda k_: jax.random.normal(k_, shape, dtype),
+        key,
+    )
+
+
 def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, lanes=False):
     """The sampled-data closed loop (module docstring) from `x0`, saved at `ts`.
 
@@ -317,7 +340,7 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
     )
 
     def interval(carry, j):
-        draws = jax.random.normal(jax.random.fold_in(key, j), (per, 2, k), dtype)
+        draws = _draws(deployment, jax.random.fold_in(key, j), (per, 2, k), dtype)
 
         def step(carry_, i):
             x, mem = carry_
