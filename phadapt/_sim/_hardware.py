@@ -82,9 +82,11 @@ class Sensor(eqx.Module):
         exact = self.velocity == "exact" and self.encoder_counts is None
         return exact and is_concrete(self.q_noise) and float(self.q_noise) == 0
 
-    def measure(self, q: Vector, noise: Vector) -> Vector:
-        """The measured q from the true one and a standard normal draw `noise`."""
-        q = q + self.q_noise * noise
+    def measure(self, q: Vector, noise: Vector | None) -> Vector:
+        """The measured q from the true one and a standard normal draw `noise` (None: no
+        noise, ``q_noise`` is zero)."""
+        if noise is not None:
+            q = q + self.q_noise * noise
         if self.encoder_counts is None:
             return q
         step = 2 * math.pi / self.encoder_counts

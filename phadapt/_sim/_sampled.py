@@ -217,7 +217,8 @@ def _sample(system, controller, deployment, t, x, memory: _Memory, draws):
     k = system.dof
     q, p, zhat, integrals = layout.split(x)
     qdot = system.velocity(q, p, system.real)
-    q_meas = sensor.measure(q, draws[0])
+    # draws None: no noise is read (`_draws`), the measured q is the true one (rounded)
+    q_meas = sensor.measure(q, None if draws is None else draws[0])
     v, v_state = sensor.estimate_velocity(
         q_meas, memory.q_prev, memory.v_prev, qdot, h, memory.first
     )
@@ -237,7 +238,7 @@ def _sample(system, controller, deployment, t, x, memory: _Memory, draws):
         def dist(_):
             return jnp.zeros_like(u)
     else:
-        dist_state = disturbance.next_state(dist_state, draws[1], h)
+        dist_state = disturbance.next_state(dist_state, None if draws is None else draws[1], h)
 
         def dist(tt):
             return disturbance.torque(tt, memory.disturbance)
@@ -292,26 +293,36 @@ def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Obse
 
 
 def _draws(deployment: Deployment, key, shape, dtype):
-    """The standard normal draws of one save interval, or zeros where nothing reads them.
+    """The standard normal draws of one save interval, or None where nothing reads them.
 
     Draw ``[i, 0]`` is the sensor noise of sample ``i`` (read as ``q_noise * draw``),
     ``[i, 1]`` the noise disturbance's. The draws cost more than the rest of a sample, so
-    they are skipped when no disturbance is ``"noise"`` and `q_noise` is zero: statically
-    when it is concrete, else behind a `lax.cond` on it (not batched when `q_noise` is
-    shared, so a real branch under vmap). Skipping changes no value: ``q + 0 * w = q``.
+    they are skipped (None) when no disturbance is ``"noise"`` and `q_noise` is zero: a
+    static decision when `q_noise` is concrete; for a traced one `solve_sampled` branches
+    on it per save interval (`_noise_free`).
+    Skipping changes no value: ``q + 0 * w = q``.
     """
     disturbance = deployment.actuator.disturbance
     if disturbance is not None and disturbance.kind == "noise":
         return jax.random.normal(key, shape, dtype)
     q_noise = deployment.sensor.q_noise
     if is_concrete(q_noise) and not np.any(np.asarray(q_noise)):
-        return jnp.zeros(shape, dtype)
-    return jax.lax.cond(
-        jnp.all(q_noise == 0),
-        lambda k_: jnp.zeros(shape, dtype),
-        lambda k_: jax.random.normal(k_, shape, dtype),
-        key,
-    )
+        return None
+    return jax.random.normal(key, shape, dtype)
+
+
+def _noise_free(deployment: Deployment):
+    """None if the draws are always read or never (static), else the traced predicate
+    "`q_noise` is zero" (no noise disturbance): each save interval is then a `lax.cond`
+    between its samples without noise and with drawn noise, a real branch under vmap
+    while `q_noise` is shared (a batched `q_noise` evaluates both)."""
+    disturbance = deployment.actuator.disturbance
+    if disturbance is not None and disturbance.kind == "noise":
+        return None
+    q_noise = deployment.sensor.q_noise
+    if is_concrete(q_noise):
+        return None
+    return jnp.all(q_noise == 0)
 
 
 def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, lanes=False):
@@ -339,15 +350,29 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
         first=jnp.ones((), dtype),
     )
 
-    def interval(carry, j):
-        draws = _draws(deployment, jax.random.fold_in(key, j), (per, 2, k), dtype)
-
+    def samples(carry, j, draws):
         def step(carry_, i):
             x, mem = carry_
             t = ts[0] + (j * per + i).astype(dtype) * h
-            return sample(system, controller, deployment, t, x, mem, draws[i]), None
+            d = None if draws is None else draws[i]
+            return sample(system, controller, deployment, t, x, mem, d), None
 
-        carry, _ = jax.lax.scan(step, carry, jnp.arange(per), unroll=min(UNROLL, per))
+        return jax.lax.scan(step, carry, jnp.arange(per), unroll=min(UNROLL, per))[0]
+
+    noise_free = _noise_free(deployment)
+
+    def interval(carry, j):
+        key_j = jax.random.fold_in(key, j)
+        if noise_free is None:
+            carry = samples(carry, j, _draws(deployment, key_j, (per, 2, k), dtype))
+        else:  # a traced q_noise: a branch (not batched while q_noise is shared) that
+            # skips the draws and the noise arithmetic when it is zero
+            carry = jax.lax.cond(
+                noise_free,
+                lambda c: samples(c, j, None),
+                lambda c: samples(c, j, jax.random.normal(key_j, (per, 2, k), dtype)),
+                carry,
+            )
         return carry, carry
 
     _, (xs, memories) = jax.lax.scan(interval, (x0, memory), jnp.arange(ts.shape[0] - 1))
