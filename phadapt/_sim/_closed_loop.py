@@ -136,6 +136,12 @@ class Observation(eqx.Module):
     lambda_min: Float[Array, ""]
 
 
+#: Saved times observed together when a batch of members is observed on lanes
+#: (`solve_on_lanes`, `solve_batch`): one vmap over all 401 of them would make every
+#: intermediate of the observation an array over (times x members), out of cache.
+OBSERVE_TIMES_PER_STEP = 32
+
+
 def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> Observation:
     """Everything derived from one state: errors, input, H (36) and its rate.
 

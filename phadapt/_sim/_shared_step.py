@@ -17,7 +17,13 @@ import jax.numpy as jnp
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, Scalar
 from .._systems import MechanicalSystem
-from ._closed_loop import ClosedLoopSolution, observe, solution_from_states, vector_field
+from ._closed_loop import (
+    OBSERVE_TIMES_PER_STEP,
+    ClosedLoopSolution,
+    observe,
+    solution_from_states,
+    vector_field,
+)
 from ._lanes import lane_vmap_or_vmap
 from ._options import SolverOptions
 from ._solvers import integrate
@@ -130,20 +136,15 @@ _lane_observation = lane_vmap_or_vmap(_member_observation, (-1, -1, -1, None, No
 
 def _batch_observations(system, controller, ts, ys, thetas):
     """`observe` at every saved time of every member, ``ys [t, n, N]`` -> leaves
-    ``[N, t, ...]``: each (time, member) pair is one lane, so the JVP of H (38) and the
-    input at 401 saved times cost what the right-hand side does per step."""
-    num_t, n, num_members = ys.shape
-    lanes = num_t * num_members
-    xs = jnp.reshape(jnp.transpose(ys, (1, 0, 2)), (n, lanes))
-    t = jnp.reshape(jnp.broadcast_to(ts[:, None], (num_t, num_members)), (lanes,))
-    theta = jnp.reshape(
-        jnp.broadcast_to(thetas[:, None, :], (thetas.shape[0], num_t, num_members)),
-        (thetas.shape[0], lanes),
-    )
-    obs = _lane_observation(t, xs, theta, system, controller)
+    ``[N, t, ...]``: each member is a lane, and the saved times are observed in groups
+    of `OBSERVE_TIMES_PER_STEP` (a loop): all times at once would make every
+    intermediate an array over (times x members), out of cache."""
+    num_members = ys.shape[-1]
 
-    def members_first(leaf):  # [..., t * N] -> [N, t, ...]
-        leaf = jnp.reshape(leaf, (*leaf.shape[:-1], num_t, num_members))
-        return jnp.moveaxis(jnp.moveaxis(leaf, -1, 0), -1, 1)
+    def at_time(t_and_y):
+        t, y = t_and_y
+        t = jnp.broadcast_to(t, (num_members,))
+        return _lane_observation(t, y, thetas, system, controller)
 
-    return jax.tree.map(members_first, obs)
+    obs = jax.lax.map(at_time, (ts, ys), batch_size=OBSERVE_TIMES_PER_STEP)
+    return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0), obs)

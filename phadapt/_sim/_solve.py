@@ -10,6 +10,7 @@ from .._custom_types import Array, Float, ScalarLike
 from .._misc import host_checked_jit, is_concrete, warn_if_float32
 from .._systems import MechanicalSystem
 from ._closed_loop import (
+    OBSERVE_TIMES_PER_STEP,
     ClosedLoopSolution,
     Status,
     initial_state,
@@ -68,11 +69,6 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
     return _solve(
         system, controller, x0, ts, options, _lane_vector_field, _lane_observe, by_time=True
     )
-
-
-#: Saved times observed together on lanes (`solve_on_lanes`): a vmap over all of them
-#: would make every intermediate of the observation an array over (times x members).
-OBSERVE_TIMES_PER_STEP = 32
 
 
 def _solve(
