@@ -3,8 +3,8 @@
 
     python benchmarks/memory.py --n 100000 --chunk 1024
 
-Prints one JSON line: the peak resident set size (``ru_maxrss``, which includes the
-Python + XLA runtime itself), the resident size right after importing phadapt and
+Prints one JSON line: the peak resident set size (``VmHWM``, which includes the Python
++ XLA runtime itself), the resident size right after importing phadapt and
 compiling nothing, and the peak after a first one-chunk run (compile included), so the
 differences are what compiling and what the batch cost. `monte_carlo` with its defaults
 (401 saves), as run.py times it.
@@ -12,16 +12,26 @@ differences are what compiling and what the batch cost. `monte_carlo` with its d
 
 import argparse
 import json
-import resource
 import time
 
 
-def rss_gib() -> float:
+def _status_gib(field: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 2**20
     return float("nan")
+
+
+def rss_gib() -> float:
+    return _status_gib("VmRSS")
+
+
+def peak_gib() -> float:
+    """This process's own peak RSS (``VmHWM``). Not ``ru_maxrss``: Linux carries that
+    across ``execve``, so a child of a big process (the runner) reports the parent's
+    size at fork as its own peak."""
+    return _status_gib("VmHWM")
 
 
 def main(argv=None):
@@ -44,11 +54,11 @@ def main(argv=None):
         )
 
     run(args.chunk)
-    compiled = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
+    compiled = peak_gib()
     start = time.perf_counter()
     result = run(args.n)
     wall = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    peak = peak_gib()
     print(
         json.dumps(
             {

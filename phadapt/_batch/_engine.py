@@ -141,19 +141,33 @@ def run_chunks(
     from tqdm.auto import tqdm
 
     saved = {} if saved is None else saved
-    outputs, pending = {}, None
+    pending, assembled = None, {}
+
+    def store(start, part):
+        # Into one preallocated array per output (filled chunk by chunk), not a list of
+        # parts concatenated at the end, which would hold every result twice.
+        if "out" not in assembled:
+            assembled["out"] = jax.tree_util.tree_map(
+                lambda x: np.empty((len(indices), *x.shape[1:]), x.dtype), part
+            )
+
+        def put(buffer, x):
+            buffer[start : start + x.shape[0]] = x
+
+        jax.tree_util.tree_map(put, assembled["out"], part)
 
     def finish(start, out, count):
-        outputs[start] = _host_part(out, count)
+        part = _host_part(out, count)
         if on_chunk is not None:
-            on_chunk(start, outputs[start])
+            on_chunk(start, part)
+        store(start, part)
         bar.update(count)
 
     with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
         for start in range(0, len(indices), chunk):
             part = indices[start : start + chunk]
             if start in saved:
-                outputs[start] = saved[start]
+                store(start, saved[start])
                 bar.update(len(part))
                 continue
             batch = _global_indices(_padded(part, chunk), mesh)
@@ -163,8 +177,7 @@ def run_chunks(
             pending = (start, out, len(part))
         if pending is not None:
             finish(*pending)
-    parts = [outputs[start] for start in sorted(outputs)]
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+    return assembled["out"]
 
 
 def chunk_size(chunk: int, n: int, num_devices: int) -> int:
