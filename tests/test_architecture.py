@@ -143,3 +143,16 @@ def test_no_import_cycles():
 def test_the_checks_can_fail():
     assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _layer("cli") > _layer("_batch") > _layer("_sim") > _layer("_systems")
+
+
+def test_importing_phadapt_does_not_import_matplotlib():
+    """Every command and script imports phadapt; matplotlib loads only when drawing."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, phadapt, phadapt.plot, phadapt.paper; print('matplotlib' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

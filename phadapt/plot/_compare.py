@@ -1,10 +1,10 @@
 """The comparison figure: error envelopes, ISE and peak torque per controller."""
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from .._batch import LABELS, Comparison
 from .._sim import Status
+from ._figure import plt
 
 
 def plot_comparison(comparison: Comparison):

@@ -1,8 +1,19 @@
 """Figure helpers shared by the plots (headless-safe: nothing here opens a window)."""
 
-import matplotlib.pyplot as plt
-
 from .._io import save_figure
+
+
+class _Pyplot:
+    """``matplotlib.pyplot``, imported on first use: importing phadapt (every command
+    and script) should not pay for matplotlib until something is drawn."""
+
+    def __getattr__(self, name):
+        import matplotlib.pyplot
+
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _Pyplot()
 
 
 def figure(ax=None, figsize=(7, 3.8)):

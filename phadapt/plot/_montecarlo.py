@@ -1,10 +1,9 @@
 """Monte Carlo figures: |qbar|(t) envelopes, settling times, final estimates, Sec. V sweep."""
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from .._batch import MonteCarloResult, SweepResult, envelope
-from ._figure import figure
+from ._figure import figure, plt
 
 
 def plot_envelope(results: dict[str, MonteCarloResult], ax=None):

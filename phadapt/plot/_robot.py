@@ -1,6 +1,6 @@
 """Figures of the before-the-robot studies (`phadapt.paper.drift_study`)."""
 
-import matplotlib.pyplot as plt
+from ._figure import plt
 
 
 def plot_drift(study: dict):

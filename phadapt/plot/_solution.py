@@ -1,10 +1,9 @@
 """Figures of one closed-loop solution: tracking errors, estimates, energy (36)-(38)."""
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from .._sim import ClosedLoopSolution
-from ._figure import figure
+from ._figure import figure, plt
 
 
 def plot_tracking_errors(sol: ClosedLoopSolution, title: str, ax=None):

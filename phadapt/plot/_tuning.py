@@ -1,7 +1,8 @@
 """Gain-tuning figures: the loss against simulations and time, envelopes before/after."""
 
-import matplotlib.pyplot as plt
 import numpy as np
+
+from ._figure import plt
 
 
 def plot_tuning_loss(grad_history, grad_times, nm_history, batch: int):
