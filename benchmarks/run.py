@@ -195,7 +195,7 @@ def bench_phadapt(system, controller, sizes, repeats, **overrides):
             "max_steps_taken": int(np.max(result.num_steps)),
             "median_steps": float(np.median(result.num_steps)),
             "all_succeeded": bool(np.all(result.succeeded)),
-            "devices": result.devices if hasattr(result, "devices") else len(jax.devices()),
+            "devices": result.info["devices"],
         }
     return rows
 

@@ -1,5 +1,6 @@
 """Small helpers shared by every layer."""
 
+import collections
 import contextlib
 import functools
 
@@ -48,6 +49,20 @@ def warn_if_float32(where: str) -> None:
             UserWarning,
             stacklevel=3,
         )
+
+
+class BoundedCache(collections.OrderedDict):
+    """A dict that forgets its oldest entry beyond `size` entries (caches keyed by the
+    systems and controllers in use, which a long session may create many of)."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        if len(self) > self.size:
+            self.popitem(last=False)
 
 
 def _user_chose_on_error() -> bool:

@@ -341,7 +341,7 @@ def test_affine_check_runs_once_per_system(monkeypatch):
     monkeypatch.setattr(
         affine, "sample_points", lambda *a, **k: calls.append(1) or original(*a, **k)
     )
-    monkeypatch.setattr(affine, "_PASSED", type(affine._PASSED)())
+    monkeypatch.setattr(affine, "_PASSED", type(affine._PASSED)(64))
     system = phadapt.planar_2r()
     gains, trajectory = phadapt.paper_gains(), phadapt.paper_trajectory()
     phadapt.AdaptivePH(system, trajectory, gains)

@@ -23,7 +23,6 @@ indices) raise `NotLaneable`; callers then fall back to ``jax.vmap``. So do func
 whose element count makes unrolling unreasonable (`max_scalar_ops`).
 """
 
-import collections
 import math
 from collections.abc import Callable, Sequence
 
@@ -33,6 +32,8 @@ import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from .._misc import BoundedCache
 
 
 class NotLaneable(Exception):
@@ -687,7 +688,7 @@ def lane_batched(fn: Callable) -> Callable:
     ``custom_vjp``; `phadapt.solve` therefore keeps the plain functions.
     """
 
-    cache = collections.OrderedDict()
+    cache = BoundedCache(_CACHE_SIZE)
 
     def wrapped(*args):
         dynamic, static = eqx.partition(args, eqx.is_array)
@@ -698,8 +699,6 @@ def lane_batched(fn: Callable) -> Callable:
             differentiable = _differentiable_on_lanes(fn, treedef, static, len(leaves))
             if key is not None:
                 cache[key] = differentiable
-                if len(cache) > _CACHE_SIZE:
-                    cache.popitem(last=False)
         return differentiable(*leaves)
 
     return wrapped

@@ -217,7 +217,7 @@ def _sample(system, controller, deployment, t, x, memory: _Memory, draws):
     k = system.dof
     q, p, zhat, integrals = layout.split(x)
     qdot = system.velocity(q, p, system.real)
-    # draws None: no noise is read (`_draws`), the measured q is the true one (rounded)
+    # draws None: no noise is read (`_reads_noise`), the measured q is the true one (rounded)
     q_meas = sensor.measure(q, None if draws is None else draws[0])
     v, v_state = sensor.estimate_velocity(
         q_meas, memory.q_prev, memory.v_prev, qdot, h, memory.first
@@ -292,37 +292,24 @@ def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Obse
     )
 
 
-def _draws(deployment: Deployment, key, shape, dtype):
-    """The standard normal draws of one save interval, or None where nothing reads them.
+def _reads_noise(deployment: Deployment):
+    """Whether a save interval reads its standard normal draws: True (a ``"noise"``
+    disturbance), False (`q_noise` concretely zero), or, for a traced `q_noise`, the
+    traced predicate ``q_noise != 0``, on which `solve_sampled` branches per interval (a
+    real branch under vmap while `q_noise` is shared; a batched one evaluates both).
 
-    Draw ``[i, 0]`` is the sensor noise of sample ``i`` (read as ``q_noise * draw``),
-    ``[i, 1]`` the noise disturbance's. The draws cost more than the rest of a sample, so
-    they are skipped (None) when no disturbance is ``"noise"`` and `q_noise` is zero: a
-    static decision when `q_noise` is concrete; for a traced one `solve_sampled` branches
-    on it per save interval (`_noise_free`).
-    Skipping changes no value: ``q + 0 * w = q``.
+    The draws cost more than the rest of a sample, so they are skipped where nothing
+    reads them; skipping changes no value (``q + 0 * w = q``). Draw ``[i, 0]`` is the
+    sensor noise of sample ``i`` (read as ``q_noise * draw``), ``[i, 1]`` the noise
+    disturbance's.
     """
     disturbance = deployment.actuator.disturbance
     if disturbance is not None and disturbance.kind == "noise":
-        return jax.random.normal(key, shape, dtype)
-    q_noise = deployment.sensor.q_noise
-    if is_concrete(q_noise) and not np.any(np.asarray(q_noise)):
-        return None
-    return jax.random.normal(key, shape, dtype)
-
-
-def _noise_free(deployment: Deployment):
-    """None if the draws are always read or never (static), else the traced predicate
-    "`q_noise` is zero" (no noise disturbance): each save interval is then a `lax.cond`
-    between its samples without noise and with drawn noise, a real branch under vmap
-    while `q_noise` is shared (a batched `q_noise` evaluates both)."""
-    disturbance = deployment.actuator.disturbance
-    if disturbance is not None and disturbance.kind == "noise":
-        return None
+        return True
     q_noise = deployment.sensor.q_noise
     if is_concrete(q_noise):
-        return None
-    return jnp.all(q_noise == 0)
+        return bool(np.any(np.asarray(q_noise)))
+    return jnp.any(q_noise != 0)
 
 
 def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, lanes=False):
@@ -359,20 +346,20 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
 
         return jax.lax.scan(step, carry, jnp.arange(per), unroll=min(UNROLL, per))[0]
 
-    noise_free = _noise_free(deployment)
+    reads_noise = _reads_noise(deployment)
 
     def interval(carry, j):
-        key_j = jax.random.fold_in(key, j)
-        if noise_free is None:
-            carry = samples(carry, j, _draws(deployment, key_j, (per, 2, k), dtype))
-        else:  # a traced q_noise: a branch (not batched while q_noise is shared) that
-            # skips the draws and the noise arithmetic when it is zero
-            carry = jax.lax.cond(
-                noise_free,
-                lambda c: samples(c, j, None),
-                lambda c: samples(c, j, jax.random.normal(key_j, (per, 2, k), dtype)),
-                carry,
-            )
+        def drawn(c):
+            draws = jax.random.normal(jax.random.fold_in(key, j), (per, 2, k), dtype)
+            return samples(c, j, draws)
+
+        def noise_free(c):
+            return samples(c, j, None)
+
+        if isinstance(reads_noise, bool):
+            carry = (drawn if reads_noise else noise_free)(carry)
+        else:
+            carry = jax.lax.cond(reads_noise, drawn, noise_free, carry)
         return carry, carry
 
     _, (xs, memories) = jax.lax.scan(interval, (x0, memory), jnp.arange(ts.shape[0] - 1))

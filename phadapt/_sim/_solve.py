@@ -66,27 +66,18 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
 
     **Returns:** a `ClosedLoopSolution`.
     """
-    return _solve(
-        system, controller, x0, ts, options, _lane_vector_field, _lane_observe, by_time=True
-    )
+    return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
 
 
-def _solve(
-    system, controller, x0, ts, options: SolverOptions, field, observation, by_time=False
-):
+def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
     sol = integrate(field, x0, ts, (system, controller), options)
-
-    def observe_at(t, x):
-        return observation(t, x, system, controller)
-
-    if by_time:
-        # A loop over groups of saved times, each observed for all members at once: its
-        # intermediates stay a few member-wide vectors (cache-sized), not times x members.
-        obs = jax.lax.map(
-            lambda tx: observe_at(*tx), (ts, sol.ys), batch_size=OBSERVE_TIMES_PER_STEP
-        )
-    else:
-        obs = jax.vmap(observe_at)(ts, sol.ys)
+    # A loop over groups of saved times: under vmap over members each group is observed
+    # for all members at once, and its intermediates stay member-wide vectors.
+    obs = jax.lax.map(
+        lambda tx: observation(*tx, system, controller),
+        (ts, sol.ys),
+        batch_size=OBSERVE_TIMES_PER_STEP,
+    )
     out = solution_from_states(
         system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
     )

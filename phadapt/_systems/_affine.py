@@ -1,18 +1,16 @@
 """Assumption A.4: M, D and rho affine in the uncertain parameters, eq. (25)."""
 
-import collections
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._misc import BoundedCache
 from ._system import MechanicalSystem, sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
 
 #: Systems that passed, so that every law built for one system checks it once.
-_PASSED: collections.OrderedDict = collections.OrderedDict()
-_PASSED_SIZE = 64
+_PASSED = BoundedCache(64)
 
 
 def _system_key(system: MechanicalSystem, rtol: float):
@@ -91,5 +89,3 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
                 )
     if key is not None:
         _PASSED[key] = True
-        if len(_PASSED) > _PASSED_SIZE:
-            _PASSED.popitem(last=False)
