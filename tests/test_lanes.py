@@ -107,18 +107,49 @@ def test_structural_primitives_equal_vmap():
 
 
 def test_constants_fold_and_repeated_operations_are_bound_once():
-    """``1 * x``, ``0 * x`` and ``x + 0`` vanish; the same ``cos(x)`` is bound once."""
+    """``1 * x``, ``0 * x`` and ``x + 0`` vanish; the same ``cos(x)`` is bound once, and
+    ``sin(x)`` comes with it (one platform-dependent conditional for the pair)."""
 
     def fn(x):
         scaled = (x * 1.0 + 0.0) * jnp.array([0.0, 1.0, 2.0])
-        return scaled + jnp.cos(x[0]) + jnp.cos(x[0])
+        return scaled + jnp.cos(x[0]) + jnp.cos(x[0]) + jnp.sin(x[0])
 
     jaxpr = jax.make_jaxpr(lane_vmap(fn, (-1,)))(jnp.ones((3, N)))
     names = [eqn.primitive.name for eqn in jaxpr.eqns]
     assert names.count("mul") == 1  # only 2 * x[2]
-    assert names.count("cos") == 1
-    got = lane_vmap(fn, (-1,))(jnp.asarray(RNG.normal(size=(3, N))))
-    assert got.shape == (3, N)
+    assert names.count("cond") == 1 and "cos" not in names and "sin" not in names
+    xs = jnp.asarray(RNG.normal(size=(3, N)))
+    np.testing.assert_allclose(lane_vmap(fn, (-1,))(xs), _vmapped(fn, (-1,))(xs), rtol=1e-15)
+
+
+def test_sin_and_cos_on_lanes_are_within_an_ulp():
+    """The lanes' shared-reduction sin/cos (`_sincos`) against numpy's on wide ranges:
+    within 1 ulp of the result (numpy's own are within half an ulp of the true value),
+    within 1e-20 absolute next to multiples of pi/2, and XLA's own past the limit, for
+    NaN and for infinities."""
+    from phadapt._sim._lanes import _SINCOS_LIMIT, _sin_and_cos, _sincos
+
+    rng = np.random.default_rng(3)
+    xs = np.concatenate(
+        [
+            rng.uniform(-1.0, 1.0, 20000),
+            rng.uniform(-50.0, 50.0, 20000),
+            rng.uniform(-0.99, 0.99, 20000) * _SINCOS_LIMIT,
+            np.ldexp(1.0, -np.arange(1, 1020, 7)),
+            np.arange(1, 4000) * (np.pi / 2),
+        ]
+    )
+    xs = np.concatenate([xs, -xs, [0.0]])
+    sin, cos = map(np.asarray, jax.jit(_sincos)(jnp.asarray(xs)))
+    for got, want in ((sin, np.sin(xs)), (cos, np.cos(xs))):
+        error = np.abs(got - want)
+        tiny = np.abs(want) < 1e-6  # next to a multiple of pi/2: absolute error counts
+        assert np.all(error[~tiny] <= np.spacing(np.abs(want[~tiny])))
+        assert np.all(error[tiny] <= 1e-20)
+    special = jnp.asarray([0.5, np.nan, np.inf, -np.inf, 2.0 * _SINCOS_LIMIT, 1e300])
+    sin, cos = jax.jit(_sin_and_cos)(special)
+    np.testing.assert_array_equal(sin, jnp.sin(special))
+    np.testing.assert_array_equal(cos, jnp.cos(special))
 
 
 @pytest.mark.parametrize(
