@@ -20,6 +20,8 @@ ScalarLike: TypeAlias = Float[ArrayLike, ""]
 Params: TypeAlias = dict[str, Any]
 
 MassMatrixFn: TypeAlias = Callable[[Vector, Params], Matrix]
+#: ``(q, v, params) -> M(q) v``.
+MassActionFn: TypeAlias = Callable[[Vector, Vector, Params], Vector]
 PotentialFn: TypeAlias = Callable[[Vector, Params], Scalar]
 DampingFn: TypeAlias = Callable[[Vector, Vector, Params], Matrix]
 
@@ -37,6 +39,7 @@ __all__ = [
     "ScalarLike",
     "Params",
     "MassMatrixFn",
+    "MassActionFn",
     "PotentialFn",
     "DampingFn",
 ]

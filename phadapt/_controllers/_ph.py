@@ -47,26 +47,42 @@ def tracking_input(
     """
     qd, qd1, qd2 = trajectory.derivatives(t)
     params = system.params(theta)
-
-    def mass_of(q_):
-        return system.mass_matrix(q_, params)
-
-    mass, mass_rate_along_qd1 = jax.jvp(mass_of, (q,), (qd1,))
-    grad_kinetic_qd1 = jax.grad(lambda q_: quadratic(qd1, mass_of(q_), qd1))(q)
+    inertial, rate, grad_kinetic_qd1 = _mass_products(system, params, q, qd1, qd2, qd1 + y)
     coriolis_like = (
-        -0.5 * grad_kinetic_qd1
-        + 0.5 * matvec(mass_rate_along_qd1, qd1 + y)
-        + matvec(system.damping(q, y, params), qd1)
+        -0.5 * grad_kinetic_qd1 + 0.5 * rate + matvec(system.damping(q, y, params), qd1)
     )
     qbar = q - qd
     ybar = y - qd1
     return (
-        matvec(mass, qd2)
+        inertial
         + coriolis_like
         + system.rho(q, theta)
         - matvec(gains.kp, qbar)
         - matvec(gains.kd, ybar)
     )
+
+
+def _mass_products(system: MechanicalSystem, params, q, u, a, w):
+    """``(M a, M'[u] w, d/dq (u^T M u))``, the products of ``M`` that (30) needs.
+
+    From ``M`` itself (one JVP gives ``M`` and ``M'[u]``, one gradient), or, where the
+    system has a `mass_action`, from that: ``M'[u] w`` is the JVP of ``q -> M(q) w`` along
+    ``u``, and no ``k x k`` matrix is formed or differentiated."""
+    if system.mass_action is None:
+
+        def mass_of(q_):
+            return system.mass_matrix(q_, params)
+
+        mass, mass_rate = jax.jvp(mass_of, (q,), (u,))
+        grad_kinetic = jax.grad(lambda q_: quadratic(u, mass_of(q_), u))(q)
+        return matvec(mass, a), matvec(mass_rate, w), grad_kinetic
+
+    def action(q_, v):
+        return system.mass_action(q_, v, params)
+
+    _, rate = jax.jvp(lambda q_: action(q_, w), (q,), (u,))
+    grad_kinetic = jax.grad(lambda q_: u @ action(q_, u))(q)
+    return action(q, a), rate, grad_kinetic
 
 
 def regressor(

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._systems import MechanicalSystem
-from ._kinematics import frame_pose, mass_matrix, potential
+from ._kinematics import frame_pose, mass_action, mass_matrix, potential
 from ._parameters import Friction, Payload, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain
 
@@ -85,6 +85,7 @@ def load_robot(
     payload: Payload | Sequence[Payload] | None = None,
     friction: Friction | float | Sequence[float] | Mapping[str, float] | None = None,
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
+    recursive: bool = True,
 ) -> RobotModel:
     """Parse a URDF and build the robot's `MechanicalSystem` and `Chain`.
 
@@ -107,6 +108,10 @@ def load_robot(
     - `payload`: one `Payload` or several (distinct names).
     - `friction`: a `Friction`, or its `viscous` argument alone.
     - `gravity`: in the URDF root frame (m/s^2).
+    - `recursive`: give the system the ``O(k)`` mass action ``M(q) v``
+      (`MechanicalSystem.mass_action`, Featherstone Sec. 5.3), which the plant and the laws
+      differentiate instead of ``M`` (default); ``False`` leaves it out, so every product
+      goes through ``M(q)`` (the generic path, the same numbers to rounding: for checks).
 
     **Returns:** a `RobotModel`: the `system`, the static `chain`, the payloads, forward
     kinematics and the build time.
@@ -137,11 +142,16 @@ def load_robot(
     def energy(q, params):
         return potential(chain, q, body_parameters(params))
 
+    @jax.jit
+    def action(q, v, params):
+        return mass_action(chain, q, v, body_parameters(params))
+
     damping = jax.jit(_damping_fn(chain.dof, friction))
     system = MechanicalSystem(
         mass_matrix=mass,
         potential=energy,
         damping=damping,
+        mass_action=action if recursive else None,
         dof=chain.dof,
         uncertain=uncertain_pairs,
         constants=constants,
@@ -258,13 +268,19 @@ def _body_parameters_fn(chain: Chain, payloads):
         names.append(parameter_names(p.name))
         maps.append(transform_matrix(offset @ p.pose()))
         bodies.append(body)
-    maps = np.stack(maps)
-    assign = (np.asarray(bodies)[None, :] == np.arange(chain.dof)[:, None]).astype(float)
-    combined = np.einsum("bl,lij->blij", assign, maps)  # (k, L, 10, 10)
+    members = [[i for i, b in enumerate(bodies) if b == body] for body in range(chain.dof)]
 
     def body_parameters(params):
-        values = jnp.stack([jnp.stack([params[n] for n in group]) for group in names])
-        return jnp.einsum("blij,lj->bi", combined, values)
+        # Constant maps applied as multiplies and sums (no batched dot under vmap).
+        values = [jnp.stack([params[n] for n in group]) for group in names]
+        return jnp.stack(
+            [
+                sum(jnp.sum(maps[i] * values[i], axis=1) for i in member)
+                if member
+                else jnp.zeros(10, values[0].dtype)
+                for member in members
+            ]
+        )
 
     return body_parameters
 

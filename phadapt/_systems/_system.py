@@ -9,6 +9,7 @@ import numpy as np
 
 from .._custom_types import (
     DampingFn,
+    MassActionFn,
     MassMatrixFn,
     Matrix,
     Params,
@@ -54,6 +55,13 @@ class MechanicalSystem(eqx.Module):
     - `constants`: ``{name: value}`` for the known parameters.
     - `potential`: ``V(q, params) -> ()``; zero if omitted (so ``rho = dV/dq = 0``).
     - `damping`: ``D(q, q', params) -> (k, k)``, positive semidefinite; zero if omitted.
+    - `mass_action`: ``(q, v, params) -> M(q) v``, optional, equal to
+      ``mass_matrix(q, params) @ v``: a recursion that never forms ``M`` (the robots'
+      `phadapt.robots` chains, Featherstone Sec. 5.3). Where given, the products of ``M``,
+      ``M'[v]`` and ``d/dq (v^T M v)`` with vectors that the plant and the laws need
+      (`hamiltonian_gradient_q`, `tracking_input`, `coriolis`) differentiate it instead of
+      ``M``, in ``O(k)`` rather than through a ``k x k`` matrix; omitted, they use
+      `mass_matrix` (bit for bit as before).
 
     ``params`` handed to the functions is a dict holding both the constants and the
     uncertain parameters (nominal, estimated or real, depending on who calls).
@@ -67,6 +75,7 @@ class MechanicalSystem(eqx.Module):
     mass_matrix: MassMatrixFn = eqx.field(static=True)
     potential: PotentialFn = eqx.field(static=True)
     damping: DampingFn = eqx.field(static=True)
+    mass_action: MassActionFn | None = eqx.field(static=True)
     dof: int = eqx.field(static=True)
     parameter_names: tuple[str, ...] = eqx.field(static=True)
     nominal: ParamVector
@@ -81,6 +90,7 @@ class MechanicalSystem(eqx.Module):
         constants: Mapping[str, float] | None = None,
         potential: PotentialFn | None = None,
         damping: DampingFn | None = None,
+        mass_action: MassActionFn | None = None,
     ):
         if not callable(mass_matrix):
             raise ValueError("`mass_matrix` must be a function M(q, params) -> (k, k).")
@@ -99,6 +109,9 @@ class MechanicalSystem(eqx.Module):
         self.mass_matrix = mass_matrix
         self.potential = _zero_potential if potential is None else potential
         self.damping = _zero_damping if damping is None else damping
+        if mass_action is not None and not callable(mass_action):
+            raise ValueError("`mass_action` must be a function (q, v, params) -> M(q) v.")
+        self.mass_action = mass_action
         self.dof = dof
         self.parameter_names = tuple(uncertain)
         dtype = jnp.result_type(float)
@@ -136,6 +149,13 @@ class MechanicalSystem(eqx.Module):
         """``M(q)`` for the uncertain parameter values ``theta``, eq. (12)-(13)."""
         return self.mass_matrix(q, self.params(theta))
 
+    def mass_times(self, q: Vector, v: Vector, params: Params) -> Vector:
+        """``M(q) v`` for the parameter dict ``params``: `mass_action` where given, else
+        ``mass_matrix(q, params) @ v``."""
+        if self.mass_action is None:
+            return matvec(self.mass_matrix(q, params), v)
+        return self.mass_action(q, v, params)
+
     def rho(self, q: Vector, theta: ParamVector) -> Vector:
         """``rho(q) = dV/dq``, by autodiff."""
         params = self.params(theta)
@@ -165,6 +185,8 @@ class MechanicalSystem(eqx.Module):
         params = self.params(theta)
 
         def kinetic_at_fixed_velocity(q_):
+            if self.mass_action is not None:  # O(k), no k x k matrix to differentiate
+                return 0.5 * qdot @ self.mass_action(q_, qdot, params)
             return 0.5 * quadratic(qdot, self.mass_matrix(q_, params), qdot)
 
         return self.rho(q, theta) - jax.grad(kinetic_at_fixed_velocity)(q)
@@ -237,6 +259,16 @@ def _validate(system: MechanicalSystem) -> None:
                     f"`damping` is not positive semidefinite at q={np.asarray(q).round(3)} "
                     f"with the {label} parameters: it would inject energy."
                 )
+            if system.mass_action is not None:
+                action = jnp.asarray(system.mass_action(q, qdot, system.params(theta)))
+                if action.shape != (k,) or float(
+                    jnp.max(jnp.abs(action - mass @ qdot))
+                ) > 1e-10 * scale * (1.0 + float(jnp.max(jnp.abs(qdot)))):
+                    raise ValueError(
+                        f"`mass_action(q, v, params)` must equal `mass_matrix(q, params) @ v` "
+                        f"(shape ({k},)); it differs at q={np.asarray(q).round(3)} with the "
+                        f"{label} parameters."
+                    )
             potential = jnp.asarray(system.potential(q, system.params(theta)))
             if potential.shape != ():
                 raise ValueError(
