@@ -262,7 +262,36 @@ def _mass_action_fn(chain: Chain):
 
 
 def potential(chain: Chain, q, bodies):
-    """``V(q) = -g^T sum_b (m_b p_b + R_b (m c)_b)``: gravity on every moving body."""
-    rotations, positions = body_poses(chain, q)
+    """``V(q) = -g^T sum_b (m_b p_b + R_b (m c)_b)``: gravity on every moving body.
+
+    Its gradient ``rho = dV/dq`` (what autodiff of ``V`` would give) is written out, so the
+    kinematics are never differentiated: joint ``i`` moving along ``s_i`` moves the bodies
+    ``b >= i`` rigidly, so ``rho_i = s_i^T C_i a_g`` with the composite inertia ``C_i``
+    and the base acceleration ``a_g = [0; -g]`` (the gravity term of the recursive
+    Newton-Euler algorithm, Featherstone Sec. 5.3)."""
+    return _potential_fn(chain)(q, bodies)
+
+
+def _potential_value(chain: Chain, rotations, positions, bodies):
     first_moments = bodies[:, 0:1] * positions + _mv(rotations, bodies[:, 1:4])
     return -jnp.sum(first_moments * np.asarray(chain.gravity, float))
+
+
+def _potential_fn(chain: Chain):
+    @jax.custom_jvp
+    def energy(q, bodies):
+        return _potential_value(chain, *body_poses(chain, q), bodies)
+
+    @energy.defjvp
+    def energy_jvp(primals, tangents):
+        q, bodies = primals
+        dq, dbodies = tangents
+        rotations, positions = body_poses(chain, q)
+        axes = motion_axes(chain, rotations, positions)
+        base = to_base(bodies, rotations, positions)
+        lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+        rho = jnp.sum(axes * inertia_apply(_reverse_cumsum(base), lifted), axis=1)
+        value = _potential_value(chain, rotations, positions, bodies)
+        return value, rho @ dq + _potential_value(chain, rotations, positions, dbodies)
+
+    return energy
