@@ -337,3 +337,110 @@ def test_floating_joint_and_base_link(tmp_path: pathlib.Path):
         load_robot(path)
     with pytest.raises(ValueError, match="between the URDF root and `base_link`"):
         load_robot(path, base_link="b")
+
+
+def test_mass_action_against_pinocchio(robot):
+    """The O(k) mass action (Featherstone Sec. 5.3) and its closed-form tangent equal
+    ``M(q) v`` and its autodiff derivatives, and Pinocchio's ``crba(q) v``."""
+    _, spec, model = robot
+    _, loaded = _pin_models(spec)
+    data = loaded.createData()
+    system = model.system
+    params = system.params(system.real)
+    action, mass = system.mass_action, system.mass_matrix
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        q, v, u, w = map(jnp.asarray, rng.normal(size=(4, system.dof)))
+        crba = pin.crba(loaded, data, pin.integrate(loaded, pin.neutral(loaded), np.asarray(q)))
+        reference = (np.triu(crba) + np.triu(crba, 1).T) @ np.asarray(v)
+        ours = action(q, v, params)
+        scale = np.abs(reference).max()
+        assert np.abs(ours - reference).max() < TOL * scale
+        assert np.abs(ours - mass(q, params) @ v).max() < TOL * scale
+        rate = jax.jvp(lambda q_, v=v: action(q_, v, params), (q,), (u,))[1]
+        generic = jax.jvp(lambda q_, v=v: mass(q_, params) @ v, (q,), (u,))[1]
+        assert np.abs(rate - generic).max() < TOL * np.abs(generic).max()
+        grad = jax.grad(lambda q_, v=v, w=w: w @ action(q_, v, params))(q)
+        generic = jax.grad(lambda q_, v=v, w=w: w @ mass(q_, params) @ v)(q)
+        assert np.abs(grad - generic).max() < TOL * np.abs(generic).max()
+
+
+def test_prismatic_joint_mass_action():
+    """A Panda finger left moving (a prismatic 8th joint): M, the mass action and its
+    tangent, rho against Pinocchio and autodiff."""
+    path = robot_path(ROBOTS["panda"]["path"])
+    locked = {"panda_finger_joint2": 0.03}
+    model = load_robot(path, locked_joints=locked, tip_link="panda_leftfinger")
+    system = model.system
+    assert model.chain.joint_types[-1] == "prismatic"
+    full = pin.buildModelFromUrdf(path)
+    reference = pin.neutral(full)
+    reference[full.idx_qs[full.getJointId("panda_finger_joint2")]] = 0.03
+    reduced = pin.buildReducedModel(full, [full.getJointId("panda_finger_joint2")], reference)
+    data = reduced.createData()
+    params = system.params(system.real)
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        q, v, u = map(jnp.asarray, rng.normal(size=(3, system.dof)))
+        crba = pin.crba(reduced, data, np.asarray(q))
+        crba = np.triu(crba) + np.triu(crba, 1).T
+        gravity = pin.computeGeneralizedGravity(reduced, data, np.asarray(q))
+        np.testing.assert_allclose(
+            system.mass(q, system.real), crba, atol=TOL * np.abs(crba).max()
+        )
+        np.testing.assert_allclose(
+            system.mass_action(q, v, params), crba @ v, atol=TOL * np.abs(crba @ v).max()
+        )
+        np.testing.assert_allclose(
+            system.rho(q, system.real), gravity, atol=TOL * np.abs(gravity).max()
+        )
+        rate = jax.jvp(lambda q_, v=v: system.mass_action(q_, v, params), (q,), (u,))[1]
+        generic = jax.jvp(lambda q_, v=v: system.mass(q_, system.real) @ v, (q,), (u,))[1]
+        np.testing.assert_allclose(rate, generic, atol=TOL * np.abs(generic).max())
+
+
+def test_recursive_closed_loop_equals_generic():
+    """The closed-loop right-hand side with the mass action (``recursive=True``) equals the
+    generic one that differentiates ``M(q)`` (``recursive=False``), and so does the
+    regressor (31)."""
+    from phadapt._controllers._ph import regressor
+    from phadapt._sim import initial_state
+    from phadapt._sim._closed_loop import vector_field
+
+    spec = ROBOTS["panda"]
+    common = dict(
+        locked_joints=spec["locked"],
+        tip_link=spec["tip"],
+        payload=spec["payload"],
+        uncertain={"payload": (np.zeros(10), None)},
+        friction=0.3,
+    )
+    fast = load_robot(robot_path(spec["path"]), **common).system
+    generic = load_robot(robot_path(spec["path"]), recursive=False, **common).system
+    assert fast.mass_action is not None and generic.mass_action is None
+    k = fast.dof
+    trajectory = phadapt.Sinusoid(
+        amplitude=0.3 * np.ones(k), frequency=0.5 * np.ones(k), offset=np.zeros(k)
+    )
+    gains = phadapt.Gains.diagonal(
+        kp=20.0 * np.ones(k), kd=5.0 * np.ones(k), ka=0.5 * np.ones(10)
+    )
+    rng = np.random.default_rng(2)
+    pair = (fast, generic)
+    loops = [phadapt.AdaptivePH(s, trajectory, gains) for s in pair]
+    x0 = initial_state(fast, loops[0], trajectory(0.0) + 0.01, None, None)
+    fields = [
+        jax.jit(lambda t, x, s=s, c=c: vector_field(t, x, (s, c)))
+        for s, c in zip(pair, loops, strict=True)
+    ]
+    regressors = [
+        jax.jit(lambda t, q, y, s=s: regressor(s, trajectory, gains, t, q, y)) for s in pair
+    ]
+    for _ in range(5):
+        x = x0 + 0.3 * jnp.asarray(rng.normal(size=x0.shape))
+        t = float(rng.uniform(0, 3))
+        f_fast, f_generic = (f(t, x) for f in fields)
+        assert jnp.max(jnp.abs(f_fast - f_generic)) < 1e-12 * jnp.max(jnp.abs(f_generic))
+        q, y = x[:k], x[k : 2 * k]
+        d_fast, d_generic = (r(t, q, y) for r in regressors)
+        assert jnp.max(jnp.abs(d_fast - d_generic)) < 1e-12 * jnp.max(jnp.abs(d_generic))

@@ -28,6 +28,15 @@ def coriolis(
     **Returns:** the vector ``C(q, q') v``, shape ``(k,)``.
     """
     params = system.params(theta)
+    if system.mass_action is not None:  # O(k) products, no k x k matrix (MechanicalSystem)
+
+        def action(q_, w):
+            return system.mass_action(q_, w, params)
+
+        _, rate_v = jax.jvp(lambda q_: action(q_, v), (q,), (qdot,))
+        _, rate_qdot = jax.jvp(lambda q_: action(q_, qdot), (q,), (v,))
+        grad_cross = jax.grad(lambda q_: qdot @ action(q_, v))(q)
+        return 0.5 * (rate_v + rate_qdot - grad_cross)
 
     def mass_of(q_):
         return system.mass_matrix(q_, params)
@@ -55,8 +64,13 @@ def inverse_dynamics(system: MechanicalSystem, theta: ParamVector, q, qdot, qddo
     """
     v = qdot if v is None else v
     params = system.params(theta)
-    return (
+    inertial = (
         system.mass_matrix(q, params) @ qddot
+        if system.mass_action is None
+        else system.mass_action(q, qddot, params)
+    )
+    return (
+        inertial
         + coriolis(system, theta, q, qdot, v)
         + system.damping(q, qdot, params) @ v
         + system.rho(q, theta)
