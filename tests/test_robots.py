@@ -444,3 +444,12 @@ def test_recursive_closed_loop_equals_generic():
         q, y = x[:k], x[k : 2 * k]
         d_fast, d_generic = (r(t, q, y) for r in regressors)
         assert jnp.max(jnp.abs(d_fast - d_generic)) < 1e-12 * jnp.max(jnp.abs(d_generic))
+
+
+def test_mass_action_must_equal_the_mass_matrix():
+    def mass(q, p):
+        return p["m"] * jnp.eye(2) + 0 * q[0]
+
+    phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: p["m"] * v)
+    with pytest.raises(ValueError, match="mass_action"):
+        phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: 2 * v)

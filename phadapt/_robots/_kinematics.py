@@ -27,8 +27,11 @@ Algorithms, 2008, Ch. 2): with ``s_i`` the motion axis of joint ``i`` (revolute
 
 In the base frame a body inertia is its 10 parameters, so ``C_l`` is a cumulative sum of
 10-vectors and ``I V`` is applied from them directly (`inertia_apply`). The potential is
-``V = -g^T sum_b h_b`` (``h_b = m_b p_b + R_b (m c)_b``, the base-frame first moment), so
-``rho = dV/dq`` by autodiff.
+``V = -g^T sum_b h_b`` (``h_b = m_b p_b + R_b (m c)_b``, the base-frame first moment).
+
+The derivatives the closed loop takes (``M'[u] v`` of the mass action, ``rho = dV/dq``)
+are written out as ``custom_jvp`` rules rather than left to autodiff through the
+kinematics; second and parameter derivatives are autodiff of those rules.
 """
 
 import jax

@@ -149,13 +149,6 @@ class MechanicalSystem(eqx.Module):
         """``M(q)`` for the uncertain parameter values ``theta``, eq. (12)-(13)."""
         return self.mass_matrix(q, self.params(theta))
 
-    def mass_times(self, q: Vector, v: Vector, params: Params) -> Vector:
-        """``M(q) v`` for the parameter dict ``params``: `mass_action` where given, else
-        ``mass_matrix(q, params) @ v``."""
-        if self.mass_action is None:
-            return matvec(self.mass_matrix(q, params), v)
-        return self.mass_action(q, v, params)
-
     def rho(self, q: Vector, theta: ParamVector) -> Vector:
         """``rho(q) = dV/dq``, by autodiff."""
         params = self.params(theta)
