@@ -18,6 +18,10 @@ what reaches XLA is elementwise arithmetic on contiguous ``[N]`` vectors, which 
 fuses into a few loops: the code a person would write by hand in scalars. The user's
 functions are unchanged (they stay plain JAX on small arrays).
 
+Transcendental lanes are computed once and stored (`_materialise`), and on CPU ``sin``
+and ``cos`` of the same float64 lane come together from one argument reduction as
+arithmetic XLA vectorises (`_sincos`, within 1 ulp): XLA:CPU's own do not vectorise.
+
 Primitives outside the supported set (control flow, LAPACK, gathers with traced
 indices) raise `NotLaneable`; callers then fall back to ``jax.vmap``. So do functions
 whose element count makes unrolling unreasonable (`max_scalar_ops`).
