@@ -44,8 +44,10 @@ from ._lanes import lane_batched
 #: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
 #: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
 NOISE_STREAM = 0x6E6F6973
-#: Samples unrolled per iteration of the inner `lax.scan` (loop overhead vs code size).
-UNROLL = 5
+#: Samples per iteration of the inner `lax.scan`: unrolling more only grows the program
+#: (benchmarks/README.md, "The 1 kHz sampled-data row": 1 against 5 is 0.82x the time
+#: and half the compile).
+UNROLL = 1
 
 
 class Deployment(eqx.Module):
