@@ -39,23 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._parameters import rotational_inertia
-from ._urdf import Chain
-
-
-def _skew(a):
-    zero = jnp.zeros((), a.dtype)
-    return jnp.stack(
-        [
-            jnp.stack([zero, -a[2], a[1]]),
-            jnp.stack([a[2], zero, -a[0]]),
-            jnp.stack([-a[1], a[0], zero]),
-        ]
-    )
-
-
-def _skew_np(a):
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
+from ._urdf import Chain, skew_matrix
 
 # Small products as multiplies and sums, not ``dot``: under ``vmap`` a batched 3 x 3 ``dot``
 # is one XLA:CPU kernel call each, where elementwise code fuses with its neighbours (as
@@ -97,7 +81,7 @@ def body_poses(chain: Chain, q):
         fixed, offset = placement[:3, :3], placement[:3, 3]
         position = position + (offset if rotation is None else _mv(rotation, offset))
         if chain.joint_types[j] == "revolute":
-            s = _skew_np(np.asarray(chain.axes[j], float))
+            s = skew_matrix(np.asarray(chain.axes[j], float))
             local = fixed + jnp.sin(q[j]) * (fixed @ s) + (1 - jnp.cos(q[j])) * (fixed @ s @ s)
         else:
             local = jnp.asarray(fixed, q.dtype)
@@ -130,18 +114,10 @@ def motion_axes(chain: Chain, rotations, positions):
     return jnp.concatenate([omega, jnp.where(revolute, jnp.cross(positions, z), z)], axis=1)
 
 
-def spatial_inertia(pi):
-    """The 6 x 6 ``[[I_o, S(h)], [S(h)^T, m 1]]`` of parameters ``pi`` (``[omega; v]``)."""
-    s = _skew(pi[1:4])
-    top = jnp.concatenate([rotational_inertia(pi), s], axis=1)
-    bottom = jnp.concatenate([s.T, pi[0] * jnp.eye(3, dtype=pi.dtype)], axis=1)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
 def inertia_apply(pi, motion):
     """``I V`` for parameters ``pi`` (``(..., 10)``) and motions ``V = [omega; v]``
     (``(..., 6)``): ``[I_o omega + h x v; m v - h x omega]``, from the 10 entries without
-    forming the 6 x 6 `spatial_inertia`. Linear in both."""
+    forming the 6 x 6 spatial inertia ``[[I_o, S(h)], [S(h)^T, m 1]]``. Linear in both."""
     mass, h = pi[..., 0:1], pi[..., 1:4]
     ixx, ixy, iyy, ixz, iyz, izz = (pi[..., i] for i in range(4, 10))
     omega, v = motion[..., :3], motion[..., 3:]

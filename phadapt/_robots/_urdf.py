@@ -81,14 +81,15 @@ def joint_motion(kind: str, axis: np.ndarray, position: float) -> np.ndarray:
     along, the unit `axis`."""
     pose = np.eye(4)
     if kind == "revolute":
-        s = _skew(axis)
+        s = skew_matrix(axis)
         pose[:3, :3] = np.eye(3) + np.sin(position) * s + (1 - np.cos(position)) * s @ s
     else:
         pose[:3, 3] = axis * position
     return pose
 
 
-def _skew(a):
+def skew_matrix(a) -> np.ndarray:
+    """The numpy 3 x 3 ``S(a)`` with ``S(a) b = a x b``."""
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 

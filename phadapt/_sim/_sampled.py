@@ -44,10 +44,6 @@ from ._lanes import lane_batched
 #: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
 #: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
 NOISE_STREAM = 0x6E6F6973
-#: Samples per iteration of the inner `lax.scan`: unrolling more only grows the program
-#: (benchmarks/README.md, "The 1 kHz sampled-data row": 1 against 5 is 0.82x the time
-#: and half the compile).
-UNROLL = 1
 
 
 class Deployment(eqx.Module):
@@ -346,7 +342,9 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
             d = None if draws is None else draws[i]
             return sample(system, controller, deployment, t, x, mem, d), None
 
-        return jax.lax.scan(step, carry, jnp.arange(per), unroll=min(UNROLL, per))[0]
+        # Not unrolled: unrolling samples only grows the program (benchmarks/README.md,
+        # "The 1 kHz sampled-data row": 5 unrolled took 1.2x the time, twice the compile).
+        return jax.lax.scan(step, carry, jnp.arange(per))[0]
 
     reads_noise = _reads_noise(deployment)
 
