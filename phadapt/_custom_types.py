@@ -23,6 +23,11 @@ MassMatrixFn: TypeAlias = Callable[[Vector, Params], Matrix]
 #: ``(q, v, params) -> M(q) v``.
 MassActionFn: TypeAlias = Callable[[Vector, Vector, Params], Vector]
 PotentialFn: TypeAlias = Callable[[Vector, Params], Scalar]
+#: ``(q, x, y, params) -> d/dq (x^T M(q) y)``.
+MassFormGradientFn: TypeAlias = Callable[[Vector, Vector, Vector, Params], Vector]
+#: ``(q, products, rates, gravity, params) -> Params``: the gradient in ``params`` of
+#: ``sum x^T M y + sum x^T M'[u] y + gravity^T rho`` (`MechanicalSystem`).
+InertiaCovectorFn: TypeAlias = Callable[..., Params]
 DampingFn: TypeAlias = Callable[[Vector, Vector, Params], Matrix]
 
 __all__ = [
@@ -41,5 +46,7 @@ __all__ = [
     "MassMatrixFn",
     "MassActionFn",
     "PotentialFn",
+    "InertiaCovectorFn",
+    "MassFormGradientFn",
     "DampingFn",
 ]

@@ -400,9 +400,10 @@ def test_prismatic_joint_mass_action():
 
 
 def test_recursive_closed_loop_equals_generic():
-    """The closed-loop right-hand side with the mass action (``recursive=True``) equals the
-    generic one that differentiates ``M(q)`` (``recursive=False``), and so does the
-    regressor (31)."""
+    """The closed-loop right-hand side with the mass action, the written-out kinetic
+    gradients and parameter covector (``recursive=True``) equals the generic one that
+    differentiates ``M(q)`` (``recursive=False``), and so do the regressor (31) and both
+    adaptive laws' inputs and estimate rates (PH and Slotine-Li)."""
     from phadapt._controllers._ph import regressor
     from phadapt._sim import initial_state
     from phadapt._sim._closed_loop import vector_field
@@ -418,6 +419,7 @@ def test_recursive_closed_loop_equals_generic():
     fast = load_robot(robot_path(spec["path"]), **common).system
     generic = load_robot(robot_path(spec["path"]), recursive=False, **common).system
     assert fast.mass_action is not None and generic.mass_action is None
+    assert fast.inertia_covector is not None and generic.inertia_covector is None
     k = fast.dof
     trajectory = phadapt.Sinusoid(
         amplitude=0.3 * np.ones(k), frequency=0.5 * np.ones(k), offset=np.zeros(k)
@@ -427,7 +429,22 @@ def test_recursive_closed_loop_equals_generic():
     )
     rng = np.random.default_rng(2)
     pair = (fast, generic)
-    loops = [phadapt.AdaptivePH(s, trajectory, gains) for s in pair]
+    for law in (phadapt.SlotineLi, phadapt.AdaptivePH):
+        loops = [law(s, trajectory, gains) for s in pair]
+        controls = [
+            jax.jit(lambda t, q, y, z, s=s, c=c: c.control(s, t, q, y, z))
+            for s, c in zip(pair, loops, strict=True)
+        ]
+        for _ in range(3):
+            q, y = (jnp.asarray(rng.normal(size=k)) for _ in range(2))
+            zhat, t = jnp.asarray(0.1 * rng.normal(size=10)), float(rng.uniform(0, 3))
+            (u_fast, z_fast), (u_generic, z_generic) = (c(t, q, y, zhat) for c in controls)
+            np.testing.assert_allclose(
+                u_fast, u_generic, rtol=0, atol=1e-12 * abs(u_generic).max()
+            )
+            np.testing.assert_allclose(
+                z_fast, z_generic, rtol=0, atol=1e-12 * abs(z_generic).max()
+            )
     x0 = initial_state(fast, loops[0], trajectory(0.0) + 0.01, None, None)
     fields = [
         jax.jit(lambda t, x, s=s, c=c: vector_field(t, x, (s, c)))
@@ -444,6 +461,155 @@ def test_recursive_closed_loop_equals_generic():
         q, y = x[:k], x[k : 2 * k]
         d_fast, d_generic = (r(t, q, y) for r in regressors)
         assert jnp.max(jnp.abs(d_fast - d_generic)) < 1e-12 * jnp.max(jnp.abs(d_generic))
+
+
+def test_written_out_derivatives_against_pinocchio_and_autodiff(robot):
+    """The chain's written-out derivatives: ``d/dq (x^T M y)`` against autodiff of
+    ``M(q)``; the parameter covector of ``x^T (M a + C(q, v) v + g)`` against Pinocchio's
+    joint-torque regressor contracted with ``x`` (body parameters), and the covector of
+    every kind of term against autodiff (``inertia_covector_autodiff``) in the named
+    parameters; the transpose of ``to_base`` against ``jax.linear_transpose``."""
+    from phadapt._robots import _kinematics as kin
+    from phadapt._systems import inertia_covector_autodiff
+
+    _, spec, model = robot
+    system, chain, k = model.system, model.chain, model.system.dof
+    _, loaded = _pin_models(spec)
+    data = loaded.createData()
+    params = system.params(system.real)
+    bodies = model.body_parameters(params)
+
+    @jax.jit
+    def form_gradients(q, x, y):
+        def form(r, a, b):
+            return a @ kin.mass_matrix(chain, r, bodies) @ b
+
+        return jax.grad(form)(q, x, y), jax.grad(form)(q, x, x)
+
+    @jax.jit
+    def christoffel_covector(q, x, v, a):
+        # x^T C(q, v) v = x^T M'[v] v - 1/2 v^T M'[x] v (Christoffel, as Pinocchio's rnea)
+        rates = ((x, v, v), (v, x, -0.5 * v))
+        return kin.inertia_covector(chain, q, products=((x, a),), rates=rates, gravity=x)
+
+    @jax.jit
+    def covectors(q, x, y, v, a, g):
+        products, rates = ((x, a),), ((x, v, y), (y, x, g))
+        given = system.inertia_covector(q, products, rates, g, params)
+        return given, inertia_covector_autodiff(system, q, products, rates, g, params)
+
+    @jax.jit
+    def transposes(q, c0):
+        rotations, positions = kin.body_poses(chain, q)
+        (transposed,) = jax.linear_transpose(
+            lambda b: kin.to_base(b, rotations, positions),
+            jax.ShapeDtypeStruct((k, 10), q.dtype),
+        )(c0)
+        return kin.from_base_covector(c0, rotations, positions), transposed
+
+    rng = np.random.default_rng(21)
+    for _ in range(3):
+        q, x, y, v, a, g = (jnp.asarray(rng.normal(size=k)) for _ in range(6))
+        distinct, equal = form_gradients(q, x, y)
+        for given, want in (
+            (system.mass_form_gradient(q, x, y, params), distinct),
+            (system.mass_form_gradient(q, x, x, params), equal),
+        ):
+            np.testing.assert_allclose(given, want, rtol=0, atol=1e-12 * np.abs(want).max())
+        qp = pin.integrate(loaded, pin.neutral(loaded), np.asarray(q))
+        regressor = pin.computeJointTorqueRegressor(
+            loaded, data, qp, np.asarray(v), np.asarray(a)
+        )
+        theirs = (np.asarray(x) @ regressor).reshape(k, 10)
+        ours = christoffel_covector(q, x, v, a)
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-10 * np.abs(theirs).max())
+        given, want = covectors(q, x, y, v, a, g)
+        scale = max(abs(float(w)) for w in want.values())
+        for name in system.parameter_names:
+            assert abs(float(given[name] - want[name])) < 1e-11 * scale, name
+        mine, transposed = transposes(q, jnp.asarray(rng.normal(size=(k, 10))))
+        np.testing.assert_allclose(mine, transposed, rtol=0, atol=1e-12)
+
+
+def test_bilinear_covector_is_the_inertia_form():
+    from phadapt._robots._kinematics import bilinear_covector, inertia_apply
+
+    rng = np.random.default_rng(5)
+    a, b = (jnp.asarray(rng.normal(size=(4, 6))) for _ in range(2))
+    pi = jnp.asarray(rng.normal(size=(4, 10)))
+    lhs = jnp.sum(bilinear_covector(a, b) * pi, -1)
+    np.testing.assert_allclose(lhs, jnp.sum(a * inertia_apply(pi, b), -1), rtol=1e-13)
+    np.testing.assert_allclose(bilinear_covector(a, b), bilinear_covector(b, a), rtol=1e-15)
+
+
+def test_written_out_derivatives_must_be_right():
+    """A wrong `mass_form_gradient` or `inertia_covector` is refused when the system is
+    built (checked against the system's own M and V)."""
+
+    def mass(q, p):
+        return p["m"] * jnp.diag(jnp.stack([2.0 + jnp.cos(q[1]), 1.0])) + 0.1 * jnp.eye(2)
+
+    def energy(q, p):
+        return p["m"] * 9.81 * jnp.sin(q[0])
+
+    def form_gradient(q, x, y, p):
+        return jnp.stack([0.0 * q[0], -p["m"] * jnp.sin(q[1]) * x[0] * y[0]])
+
+    def covector(q, products, rates, gravity, p):
+        del p
+        value = 0.0
+        for x, y in products:
+            value = value + x @ (jnp.diag(jnp.stack([2.0 + jnp.cos(q[1]), 1.0])) @ y)
+        for x, u, y in rates:
+            value = value + x[0] * y[0] * (-jnp.sin(q[1]) * u[1])
+        value = value + 9.81 * jnp.cos(q[0]) * gravity[0]
+        return {"m": value}
+
+    def build(**hooks):
+        return phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, potential=energy, **hooks)
+
+    system = build(mass_form_gradient=form_gradient, inertia_covector=covector)
+    theta = system.nominal
+    q, v = jnp.asarray([0.3, -0.7]), jnp.asarray([0.4, 1.1])
+    from phadapt._controllers._ph import regressor, regressor_transpose
+
+    trajectory = phadapt.Sinusoid(
+        amplitude=np.ones(2), frequency=np.ones(2), offset=np.zeros(2)
+    )
+    gains = phadapt.Gains.diagonal(kp=np.ones(2), kd=np.ones(2), ka=np.ones(1))
+    full = regressor(system, trajectory, gains, 0.4, q, v)
+    np.testing.assert_allclose(
+        regressor_transpose(system, trajectory, 0.4, q, v, v, theta), full.T @ v, rtol=1e-12
+    )
+    with pytest.raises(ValueError, match="mass_form_gradient"):
+        build(mass_form_gradient=lambda q, x, y, p: 2.0 * form_gradient(q, x, y, p))
+    with pytest.raises(ValueError, match="inertia_covector"):
+        build(inertia_covector=lambda *a: {"m": 1.01 * covector(*a)["m"]})
+
+
+def test_large_right_hand_sides_keep_the_stage_loop():
+    """`fast_solver` unrolls the stages of a small right-hand side, keeps diffrax's own
+    loop for one of more than `UNROLL_MAX_EQUATIONS` equations (the Panda's adaptive loop)."""
+    from phadapt._sim import UnrolledERK, fast_solver, initial_state
+    from phadapt._sim._closed_loop import vector_field
+    from phadapt._sim._solvers import UNROLL_MAX_EQUATIONS, _num_equations
+
+    case = phadapt.case("panda")
+    small = phadapt.case("planar_2r")
+    for c, unrolled in ((case, False), (small, True)):
+        law = phadapt.AdaptivePH(c.system, c.trajectory, c.gains)
+        x0 = initial_state(c.system, law, c.trajectory(0.0), None, None)
+        args = (c.system, law)
+        chosen = fast_solver(diffrax_tsit5(), vector_field, 0.0, x0, args)
+        assert isinstance(chosen, UnrolledERK) is unrolled
+        count = _num_equations(jax.make_jaxpr(vector_field)(0.0, x0, args).jaxpr)
+        assert (count <= UNROLL_MAX_EQUATIONS) is unrolled
+
+
+def diffrax_tsit5():
+    import diffrax
+
+    return diffrax.Tsit5()
 
 
 def test_mass_action_must_equal_the_mass_matrix():

@@ -4,7 +4,7 @@
 import jax
 
 from .._custom_types import ParamVector, Regressor, ScalarLike, Vector
-from .._systems import MechanicalSystem, matvec, quadratic
+from .._systems import MechanicalSystem, matvec, parameter_covector, quadratic
 from ._base import (
     AbstractAdaptiveLaw,
     AbstractNominalLaw,
@@ -81,8 +81,49 @@ def _mass_products(system: MechanicalSystem, params, q, u, a, w):
         return system.mass_action(q_, v, params)
 
     _, rate = jax.jvp(lambda q_: action(q_, w), (q,), (u,))
-    grad_kinetic = jax.grad(lambda q_: u @ action(q_, u))(q)
+    if system.mass_form_gradient is not None:
+        grad_kinetic = system.mass_form_gradient(q, u, u, params)
+    else:
+        grad_kinetic = jax.grad(lambda q_: u @ action(q_, u))(q)
     return action(q, a), rate, grad_kinetic
+
+
+def regressor_transpose(
+    system: MechanicalSystem,
+    trajectory: AbstractTrajectory,
+    t: ScalarLike,
+    q: Vector,
+    y: Vector,
+    v: Vector,
+    theta: ParamVector | None = None,
+) -> ParamVector:
+    """``Delta(q, y, t)^T v`` of eq. (31) as one gradient: under A.4, ``v^T u`` of (30)
+    is, in the parameters,
+
+        v^T M qd'' + 1/2 v^T M'[qd'] (qd' + y) - 1/2 qd'^T M'[v] qd' + v^T D qd' + v^T rho,
+
+    so ``Delta^T v`` is `parameter_covector` of those terms (``O(k)`` products where the
+    system has an `inertia_covector`, autodiff otherwise), no ``k x m`` matrix formed.
+
+    **Arguments:**
+
+    - `system`, `trajectory`, `t`, `q`, `y`: as `regressor`.
+    - `v`: the vector to contract with (``ybar`` in (34)).
+    - `theta`: where to take the gradient (default the nominal values; under A.4 it is
+      the same everywhere).
+
+    **Returns:** ``Delta^T v``, shape ``(m,)``.
+    """
+    _, qd1, qd2 = trajectory.derivatives(t)
+    return parameter_covector(
+        system,
+        system.nominal if theta is None else theta,
+        q,
+        products=((v, qd2),),
+        rates=((v, qd1, 0.5 * (qd1 + y)), (qd1, v, -0.5 * qd1)),
+        gravity=v,
+        damping=((v, y, qd1),),
+    )
 
 
 def regressor(
@@ -151,6 +192,15 @@ class AdaptivePH(AbstractAdaptiveLaw):
     """
 
     def control(self, system, t, q, y, zhat):
+        if system.inertia_covector is not None:
+            # Delta^T ybar written out by the system (the robots' chains): no reverse pass.
+            theta = system.nominal + zhat
+            u = tracking_input(system, theta, self.trajectory, self.gains, t, q, y)
+            ybar = y - self.trajectory.derivatives(t)[1]
+            covector = regressor_transpose(system, self.trajectory, t, q, y, ybar, theta)
+            tau = -matvec(self.gains.ka, covector)
+            return u, self.adapted_rate(system, tau, zhat, ybar)
+
         # Under A.4, u0 + Delta zhat equals the exact-model input (30) at the estimate
         # nominal + zhat, and Delta^T ybar is that input's VJP: one reverse pass gives
         # both, with no Jacobian formed.

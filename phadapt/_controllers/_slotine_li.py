@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from .._custom_types import Matrix, Regressor, Scalar, Vector
-from .._systems import inverse_dynamics, solve_spd
+from .._systems import inverse_dynamics, parameter_covector, solve_spd
 from ._base import AbstractAdaptiveLaw, parameter_jacobian
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
@@ -110,6 +110,24 @@ class SlotineLi(AbstractAdaptiveLaw):
     """
 
     def control(self, system, t, q, y, zhat):
+        if system.inertia_covector is not None:
+            # Y^T s written out by the system (the robots' chains), no reverse pass:
+            # s^T C(q, y) qr' = 1/2 (s^T M'[y] qr' + s^T M'[qr'] y - y^T M'[s] qr').
+            theta = system.nominal + zhat
+            y_theta = reference_torque(system, theta, self.trajectory, self.gains, t, q, y)
+            s, qr1, qr2 = reference_signals(self.trajectory, self.gains, t, q, y)
+            regressor_t_s = parameter_covector(
+                system,
+                theta,
+                q,
+                products=((s, qr2),),
+                rates=((s, y, 0.5 * qr1), (s, qr1, 0.5 * y), (y, s, -0.5 * qr1)),
+                gravity=s,
+                damping=((s, y, qr1),),
+            )
+            tau = -self.gains.ka @ regressor_t_s
+            return y_theta - self.gains.kd @ s, self.adapted_rate(system, tau, zhat, s)
+
         # Y theta_hat and Y^T s from one reverse pass (Y affine in theta under A.4).
         def torque(theta):
             return reference_torque(system, theta, self.trajectory, self.gains, t, q, y)

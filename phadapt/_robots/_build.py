@@ -22,7 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._systems import MechanicalSystem
-from ._kinematics import frame_pose, mass_action, mass_matrix, potential
+from ._kinematics import (
+    frame_pose,
+    inertia_covector,
+    mass_action,
+    mass_form_gradient,
+    mass_matrix,
+    potential,
+)
 from ._parameters import Friction, Payload, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain
 
@@ -110,8 +117,11 @@ def load_robot(
     - `gravity`: in the URDF root frame (m/s^2).
     - `recursive`: give the system the ``O(k)`` mass action ``M(q) v``
       (`MechanicalSystem.mass_action`, Featherstone Sec. 5.3), which the plant and the laws
-      differentiate instead of ``M`` (default); ``False`` leaves it out, so every product
-      goes through ``M(q)`` (the generic path, the same numbers to rounding: for checks).
+      differentiate instead of ``M``, the kinetic-energy gradients
+      (`MechanicalSystem.mass_form_gradient`) and the parameter covector
+      (`MechanicalSystem.inertia_covector`) the adaptive laws take ``Delta^T ybar`` from
+      (default); ``False`` leaves both out, so every product goes through ``M(q)`` and
+      autodiff (the generic path, the same numbers to rounding: for checks).
 
     **Returns:** a `RobotModel`: the `system`, the static `chain`, the payloads, forward
     kinematics and the build time.
@@ -146,12 +156,24 @@ def load_robot(
     def action(q, v, params):
         return mass_action(chain, q, v, body_parameters(params))
 
+    @jax.jit
+    def form_gradient(q, x, y, params):
+        return mass_form_gradient(chain, q, x, y, body_parameters(params))
+
+    @jax.jit
+    def covector(q, products, rates, gravity, params):
+        # body parameters are linear in params: pull the bodies' gradient back through them
+        _, pullback = jax.vjp(body_parameters, params)
+        return pullback(inertia_covector(chain, q, products, rates, gravity))[0]
+
     damping = jax.jit(_damping_fn(chain.dof, friction))
     system = MechanicalSystem(
         mass_matrix=mass,
         potential=energy,
         damping=damping,
         mass_action=action if recursive else None,
+        mass_form_gradient=form_gradient if recursive else None,
+        inertia_covector=covector if recursive else None,
         dof=chain.dof,
         uncertain=uncertain_pairs,
         constants=constants,

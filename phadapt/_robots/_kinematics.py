@@ -31,7 +31,22 @@ In the base frame a body inertia is its 10 parameters, so ``C_l`` is a cumulativ
 
 The derivatives the closed loop takes (``M'[u] v`` of the mass action, ``rho = dV/dq``)
 are written out as ``custom_jvp`` rules rather than left to autodiff through the
-kinematics; second and parameter derivatives are autodiff of those rules.
+kinematics; second derivatives are autodiff of those rules.
+
+The adaptive laws need one derivative in the parameters, ``Delta^T ybar`` of (34): the
+gradient in ``pi`` of a scalar built from ``x^T M y``, ``x^T M'[u] y`` and ``x^T rho``.
+Each is a sum over bodies of ``A_b^T I_b B_b`` for base-frame motions ``A_b, B_b``, and
+``A^T I(pi) B`` is linear in ``pi`` with an explicit gradient (`bilinear_covector`), so
+`inertia_covector` writes the whole gradient as ``O(k)`` products with no reverse pass:
+
+    x^T M y      = sum_b X_b^T I_b Y_b,                       X_b = sum_{i<=b} s_i x_i,
+    x^T M'[u] y  = sum_b G_b(u, x)^T I_b Y_b + G_b(u, y)^T I_b X_b,
+                   G_b(u, x) = sum_{i<=b} u_i X_i x s_i,
+    x^T rho      = sum_b X_b^T I_b a_g
+
+(the second from ``d s_i = U_i x s_i``, ``d I_b = U_b x* I_b - I_b U_b x`` as in
+`mass_action`; summing by parts over the chain leaves one motion cross product per
+joint).
 """
 
 import jax
@@ -46,24 +61,45 @@ from ._urdf import Chain, skew_matrix
 # `phadapt._systems.matvec`). Sums along the chain are unrolled adds (``k`` is static).
 
 
+def _add(terms):
+    """The sum of a list of arrays, as chained adds (``k`` or 3 terms: unrolled)."""
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
+def _sum_last(x):
+    """``x.sum(-1)`` as unrolled adds: a reduction of 3 to 7 numbers per member is its own
+    kernel under vmap (XLA:CPU hands it to YNNPACK), unrolled it fuses with its neighbours."""
+    return _add([x[..., i] for i in range(x.shape[-1])])
+
+
 def _mm(a, b):
     """``a @ b`` for (batches of) small matrices."""
-    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+    return _add([a[..., :, j, None] * b[..., None, j, :] for j in range(a.shape[-1])])
 
 
 def _mv(a, x):
     """``a @ x`` for (batches of) small matrices."""
-    return jnp.sum(a * x[..., None, :], axis=-1)
+    return _sum_last(a * x[..., None, :])
 
 
 def _cumsum(x):
-    """``sum_{j <= i} x_j`` along the chain (axis 0)."""
-    return jnp.cumsum(x, axis=0)
+    """``sum_{j <= i} x_j`` along the chain (axis 0), unrolled (XLA:CPU's cumulative sum is
+    a reduce-window, its own kernel)."""
+    sums = [x[0]]
+    for j in range(1, x.shape[0]):
+        sums.append(sums[-1] + x[j])
+    return jnp.stack(sums)
 
 
 def _reverse_cumsum(x):
-    """``sum_{j >= i} x_j`` along the chain (axis 0)."""
-    return jnp.flip(jnp.cumsum(jnp.flip(x, 0), axis=0), 0)
+    """``sum_{j >= i} x_j`` along the chain (axis 0), unrolled."""
+    sums = [x[-1]]
+    for j in range(x.shape[0] - 2, -1, -1):
+        sums.append(sums[-1] + x[j])
+    return jnp.stack(sums[::-1])
 
 
 def body_poses(chain: Chain, q):
@@ -143,10 +179,10 @@ def to_base(bodies, rotations, positions):
     p = positions
     c = _mv(rotations, h)
     rotated = _mm(rotations, jax.vmap(rotational_inertia)(bodies))  # R I_o
-    trace = mass * jnp.sum(p * p, -1) + 2 * jnp.sum(p * c, -1)
+    trace = mass * _sum_last(p * p) + 2 * _sum_last(p * c)
     entries = []
     for i, j in ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2)):
-        value = jnp.sum(rotated[:, i] * rotations[:, j], -1)  # (R I_o R^T)_ij
+        value = _sum_last(rotated[:, i] * rotations[:, j])  # (R I_o R^T)_ij
         value = value - mass * p[:, i] * p[:, j] - c[:, i] * p[:, j] - p[:, i] * c[:, j]
         entries.append(value + trace if i == j else value)
     first = c + mass[:, None] * p
@@ -167,7 +203,7 @@ def mass_matrix(chain: Chain, q, bodies):
     `bodies` (A.4)."""
     axes, base = base_frame(chain, q, bodies)
     composite = inertia_apply(_reverse_cumsum(base), axes)  # F_j = C_j s_j
-    pairs = jnp.sum(axes[:, None, :] * composite[None, :, :], axis=-1)  # s_i^T C_j s_j
+    pairs = _sum_last(axes[:, None, :] * composite[None, :, :])  # s_i^T C_j s_j
     index = np.arange(chain.dof)
     return jnp.where(index[:, None] <= index[None, :], pairs, pairs.T)
 
@@ -187,7 +223,7 @@ def _force_cross(a, f):
 def _action(axes, base, v):
     velocities = _cumsum(axes * v[:, None])  # V_b
     momenta = inertia_apply(base, velocities)  # f_b = I_b V_b
-    return velocities, momenta, jnp.sum(axes * _reverse_cumsum(momenta), axis=1)
+    return velocities, momenta, _sum_last(axes * _reverse_cumsum(momenta))
 
 
 def mass_action(chain: Chain, q, v, bodies):
@@ -206,38 +242,168 @@ def mass_action(chain: Chain, q, v, bodies):
     return _mass_action_fn(chain)(q, v, bodies)
 
 
+def _zero(tangent) -> bool:
+    return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
+
+
 def _mass_action_fn(chain: Chain):
     @jax.custom_jvp
     def action(q, v, bodies):
         axes, base = base_frame(chain, q, bodies)
         return _action(axes, base, v)[2]
 
-    @action.defjvp
     def action_jvp(primals, tangents):
+        # Symbolic zeros: a tangent nobody asked for (``dv``, ``dbodies`` in the laws'
+        # ``M'[u] w``, ``dq`` in ``M dv``) costs nothing.
         q, v, bodies = primals
         dq, dv, dbodies = tangents
         rotations, positions = body_poses(chain, q)
         axes = motion_axes(chain, rotations, positions)
         base = to_base(bodies, rotations, positions)
         velocities, momenta, out = _action(axes, base, v)
-        # M dv + M(dbodies) v: the linear parts; then M'[dq] v.
-        d_velocities = _cumsum(axes * dv[:, None])
-        d_base = to_base(dbodies, rotations, positions)
-        d_momenta = inertia_apply(base, d_velocities) + inertia_apply(d_base, velocities)
-        moving = _cumsum(axes * dq[:, None])  # U_b
-        axis_rates = _motion_cross(moving, axes)  # d s_i
-        d_velocities = _cumsum(axis_rates * v[:, None])
-        d_momenta = (
-            d_momenta
-            + _force_cross(moving, momenta)
-            + inertia_apply(base, d_velocities - _motion_cross(moving, velocities))
-        )
-        tangent = jnp.sum(axis_rates * _reverse_cumsum(momenta), axis=1) + jnp.sum(
-            axes * _reverse_cumsum(d_momenta), axis=1
-        )
+        tangent = jnp.zeros_like(out)
+        d_momenta = jnp.zeros_like(momenta)
+        if not _zero(dv):  # M dv
+            d_momenta = d_momenta + inertia_apply(base, _cumsum(axes * dv[:, None]))
+        if not _zero(dbodies):  # M(dbodies) v
+            d_momenta = d_momenta + inertia_apply(
+                to_base(dbodies, rotations, positions), velocities
+            )
+        if not _zero(dq):  # M'[dq] v
+            moving = _cumsum(axes * dq[:, None])  # U_b
+            axis_rates = _motion_cross(moving, axes)  # d s_i
+            d_velocities = _cumsum(axis_rates * v[:, None])
+            d_momenta = (
+                d_momenta
+                + _force_cross(moving, momenta)
+                + inertia_apply(base, d_velocities - _motion_cross(moving, velocities))
+            )
+            tangent = tangent + _sum_last(axis_rates * _reverse_cumsum(momenta))
+        tangent = tangent + _sum_last(axes * _reverse_cumsum(d_momenta))
         return out, tangent
 
+    action.defjvp(action_jvp, symbolic_zeros=True)
     return action
+
+
+def mass_form_gradient(chain: Chain, q, x, y, bodies):
+    """``d/dq (x^T M(q) y)`` in ``O(k)``, the transpose of `mass_action`'s tangent written
+    out: joint ``i`` moves the bodies ``b >= i`` along ``s_i``, so (``d s_j = s_i x s_j``
+    for ``j > i``, ``d I_b = s_i x* I_b - I_b s_i x``, summed by parts)
+
+        d/dq_i (x^T M y) = (X_i x s_i)^T F^y_i + (Y_i x s_i)^T F^x_i,
+
+    with body velocities ``X_b = sum_{j<=b} s_j x_j`` and composite momenta
+    ``F^x_i = sum_{b>=i} I_b X_b`` (and the same for ``y``)."""
+    axes, base = base_frame(chain, q, bodies)
+    x_velocities, x_momenta, _ = _action(axes, base, x)
+    x_composite = _reverse_cumsum(x_momenta)
+    x_term = _motion_cross(x_velocities, axes)
+    if y is x:
+        return 2.0 * _sum_last(x_term * x_composite)
+    y_velocities, y_momenta, _ = _action(axes, base, y)
+    return _sum_last(x_term * _reverse_cumsum(y_momenta)) + _sum_last(
+        _motion_cross(y_velocities, axes) * x_composite
+    )
+
+
+def bilinear_covector(a, b):
+    """The gradient in ``pi`` (``(..., 10)``, base frame) of ``a^T I(pi) b`` for motions
+    `a`, `b` (``(..., 6)``), `inertia_apply`'s bilinear form: symmetric in `a` and `b`,
+    ``bilinear_covector(a, b) . pi = a . inertia_apply(pi, b)``."""
+    wa, va, wb, vb = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
+    mass = _sum_last(va * vb)[..., None]
+    first = jnp.cross(va, wb) - jnp.cross(wa, vb)
+    rotational = jnp.stack(
+        [
+            wa[..., 0] * wb[..., 0],
+            wa[..., 0] * wb[..., 1] + wa[..., 1] * wb[..., 0],
+            wa[..., 1] * wb[..., 1],
+            wa[..., 0] * wb[..., 2] + wa[..., 2] * wb[..., 0],
+            wa[..., 1] * wb[..., 2] + wa[..., 2] * wb[..., 1],
+            wa[..., 2] * wb[..., 2],
+        ],
+        axis=-1,
+    )
+    return jnp.concatenate([mass, first, rotational], axis=-1)
+
+
+def inertia_covector(chain: Chain, q, products=(), rates=(), gravity=None):
+    """The gradient in the ``(k, 10)`` body parameters (body frames, as `mass_matrix`
+    takes them) of
+
+        sum_{(x, y) in products} x^T M(q) y + sum_{(x, u, y) in rates} x^T M'[u] y
+            + gravity^T rho(q)
+
+    written out over the bodies (module docstring), ``O(k)`` per term: what
+    ``jax.grad`` of that scalar in `bodies` gives, without a reverse pass through the
+    recursions. ``M'[u]`` is the derivative of ``M(q)`` along ``u``; `gravity` may be
+    ``None`` (no potential term)."""
+    rotations, positions = body_poses(chain, q)
+    axes = motion_axes(chain, rotations, positions)
+    cache = {}
+
+    def velocities(v):  # X_b = sum_{i<=b} s_i x_i, once per distinct vector
+        if id(v) not in cache:
+            cache[id(v)] = (v, _cumsum(axes * v[:, None]))
+        return cache[id(v)][1]
+
+    def swept(u, v):  # G_b(u, v) = sum_{i<=b} u_i V_i x s_i
+        return _cumsum(_motion_cross(velocities(v), axes) * u[:, None])
+
+    covector = jnp.zeros((chain.dof, 10), q.dtype)
+    for x, y in products:
+        covector = covector + bilinear_covector(velocities(x), velocities(y))
+    for x, u, y in rates:
+        covector = (
+            covector
+            + bilinear_covector(swept(u, x), velocities(y))
+            + bilinear_covector(swept(u, y), velocities(x))
+        )
+    if gravity is not None:
+        lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+        covector = covector + bilinear_covector(velocities(gravity), lifted)
+    return from_base_covector(covector, rotations, positions)
+
+
+def from_base_covector(covector, rotations, positions):
+    """The transpose of `to_base`: a gradient in the base-frame parameters (``(k, 10)``)
+    as one in the body parameters. With ``W`` the symmetric matrix of the rotational
+    entries (``W_xy`` half the ``I_xy`` entry) and ``(R, p)`` the body pose,
+
+        m: k_m + k_h . p + tr(W) p.p - p^T W p,   h: R^T (k_h + 2 tr(W) p - 2 W p),
+        I_o: R^T W R  (off-diagonal entries doubled),
+
+    from ``<W, I_B>`` with ``I_B`` of `to_base` (``c = R h``)."""
+    k_m, k_h, k_i = covector[:, 0], covector[:, 1:4], covector[:, 4:]
+    xx, xy, yy, xz, yz, zz = (k_i[:, i] for i in range(6))
+    w = jnp.stack(
+        [
+            jnp.stack([xx, 0.5 * xy, 0.5 * xz], -1),
+            jnp.stack([0.5 * xy, yy, 0.5 * yz], -1),
+            jnp.stack([0.5 * xz, 0.5 * yz, zz], -1),
+        ],
+        -2,
+    )
+    p = positions
+    trace = (xx + yy + zz)[:, None]
+    wp = _mv(w, p)
+    transposed = jnp.swapaxes(rotations, -1, -2)
+    mass = k_m + _sum_last(k_h * p) + trace[:, 0] * _sum_last(p * p) - _sum_last(p * wp)
+    first = _mv(transposed, k_h + 2.0 * trace * p - 2.0 * wp)
+    body = _mm(_mm(transposed, w), rotations)
+    rotational = jnp.stack(
+        [
+            body[:, 0, 0],
+            2.0 * body[:, 0, 1],
+            body[:, 1, 1],
+            2.0 * body[:, 0, 2],
+            2.0 * body[:, 1, 2],
+            body[:, 2, 2],
+        ],
+        -1,
+    )
+    return jnp.concatenate([mass[:, None], first, rotational], -1)
 
 
 def potential(chain: Chain, q, bodies):
@@ -269,7 +435,7 @@ def _potential_fn(chain: Chain):
         axes = motion_axes(chain, rotations, positions)
         base = to_base(bodies, rotations, positions)
         lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
-        rho = jnp.sum(axes * inertia_apply(_reverse_cumsum(base), lifted), axis=1)
+        rho = _sum_last(axes * inertia_apply(_reverse_cumsum(base), lifted))
         value = _potential_value(chain, rotations, positions, bodies)
         return value, rho @ dq + _potential_value(chain, rotations, positions, dbodies)
 

@@ -87,10 +87,38 @@ class UnrolledERK(diffrax.AbstractAdaptiveSolver):
 #: Solvers whose steps `fast_solver` unrolls: FSAL ERKs with Tsit5's or Dopri5's layout.
 _UNROLLABLE = (diffrax.Tsit5, diffrax.Dopri5)
 
+#: Right-hand sides above this many jaxpr equations keep diffrax's own stage loop: there
+#: the loop's bookkeeping is small beside the right-hand side, and unrolling only puts
+#: one more copy of it per stage into the program (the 7-DoF Panda's adaptive loop, ~9500
+#: equations: the same solve time, its chunk compiled in 37 s instead of 53 s; the
+#: paper's 2R arm has ~450, ``chain:7`` ~1300, where unrolling pays; benchmarks/README.md).
+UNROLL_MAX_EQUATIONS = 4000
 
-def fast_solver(solver: diffrax.AbstractSolver) -> diffrax.AbstractSolver:
-    """`solver` wrapped in `UnrolledERK` if it is Tsit5 or Dopri5; others as they are."""
-    return UnrolledERK(solver) if type(solver) in _UNROLLABLE else solver
+
+def _num_equations(jaxpr) -> int:
+    """Equations of a jaxpr, counting those of the jaxprs it calls."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        total += 1
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", value)
+            if hasattr(inner, "eqns"):
+                total += _num_equations(inner)
+    return total
+
+
+def fast_solver(solver: diffrax.AbstractSolver, field=None, t0=None, y0=None, args=None):
+    """`solver` wrapped in `UnrolledERK` if it is Tsit5 or Dopri5; others as they are.
+
+    Given the right-hand side (`field`, with `t0`, `y0`, `args` to trace it at), one of
+    more than `UNROLL_MAX_EQUATIONS` equations keeps the solver's own stage loop."""
+    if type(solver) not in _UNROLLABLE:
+        return solver
+    if field is not None:
+        closed = jax.make_jaxpr(field)(t0, y0, args)
+        if _num_equations(closed.jaxpr) > UNROLL_MAX_EQUATIONS:
+            return solver
+    return UnrolledERK(solver)
 
 
 def integrate(field, y0, ts, args, options, stepsize_controller=None):
@@ -99,7 +127,7 @@ def integrate(field, y0, ts, args, options, stepsize_controller=None):
     Failures are returned in ``result``, never raised."""
     return diffrax.diffeqsolve(
         diffrax.ODETerm(field),
-        fast_solver(options.solver),
+        fast_solver(options.solver, field, ts[0], y0, args),
         t0=ts[0],
         t1=ts[-1],
         dt0=options.dt0,

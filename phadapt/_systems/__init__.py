@@ -9,7 +9,12 @@ from ._linalg import (
     smallest_eigenvalue as smallest_eigenvalue,
     solve_spd as solve_spd,
 )
-from ._mechanics import coriolis as coriolis, inverse_dynamics as inverse_dynamics
+from ._mechanics import (
+    coriolis as coriolis,
+    inertia_covector_autodiff as inertia_covector_autodiff,
+    inverse_dynamics as inverse_dynamics,
+    parameter_covector as parameter_covector,
+)
 from ._models import (
     GRAVITY as GRAVITY,
     PAPER_CONSTANTS as PAPER_CONSTANTS,

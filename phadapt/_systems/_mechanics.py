@@ -1,8 +1,9 @@
 """Terms of the Euler-Lagrange form of the mechanics, by autodiff of the user's M(q)."""
 
 import jax
+import jax.numpy as jnp
 
-from .._custom_types import ParamVector, Vector
+from .._custom_types import Params, ParamVector, Vector
 from ._system import MechanicalSystem
 
 
@@ -35,7 +36,10 @@ def coriolis(
 
         _, rate_v = jax.jvp(lambda q_: action(q_, v), (q,), (qdot,))
         _, rate_qdot = jax.jvp(lambda q_: action(q_, qdot), (q,), (v,))
-        grad_cross = jax.grad(lambda q_: qdot @ action(q_, v))(q)
+        if system.mass_form_gradient is not None:
+            grad_cross = system.mass_form_gradient(q, qdot, v, params)
+        else:
+            grad_cross = jax.grad(lambda q_: qdot @ action(q_, v))(q)
         return 0.5 * (rate_v + rate_qdot - grad_cross)
 
     def mass_of(q_):
@@ -75,3 +79,76 @@ def inverse_dynamics(system: MechanicalSystem, theta: ParamVector, q, qdot, qddo
         + system.damping(q, qdot, params) @ v
         + system.rho(q, theta)
     )
+
+
+def inertia_covector_autodiff(
+    system: MechanicalSystem, q: Vector, products, rates, gravity, params: Params
+) -> Params:
+    """What `MechanicalSystem.inertia_covector` must return, by autodiff of the user's
+    ``M`` and ``V`` (the reference it is checked against): the gradient in `params` of
+    ``sum x^T M(q) y + sum x^T M'[u] y + gravity^T rho(q)``."""
+
+    def scalar(params_):
+        def mass_of(q_):
+            return system.mass_matrix(q_, params_)
+
+        value = jnp.zeros((), q.dtype)
+        for x, y in products:
+            value = value + x @ mass_of(q) @ y
+        for x, u, y in rates:
+            value = value + x @ jax.jvp(mass_of, (q,), (u,))[1] @ y
+        if gravity is not None:
+            value = (
+                value + jax.jvp(lambda q_: system.potential(q_, params_), (q,), (gravity,))[1]
+            )
+        return value
+
+    return jax.grad(scalar)(params)
+
+
+def parameter_covector(
+    system: MechanicalSystem,
+    theta: ParamVector,
+    q: Vector,
+    *,
+    products=(),
+    rates=(),
+    gravity=None,
+    damping=(),
+) -> ParamVector:
+    """The gradient in the uncertain parameters ``theta`` of
+
+        sum_{(x, y) in products} x^T M(q) y + sum_{(x, u, y) in rates} x^T M'[u] y
+            + gravity^T rho(q) + sum_{(x, qdot, v) in damping} x^T D(q, qdot) v,
+
+    ``M'[u]`` the derivative of ``M(q)`` along ``u``. Under A.4 the inputs (30) and
+    Slotine-Li's reference torque are such sums contracted with a vector, so this is
+    ``Delta^T ybar`` of (34) without a reverse pass where the system has an
+    `inertia_covector` (the robots' chains); otherwise it is autodiff of ``M`` and ``V``
+    (`inertia_covector_autodiff`).
+
+    **Arguments:**
+
+    - `system`: the `MechanicalSystem`; `theta`: the parameter values (the gradient does
+      not depend on them under A.4); `q`: the configuration.
+    - `products`, `rates`, `gravity`, `damping`: the terms above (tuples of vectors).
+
+    **Returns:** the gradient, shape ``(m,)`` (columns of ``system.parameter_names``).
+    """
+    if not system.num_parameters:
+        return jnp.zeros((0,), q.dtype)
+    params = system.params(theta)
+    hook = system.inertia_covector
+    if hook is None:
+        covector = inertia_covector_autodiff(system, q, products, rates, gravity, params)
+    else:
+        covector = hook(q, tuple(products), tuple(rates), gravity, params)
+    total = jnp.stack([covector[n] for n in system.parameter_names]).astype(q.dtype)
+    if damping:
+
+        def friction(theta_):
+            params_ = system.params(theta_)
+            return sum(x @ system.damping(q, qdot, params_) @ v for x, qdot, v in damping)
+
+        total = total + jax.grad(friction)(theta)
+    return total

@@ -9,7 +9,9 @@ import numpy as np
 
 from .._custom_types import (
     DampingFn,
+    InertiaCovectorFn,
     MassActionFn,
+    MassFormGradientFn,
     MassMatrixFn,
     Matrix,
     Params,
@@ -62,6 +64,19 @@ class MechanicalSystem(eqx.Module):
       (`hamiltonian_gradient_q`, `tracking_input`, `coriolis`) differentiate it instead of
       ``M``, in ``O(k)`` rather than through a ``k x k`` matrix; omitted, they use
       `mass_matrix` (bit for bit as before).
+    - `mass_form_gradient`: ``(q, x, y, params) -> d/dq (x^T M(q) y)``, optional, written
+      out (the robots' chains: one motion cross product per joint). Where given, the
+      plant's ``dH/dq`` and the kinetic-energy gradients of (30) and `coriolis` come from
+      it rather than from a reverse pass through `mass_action` or `mass_matrix`; it is
+      checked against autodiff of `mass_matrix` when the system is built.
+    - `inertia_covector`: ``(q, products, rates, gravity, params) -> Params``, optional:
+      the gradient in ``params`` (a dict like ``params``) of the scalar
+      ``sum_{(x, y) in products} x^T M(q) y + sum_{(x, u, y) in rates} x^T M'[u] y +
+      gravity^T rho(q)`` (``gravity`` a vector or ``None``), written out rather than
+      autodiff's reverse pass. Where given, the adaptive laws take ``Delta^T ybar`` of
+      (34) (and Slotine-Li's ``Y^T s``) from it (`parameter_covector`); the robots'
+      chains write it as one product per body. Checked against autodiff at one
+      configuration when the system is built.
 
     ``params`` handed to the functions is a dict holding both the constants and the
     uncertain parameters (nominal, estimated or real, depending on who calls).
@@ -76,6 +91,8 @@ class MechanicalSystem(eqx.Module):
     potential: PotentialFn = eqx.field(static=True)
     damping: DampingFn = eqx.field(static=True)
     mass_action: MassActionFn | None = eqx.field(static=True)
+    mass_form_gradient: MassFormGradientFn | None = eqx.field(static=True)
+    inertia_covector: InertiaCovectorFn | None = eqx.field(static=True)
     dof: int = eqx.field(static=True)
     parameter_names: tuple[str, ...] = eqx.field(static=True)
     nominal: ParamVector
@@ -91,6 +108,8 @@ class MechanicalSystem(eqx.Module):
         potential: PotentialFn | None = None,
         damping: DampingFn | None = None,
         mass_action: MassActionFn | None = None,
+        mass_form_gradient: MassFormGradientFn | None = None,
+        inertia_covector: InertiaCovectorFn | None = None,
     ):
         if not callable(mass_matrix):
             raise ValueError("`mass_matrix` must be a function M(q, params) -> (k, k).")
@@ -112,6 +131,16 @@ class MechanicalSystem(eqx.Module):
         if mass_action is not None and not callable(mass_action):
             raise ValueError("`mass_action` must be a function (q, v, params) -> M(q) v.")
         self.mass_action = mass_action
+        if mass_form_gradient is not None and not callable(mass_form_gradient):
+            raise ValueError(
+                "`mass_form_gradient` must be a function (q, x, y, params) -> d/dq (x^T M y)."
+            )
+        self.mass_form_gradient = mass_form_gradient
+        if inertia_covector is not None and not callable(inertia_covector):
+            raise ValueError(
+                "`inertia_covector` must be a function (q, products, rates, gravity, params)."
+            )
+        self.inertia_covector = inertia_covector
         self.dof = dof
         self.parameter_names = tuple(uncertain)
         dtype = jnp.result_type(float)
@@ -176,6 +205,8 @@ class MechanicalSystem(eqx.Module):
         through the linear solve.
         """
         params = self.params(theta)
+        if self.mass_form_gradient is not None:  # written out, no reverse pass
+            return self.rho(q, theta) - 0.5 * self.mass_form_gradient(q, qdot, qdot, params)
 
         def kinetic_at_fixed_velocity(q_):
             if self.mass_action is not None:  # O(k), no k x k matrix to differentiate
@@ -267,3 +298,83 @@ def _validate(system: MechanicalSystem) -> None:
                 raise ValueError(
                     f"`potential` must return a scalar, got shape {potential.shape}."
                 )
+    if system.mass_form_gradient is not None:
+        _validate_form_gradient(system, qs[1], qdots)
+    if system.inertia_covector is not None and system.num_parameters:
+        _validate_covector(system, qs[1], qdots)
+
+
+#: Central-difference step (relative to ``1 + |q|``) of the checks of the written-out
+#: derivatives: they use the system's own compiled ``M`` and ``V`` (a wrong formula is off
+#: by O(1); the differences are good to ~1e-9).
+_DIFFERENCE_STEP = 1e-5
+_DIFFERENCE_RTOL = 1e-6
+
+
+def _central_difference(fn, q, direction):
+    h = _DIFFERENCE_STEP * (1.0 + float(jnp.max(jnp.abs(q))))
+    return (fn(q + h * direction) - fn(q - h * direction)) / (2.0 * h)
+
+
+def _check_close(given, expected, label: str, q) -> None:
+    given, expected = np.asarray(given, float), np.asarray(expected, float)
+    scale = float(np.max(np.abs(expected))) + 1e-12
+    if given.shape != expected.shape or not (
+        float(np.max(np.abs(given - expected))) <= _DIFFERENCE_RTOL * scale
+    ):
+        raise ValueError(f"{label}; it differs at q={np.asarray(q).round(3)}.")
+
+
+def _validate_form_gradient(system: MechanicalSystem, q, vectors) -> None:
+    """The system's `mass_form_gradient` against central differences of its own
+    `mass_matrix` at one configuration, for distinct and for equal vectors."""
+    params = system.params(system.real)
+    x, y = vectors[:2]
+    eye = np.eye(system.dof)
+    for a, b in ((x, y), (x, x)):
+
+        def form(q_, a=a, b=b):
+            return float(quadratic(a, system.mass_matrix(q_, params), b))
+
+        expected = [_central_difference(form, q, jnp.asarray(e)) for e in eye]
+        _check_close(
+            system.mass_form_gradient(q, a, b, params),
+            expected,
+            "`mass_form_gradient(q, x, y, params)` must equal d/dq (x^T M(q) y)",
+            q,
+        )
+
+
+def _validate_covector(system: MechanicalSystem, q, vectors) -> None:
+    """The system's `inertia_covector` against its own `mass_matrix` and `potential` at
+    one configuration, every kind of term at once: the scalar is affine in each uncertain
+    parameter, so a unit step in it gives its gradient exactly, and the ``M'`` and
+    ``rho`` terms are central differences in ``q``."""
+    x, y, u, w, g = vectors[:5]
+
+    def scalar(theta):
+        params = system.params(theta)
+
+        def form(q_, a, b):
+            return float(quadratic(a, system.mass_matrix(q_, params), b))
+
+        def energy(q_):
+            return float(system.potential(q_, params))
+
+        return (
+            form(q, x, y)
+            + _central_difference(lambda r: form(r, w, y), q, u)
+            + _central_difference(energy, q, g)
+        )
+
+    theta = system.real
+    base = scalar(theta)
+    expected = [scalar(theta.at[j].add(1.0)) - base for j in range(system.num_parameters)]
+    given = system.inertia_covector(q, ((x, y),), ((w, u, y),), g, system.params(theta))
+    _check_close(
+        [given[n] for n in system.parameter_names],
+        expected,
+        "`inertia_covector` must equal the gradient in params of "
+        "x^T M y + x^T M'[u] y + g^T rho (of `mass_matrix` and `potential`)",
+        q,
+    )
