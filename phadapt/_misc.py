@@ -3,6 +3,7 @@
 import collections
 import contextlib
 import functools
+import threading
 
 import jax
 
@@ -101,12 +102,26 @@ def checks_without_callbacks():
     if _user_chose_on_error() or not hasattr(errors, "branched_error_if_impl_jit"):
         yield
         return
-    before = errors.branched_error_if_impl_jit
-    errors.branched_error_if_impl_jit = _nan_mode_check()
+    # Counted, so that calls in several threads (the command line's comparison runs
+    # alongside its main Monte Carlo) all trace in "nan" mode and the last one out
+    # restores equinox's own function.
+    with _nan_mode_lock:
+        if not _nan_mode_users:
+            _nan_mode_saved.append(errors.branched_error_if_impl_jit)
+            errors.branched_error_if_impl_jit = _nan_mode_check()
+        _nan_mode_users.append(None)
     try:
         yield
     finally:
-        errors.branched_error_if_impl_jit = before
+        with _nan_mode_lock:
+            _nan_mode_users.pop()
+            if not _nan_mode_users:
+                errors.branched_error_if_impl_jit = _nan_mode_saved.pop()
+
+
+_nan_mode_lock = threading.Lock()
+_nan_mode_users: list = []
+_nan_mode_saved: list = []
 
 
 def host_checked_jit(fn):

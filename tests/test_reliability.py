@@ -418,3 +418,74 @@ def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
     fewer = ["--steps", "1", *COMMANDS["tune"][2:]]
     assert main(["tune", "--resume", str(out), *fewer]) == 1
     assert "at step 2 and this run asks for steps=1" in capsys.readouterr().err
+
+
+def test_nan_mode_checks_are_counted_across_threads():
+    """`checks_without_callbacks` entered in two threads at once: both trace in "nan"
+    mode until the last leaves, which restores equinox's own function."""
+    import threading
+
+    import equinox._errors as errors
+
+    from phadapt._misc import checks_without_callbacks
+
+    original = errors.branched_error_if_impl_jit
+    inside, release = threading.Barrier(2), threading.Event()
+    seen = []
+
+    def worker():
+        with checks_without_callbacks():
+            inside.wait()
+            release.wait()
+            seen.append(errors.branched_error_if_impl_jit is not original)
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    with checks_without_callbacks():
+        inside.wait()
+        release.set()
+        thread.join()  # the worker left first: still patched for this thread
+        seen.append(errors.branched_error_if_impl_jit is not original)
+    assert seen == [True, True] or os.environ.get("EQX_ON_ERROR")
+    assert errors.branched_error_if_impl_jit is original
+
+
+def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
+    """`stop_when`: a Monte Carlo in a thread whose event is set (here once its first
+    chunk is on the host) raises `Stopped` before its next chunk; the finished chunk is
+    checkpointed and a later run resumes from it, equal to an uninterrupted run."""
+    import threading
+
+    import phadapt._batch._engine as engine
+
+    system = phadapt.planar_2r()
+    law = phadapt.AdaptivePH(
+        system, phadapt.paper.paper_trajectory(), phadapt.paper.paper_gains()
+    )
+    kwargs = dict(t1=0.5, num_save=3, chunk=2, progress=False)
+    reference = phadapt.monte_carlo(system, law, 6, **kwargs)
+    event, outcome = threading.Event(), {}
+    host_part = engine._host_part
+
+    def first_then_stop(*args):
+        event.set()
+        return host_part(*args)
+
+    monkeypatch.setattr(engine, "_host_part", first_then_stop)
+
+    def run():
+        try:
+            with engine.stop_when(event):
+                phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, **kwargs)
+        except engine.Stopped as error:
+            outcome["error"] = error
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join()
+    monkeypatch.undo()
+    assert isinstance(outcome.get("error"), engine.Stopped)
+    saved = [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix == ".npz"]
+    assert len(saved) == 1
+    resumed = phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, **kwargs)
+    np.testing.assert_array_equal(resumed.ise, reference.ise)

@@ -6,6 +6,9 @@ sharded over a `Mesh` of `jax.devices()` with ``shard_map`` (across hosts after
 chunk is padded, so one shape compiles once.
 """
 
+import contextlib
+import threading
+
 import equinox as eqx
 import jax
 import numpy as np
@@ -122,6 +125,31 @@ def _host_part(out, count: int):
     return out
 
 
+class Stopped(Exception):
+    """A batch run in a thread was asked to stop (`stop_when`) between two chunks."""
+
+
+_thread_state = threading.local()
+
+
+@contextlib.contextmanager
+def stop_when(event: threading.Event):
+    """Within this context, this thread's `run_chunks` raise `Stopped` before dispatching
+    a chunk once `event` is set (the chunk in flight finishes, its checkpoint is written)."""
+    before = getattr(_thread_state, "stop", None)
+    _thread_state.stop = event
+    try:
+        yield
+    finally:
+        _thread_state.stop = before
+
+
+def _raise_if_stopped() -> None:
+    event = getattr(_thread_state, "stop", None)
+    if event is not None and event.is_set():
+        raise Stopped("stopped between chunks")
+
+
 def run_chunks(
     dynamic,
     static,
@@ -165,6 +193,7 @@ def run_chunks(
 
     with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
         for start in range(0, len(indices), chunk):
+            _raise_if_stopped()
             part = indices[start : start + chunk]
             if start in saved:
                 store(start, saved[start])

@@ -654,6 +654,30 @@ _RULES |= {name: _reduce for name in _REDUCTION_TO_BINARY}
 _RULES |= {name: _cumulative for name in _CUMULATIVE_TO_BINARY}
 
 
+def _check_per_member_primitives(jaxpr, lanes_in) -> list[bool]:
+    """Raise `NotLaneable` before unrolling anything if a primitive `lane_vmap` has no
+    rule for (a loop, a LAPACK call) reads a per-member value: which values depend on the
+    members is followed through the jaxpr (and the jaxprs it calls) without evaluating
+    it. Returns which outputs are per-member. (The walk would fail at the same equation,
+    after unrolling everything before it: seconds for a robot arm's right-hand side.)"""
+    per_member = {v for v, lane in zip(jaxpr.invars, lanes_in, strict=True) if lane}
+    for eqn in jaxpr.eqns:
+        reads = [not isinstance(v, jex.core.Literal) and v in per_member for v in eqn.invars]
+        if not any(reads):
+            continue
+        name = eqn.primitive.name
+        if name in _CALL_JAXPR_PARAM:
+            sub = eqn.params[_CALL_JAXPR_PARAM[name]]
+            sub = sub.jaxpr if isinstance(sub, jex.core.ClosedJaxpr) else sub
+            outs = _check_per_member_primitives(sub, reads)
+        elif name in _ELEMENTWISE or name in _RULES:
+            outs = [True] * len(eqn.outvars)
+        else:
+            raise NotLaneable(f"primitive `{name}` on per-member values")
+        per_member.update(v for v, lane in zip(eqn.outvars, outs, strict=True) if lane)
+    return [not isinstance(v, jex.core.Literal) and v in per_member for v in jaxpr.outvars]
+
+
 #: Above this many scalar operations per member, `lane_vmap` gives up (`NotLaneable`).
 #: Measured right-hand sides of the adaptive closed loop: planar_2r 163, chain:4 2890,
 #: chain:7 11769, a 2-joint Panda (URDF kinematics) 5136. Unrolled, that Panda chunk
@@ -702,6 +726,7 @@ def lane_vmap(
             return flat
 
         closed = jax.make_jaxpr(member)(*structs)
+        _check_per_member_primitives(closed.jaxpr, axes)
         lanes = _Lanes(n, max_scalar_ops)
         inputs = []
         for leaf, lane in zip(leaves, axes, strict=True):

@@ -156,6 +156,7 @@ def run(args) -> int:
         batching=args.batching,
         deployment=deployment,
     )
+    n_other = min(args.compare_n, args.n)
     check_size(system, args.n, args.num_save)
     folder = run_folder(args, "montecarlo")
     if folder.resumed_complete:
@@ -164,25 +165,38 @@ def run(args) -> int:
             "instead of --resume to run it again)."
         )
     out = folder.dir
-    result = monte_carlo(
-        system,
-        laws[main_law],
-        args.n,
-        trajectories=range(min(args.trajectories, args.n)),
-        checkpoint_dir=out / "chunks" / main_law,
-        **common,
-    )
-    result.save(out)
-    summary = summarize(result)
-    envelopes = {f"{main_law}": result}
-    if args.compare_n:
-        n_other = min(args.compare_n, args.n)
+    comparison = None
+    if n_other:
         print(
             f"also solving the {other_law} law on the first {n_other} members for the "
-            "envelope figure (--compare-n 0 skips it)"
+            "envelope figure, alongside (--compare-n 0 skips it)"
         )
-        chunks = out / "chunks" / other_law
-        other = monte_carlo(system, laws[other_law], n_other, checkpoint_dir=chunks, **common)
+        comparison = _Alongside(
+            monte_carlo,
+            system,
+            laws[other_law],
+            n_other,
+            checkpoint_dir=out / "chunks" / other_law,
+            **(common | dict(progress=False)),
+        )
+    try:
+        result = monte_carlo(
+            system,
+            laws[main_law],
+            args.n,
+            trajectories=range(min(args.trajectories, args.n)),
+            checkpoint_dir=out / "chunks" / main_law,
+            **common,
+        )
+        result.save(out)
+        other = None if comparison is None else comparison.result()
+    except BaseException:
+        if comparison is not None:
+            comparison.stop()  # nothing may write into the folder once this one ends
+        raise
+    summary = summarize(result)
+    envelopes = {f"{main_law}": result}
+    if other is not None:
         envelopes[f"{other_law} (first {other.n} members)"] = other
         summary["comparison"] = {
             k: v for k, v in summarize(other).items() if k != "failed_members"
@@ -209,6 +223,43 @@ def run(args) -> int:
         )
         return 1
     return 0
+
+
+class _Alongside:
+    """``fn(*args, **kwargs)`` in a thread, started now; `result` waits for it and
+    re-raises what it raised, `stop` makes it stop between two chunks and waits. The
+    comparison runs alongside the main Monte Carlo: its trace and compile (most of a
+    short run's time) overlap the main one's on the other core, and its chunks interleave
+    with the main run's on the devices. Its checkpoints are its own (written atomically),
+    and it has stopped before the command ends, however it ends."""
+
+    def __init__(self, fn, *args, **kwargs):
+        import threading
+
+        from .._batch._engine import stop_when
+
+        self._outcome = {}
+        self._stop = threading.Event()
+
+        def run():
+            try:
+                with stop_when(self._stop):
+                    self._outcome["value"] = fn(*args, **kwargs)
+            except BaseException as error:  # re-raised in the caller's thread
+                self._outcome["error"] = error
+
+        self._thread = threading.Thread(target=run, name="phadapt-comparison", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._outcome:
+            raise self._outcome["error"]
+        return self._outcome["value"]
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def check_size(system, n: int, num_save: int) -> None:
