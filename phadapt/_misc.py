@@ -106,22 +106,21 @@ def checks_without_callbacks():
     # alongside its main Monte Carlo) all trace in "nan" mode and the last one out
     # restores equinox's own function.
     with _nan_mode_lock:
-        if not _nan_mode_users:
-            _nan_mode_saved.append(errors.branched_error_if_impl_jit)
+        if not _nan_mode["users"]:
+            _nan_mode["saved"] = errors.branched_error_if_impl_jit
             errors.branched_error_if_impl_jit = _nan_mode_check()
-        _nan_mode_users.append(None)
+        _nan_mode["users"] += 1
     try:
         yield
     finally:
         with _nan_mode_lock:
-            _nan_mode_users.pop()
-            if not _nan_mode_users:
-                errors.branched_error_if_impl_jit = _nan_mode_saved.pop()
+            _nan_mode["users"] -= 1
+            if not _nan_mode["users"]:
+                errors.branched_error_if_impl_jit = _nan_mode["saved"]
 
 
 _nan_mode_lock = threading.Lock()
-_nan_mode_users: list = []
-_nan_mode_saved: list = []
+_nan_mode = {"users": 0, "saved": None}
 
 
 def host_checked_jit(fn):

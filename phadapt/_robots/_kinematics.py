@@ -297,14 +297,10 @@ def mass_form_gradient(chain: Chain, q, x, y, bodies):
     ``F^x_i = sum_{b>=i} I_b X_b`` (and the same for ``y``)."""
     axes, base = base_frame(chain, q, bodies)
     x_velocities, x_momenta, _ = _action(axes, base, x)
-    x_composite = _reverse_cumsum(x_momenta)
-    x_term = _motion_cross(x_velocities, axes)
-    if y is x:
-        return 2.0 * _sum_last(x_term * x_composite)
     y_velocities, y_momenta, _ = _action(axes, base, y)
-    return _sum_last(x_term * _reverse_cumsum(y_momenta)) + _sum_last(
-        _motion_cross(y_velocities, axes) * x_composite
-    )
+    return _sum_last(
+        _motion_cross(x_velocities, axes) * _reverse_cumsum(y_momenta)
+    ) + _sum_last(_motion_cross(y_velocities, axes) * _reverse_cumsum(x_momenta))
 
 
 def bilinear_covector(a, b):

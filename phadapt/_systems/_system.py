@@ -68,14 +68,15 @@ class MechanicalSystem(eqx.Module):
       out (the robots' chains: one motion cross product per joint). Where given, the
       plant's ``dH/dq`` and the kinetic-energy gradients of (30) and `coriolis` come from
       it rather than from a reverse pass through `mass_action` or `mass_matrix`; it is
-      checked against autodiff of `mass_matrix` when the system is built.
+      checked against central differences of `mass_matrix` when the system is built.
     - `inertia_covector`: ``(q, products, rates, gravity, params) -> Params``, optional:
       the gradient in ``params`` (a dict like ``params``) of the scalar
       ``sum_{(x, y) in products} x^T M(q) y + sum_{(x, u, y) in rates} x^T M'[u] y +
       gravity^T rho(q)`` (``gravity`` a vector or ``None``), written out rather than
       autodiff's reverse pass. Where given, the adaptive laws take ``Delta^T ybar`` of
       (34) (and Slotine-Li's ``Y^T s``) from it (`parameter_covector`); the robots'
-      chains write it as one product per body. Checked against autodiff at one
+      chains write it as one product per body. Checked against `mass_matrix` and
+      `potential` (unit steps in the parameters, central differences in ``q``) at one
       configuration when the system is built.
 
     ``params`` handed to the functions is a dict holding both the constants and the
