@@ -134,3 +134,31 @@ def test_failed_solve_reports_status(paper):
     assert int(sol.status) == phadapt.Status.MAX_STEPS_REACHED
     with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED"):
         phadapt.simulate(system, controller, options=options)
+
+
+@pytest.mark.parametrize("count", [2, 31, 32, 401])
+def test_observe_saved_traces_the_observation_once(count):
+    """The saved times are observed in whole groups (one traced, hence one compiled, copy
+    of the observation), every time exactly as alone, and `extra` in the padding."""
+    import jax
+    import jax.numpy as jnp
+
+    from phadapt._sim._closed_loop import observe_saved
+
+    traces = []
+
+    def observation(t, y):
+        traces.append(None)
+        return {"sum": t + jnp.sum(jnp.sin(y)), "y": 2.0 * y}
+
+    ts = jnp.linspace(0.0, 1.0, count)
+    ys = jnp.cos(jnp.arange(3.0 * count)).reshape(count, 3)
+    extra = (jnp.asarray(5.0), jnp.array([1.0, 2.0, 3.0]))
+    saved, at_extra = jax.jit(lambda a, b: observe_saved(observation, a, b, extra))(ts, ys)
+    assert len(traces) == 1
+    np.testing.assert_allclose(saved["sum"], ts + np.sum(np.sin(ys), axis=1), rtol=1e-15)
+    np.testing.assert_array_equal(saved["y"], 2.0 * ys)
+    np.testing.assert_allclose(at_extra["sum"], 5.0 + np.sum(np.sin([1.0, 2.0, 3.0])))
+    traces.clear()
+    alone = jax.jit(lambda a, b: observe_saved(observation, a, b))(ts, ys)
+    assert len(traces) == 1 and alone["y"].shape == (count, 3)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._controllers import AbstractController
-from .._custom_types import Array, Float, Int, Vector
+from .._custom_types import Array, Bool, Float, Int, Vector
 from .._misc import is_concrete
 from .._systems import MechanicalSystem, smallest_eigenvalue
 
@@ -149,6 +149,17 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
     direction ``(1, f(t, x))``; eq. (38) says it equals ``-dissipation`` (the
     controller's own certificate, `AbstractController.dissipation`).
     """
+    return _observe_and_rate(t, x, system, controller)[0]
+
+
+def observe_and_check(t, x, system, controller) -> tuple[Observation, Bool[Array, ""]]:
+    """`observe`, and whether the vector field at ``(t, x)`` is finite (from the same
+    evaluation: a solve checks its start with it, without another copy of the field)."""
+    obs, xdot = _observe_and_rate(t, x, system, controller)
+    return obs, jnp.all(jnp.isfinite(xdot))
+
+
+def _observe_and_rate(t, x, system, controller):
     layout = _layout(system, controller)
     xdot, u, qdot, zhat = _rates(t, x, system, controller)
     q = layout.split(x)[0]
@@ -161,7 +172,7 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
     )
     total_damping = system.damping_matrix(q, qdot, system.real) + controller.gains.kd
     sym = 0.5 * (total_damping + total_damping.T)
-    return Observation(
+    obs = Observation(
         qbar=qbar,
         ybar=ybar,
         u=u,
@@ -171,6 +182,34 @@ def observe(t, x, system: MechanicalSystem, controller: AbstractController) -> O
         dissipation=controller.dissipation(system, t, q, qdot),
         lambda_min=smallest_eigenvalue(sym),
     )
+    return obs, xdot
+
+
+def observe_saved(observation, ts, ys, extra=None):
+    """``observation(t, y)`` at every saved ``(ts[i], ys[i])``, in a loop over groups of
+    `OBSERVE_TIMES_PER_STEP` times (leaves time first).
+
+    The times are padded to a whole number of groups: ``lax.map``'s remainder would be
+    a second compiled copy of the observation (for a robot arm, seconds of compile).
+    `extra` ``(t, y)``, if given, is observed in the first padded slot and returned
+    apart: ``(observations, observation of extra)``.
+    """
+    count = ts.shape[0]
+    needed = count + (extra is not None)
+    group = min(OBSERVE_TIMES_PER_STEP, needed)
+    padded = -(-needed // group) * group
+    pad_t, pad_y = (ts[0], ys[0]) if extra is None else extra
+    pad_ts = jnp.broadcast_to(jnp.asarray(pad_t, ts.dtype), (padded - count,))
+    pad_ys = jnp.broadcast_to(pad_y, (padded - count, *ys.shape[1:])).astype(ys.dtype)
+    obs = jax.lax.map(
+        lambda ty: observation(*ty),
+        (jnp.concatenate([ts, pad_ts]), jnp.concatenate([ys, pad_ys])),
+        batch_size=group,
+    )
+    saved = jax.tree.map(lambda leaf: leaf[:count], obs)
+    if extra is None:
+        return saved
+    return saved, jax.tree.map(lambda leaf: leaf[count], obs)
 
 
 class ClosedLoopSolution(eqx.Module):

@@ -18,9 +18,9 @@ from .._controllers import AbstractController
 from .._custom_types import Array, Float, Scalar
 from .._systems import MechanicalSystem
 from ._closed_loop import (
-    OBSERVE_TIMES_PER_STEP,
     ClosedLoopSolution,
     observe,
+    observe_saved,
     solution_from_states,
     vector_field,
 )
@@ -146,5 +146,5 @@ def _batch_observations(system, controller, ts, ys, thetas):
         t = jnp.broadcast_to(t, (num_members,))
         return _lane_observation(t, y, thetas, system, controller)
 
-    obs = jax.lax.map(at_time, (ts, ys), batch_size=OBSERVE_TIMES_PER_STEP)
+    obs = observe_saved(lambda t, y: at_time((t, y)), ts, ys)
     return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0), obs)

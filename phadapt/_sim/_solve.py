@@ -10,11 +10,11 @@ from .._custom_types import Array, Float, ScalarLike
 from .._misc import host_checked_jit, is_concrete, warn_if_float32
 from .._systems import MechanicalSystem
 from ._closed_loop import (
-    OBSERVE_TIMES_PER_STEP,
     ClosedLoopSolution,
     Status,
     initial_state,
-    observe,
+    observe_and_check,
+    observe_saved,
     solution_from_states,
     vector_field,
 )
@@ -47,13 +47,13 @@ def solve(
 
     **Returns:** a `ClosedLoopSolution`.
     """
-    return _solve(system, controller, x0, ts, options, vector_field, observe)
+    return _solve(system, controller, x0, ts, options, vector_field, observe_and_check)
 
 
 #: The right-hand side and the observation evaluated on batch-last lanes when vmapped
 #: over members (`phadapt._sim._lanes.lane_batched`).
 _lane_vector_field = lane_batched(vector_field)
-_lane_observe = lane_batched(observe)
+_lane_observe = lane_batched(observe_and_check)
 
 
 def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> ClosedLoopSolution:
@@ -71,20 +71,16 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
 
 def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
     sol = integrate(field, x0, ts, (system, controller), options)
-    # A loop over groups of saved times: under vmap over members each group is observed
-    # for all members at once, and its intermediates stay member-wide vectors.
-    obs = jax.lax.map(
-        lambda tx: observation(*tx, system, controller),
-        (ts, sol.ys),
-        batch_size=OBSERVE_TIMES_PER_STEP,
+    # A NaN or inf rate at the start makes diffrax reject every step and report
+    # max_steps_reached after 0 steps; name the real cause. The start is observed in
+    # the padding of the saved times' last group, with no extra copy of the field.
+    (obs, _), (_, rate0_finite) = observe_saved(
+        lambda t, x: observation(t, x, system, controller), ts, sol.ys, (ts[0], x0)
     )
     out = solution_from_states(
         system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
     )
-    # A NaN or inf rate at the start makes diffrax reject every step and report
-    # max_steps_reached after 0 steps; name the real cause.
-    rate0 = field(ts[0], x0, (system, controller))
-    start_finite = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(rate0))
+    start_finite = jnp.all(jnp.isfinite(x0)) & rate0_finite
     status = jnp.where(start_finite, out.status, Status.NON_FINITE).astype(out.status.dtype)
     return eqx.tree_at(lambda s: s.status, out, status)
 
