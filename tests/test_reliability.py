@@ -489,3 +489,43 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
     assert len(saved) == 1
     resumed = phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, **kwargs)
     np.testing.assert_array_equal(resumed.ise, reference.ise)
+
+
+def test_the_comparison_starts_once_the_main_run_has_traced():
+    """`signal_traced` sets its event while the main thread traces its first chunk (not
+    before the trace, and not only when the run ends); `_Alongside` starts its work only
+    then, and a comparison stopped before it started returns at once, never running."""
+    import threading
+
+    import phadapt._batch._engine as engine
+    from phadapt.cli._montecarlo import _Alongside
+
+    system = phadapt.planar_2r()
+    law = phadapt.AdaptivePH(
+        system, phadapt.paper.paper_trajectory(), phadapt.paper.paper_gains()
+    )
+    event, seen = threading.Event(), []
+    original = engine._chunk
+
+    def chunk(*args, **kwargs):
+        seen.append(("tracing", event.is_set()))
+        out = original(*args, **kwargs)
+        seen.append(("traced", event.is_set()))
+        return out
+
+    started = []
+    alongside = _Alongside(event, lambda: started.append(len(seen)) or "done")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(engine, "_chunk_jit", engine.host_checked_jit(chunk))
+        with engine.signal_traced(event):
+            phadapt.monte_carlo(system, law, 2, t1=0.2, num_save=3, progress=False)
+            assert event.is_set()
+    assert seen == [("tracing", False), ("traced", True)]
+    assert alongside.result() == "done" and started == [2]
+
+    never = []
+    stopped = _Alongside(threading.Event(), lambda: never.append(1))
+    stopped.stop()
+    with pytest.raises(engine.Stopped):
+        stopped.result()
+    assert never == []

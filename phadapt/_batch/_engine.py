@@ -85,7 +85,11 @@ def _chunk(dynamic, static, indices, mesh, full, batching="per-member"):
         out_specs=PartitionSpec(_AXIS),
         check_vma=False,
     )
-    return sharded(dynamic, indices)
+    out = sharded(dynamic, indices)
+    traced = getattr(_thread_state, "traced", None)
+    if traced is not None:  # this runs while tracing: the chunk's trace is done
+        traced.set()
+    return out
 
 
 # One compiled entry point per chunk shape; trace counting lets the tests prove it.
@@ -142,6 +146,20 @@ def stop_when(event: threading.Event):
         yield
     finally:
         _thread_state.stop = before
+
+
+@contextlib.contextmanager
+def signal_traced(event: threading.Event):
+    """Within this context, `event` is set as soon as this thread has traced a chunk,
+    and in any case when the context ends (tracing holds the GIL: another thread that
+    waits for `event` does not slow this trace down)."""
+    before = getattr(_thread_state, "traced", None)
+    _thread_state.traced = event
+    try:
+        yield
+    finally:
+        _thread_state.traced = before
+        event.set()
 
 
 def _raise_if_stopped() -> None:

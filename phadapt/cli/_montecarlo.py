@@ -1,6 +1,8 @@
 """``phadapt montecarlo``: a batch over initial errors and real parameters (the paper's 2R
 case by default, any ``--system``)."""
 
+import threading
+
 from ._args import (
     add_deployment_arguments,
     add_device_argument,
@@ -136,6 +138,7 @@ def run(args) -> int:
     import sys
 
     from .. import monte_carlo, summarize
+    from .._batch._engine import signal_traced
     from .._io import write_json
     from ..plot import plot_envelope, plot_final_estimates, plot_settling_histogram, save
 
@@ -166,12 +169,14 @@ def run(args) -> int:
         )
     out = folder.dir
     comparison = None
+    main_traced = threading.Event()
     if n_other:
         print(
             f"also solving the {other_law} law on the first {n_other} members for the "
             "envelope figure, alongside (--compare-n 0 skips it)"
         )
         comparison = _Alongside(
+            main_traced,
             monte_carlo,
             system,
             laws[other_law],
@@ -180,14 +185,15 @@ def run(args) -> int:
             **(common | dict(progress=False)),
         )
     try:
-        result = monte_carlo(
-            system,
-            laws[main_law],
-            args.n,
-            trajectories=range(min(args.trajectories, args.n)),
-            checkpoint_dir=out / "chunks" / main_law,
-            **common,
-        )
+        with signal_traced(main_traced):
+            result = monte_carlo(
+                system,
+                laws[main_law],
+                args.n,
+                trajectories=range(min(args.trajectories, args.n)),
+                checkpoint_dir=out / "chunks" / main_law,
+                **common,
+            )
         result.save(out)
         other = None if comparison is None else comparison.result()
     except BaseException:
@@ -226,23 +232,26 @@ def run(args) -> int:
 
 
 class _Alongside:
-    """``fn(*args, **kwargs)`` in a thread, started now; `result` waits for it and
-    re-raises what it raised, `stop` makes it stop between two chunks and waits. The
-    comparison runs alongside the main Monte Carlo: its trace and compile (most of a
-    short run's time) overlap the main one's on the other core, and its chunks interleave
-    with the main run's on the devices. Its checkpoints are its own (written atomically),
-    and it has stopped before the command ends, however it ends."""
+    """``fn(*args, **kwargs)`` in a thread that starts once `after` is set; `result`
+    waits for it and re-raises what it raised, `stop` makes it stop between two chunks
+    and waits. The comparison runs alongside the main Monte Carlo: it starts once the
+    main one has traced (two traces at once share the GIL and both finish late), then
+    its trace and compile overlap the main one's compile, and its chunks interleave with
+    the main run's on the devices. Its checkpoints are its own (written atomically), and
+    it has stopped before the command ends, however it ends."""
 
-    def __init__(self, fn, *args, **kwargs):
-        import threading
-
-        from .._batch._engine import stop_when
+    def __init__(self, after: threading.Event, fn, *args, **kwargs):
+        from .._batch._engine import Stopped, stop_when
 
         self._outcome = {}
         self._stop = threading.Event()
+        self._after = after
 
         def run():
             try:
+                after.wait()
+                if self._stop.is_set():
+                    raise Stopped("stopped before it started")
                 with stop_when(self._stop):
                     self._outcome["value"] = fn(*args, **kwargs)
             except BaseException as error:  # re-raised in the caller's thread
@@ -259,6 +268,7 @@ class _Alongside:
 
     def stop(self) -> None:
         self._stop.set()
+        self._after.set()  # a thread still waiting to start wakes, sees the stop, returns
         self._thread.join()
 
 
