@@ -137,15 +137,19 @@ _thread_state = threading.local()
 
 
 @contextlib.contextmanager
-def stop_when(event: threading.Event):
-    """Within this context, this thread's `run_chunks` raise `Stopped` before dispatching
-    a chunk once `event` is set (the chunk in flight finishes, its checkpoint is written)."""
-    before = getattr(_thread_state, "stop", None)
-    _thread_state.stop = event
+def _thread_setting(name: str, event: threading.Event):
+    before = getattr(_thread_state, name, None)
+    setattr(_thread_state, name, event)
     try:
         yield
     finally:
-        _thread_state.stop = before
+        setattr(_thread_state, name, before)
+
+
+def stop_when(event: threading.Event):
+    """Within this context, this thread's `run_chunks` raise `Stopped` before dispatching
+    a chunk once `event` is set (the chunk in flight finishes, its checkpoint is written)."""
+    return _thread_setting("stop", event)
 
 
 @contextlib.contextmanager
@@ -153,12 +157,10 @@ def signal_traced(event: threading.Event):
     """Within this context, `event` is set as soon as this thread has traced a chunk,
     and in any case when the context ends (tracing holds the GIL: another thread that
     waits for `event` does not slow this trace down)."""
-    before = getattr(_thread_state, "traced", None)
-    _thread_state.traced = event
     try:
-        yield
+        with _thread_setting("traced", event):
+            yield
     finally:
-        _thread_state.traced = before
         event.set()
 
 
