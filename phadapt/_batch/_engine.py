@@ -209,6 +209,8 @@ def run_chunks(
         if on_chunk is not None:
             on_chunk(start, part)
         store(start, part)
+        if bar.postfix:
+            bar.set_postfix_str("", refresh=False)
         bar.update(count)
 
     with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
@@ -220,6 +222,10 @@ def run_chunks(
                 bar.update(len(part))
                 continue
             batch = _global_indices(_padded(part, chunk), mesh)
+            if pending is None:
+                # The first call traces and compiles (seconds to minutes, for a robot arm):
+                # say so rather than sit at 0 %.
+                bar.set_postfix_str("tracing and compiling")
             out = _chunk_jit(dynamic, static, batch, mesh, full, batching)
             if pending is not None:
                 finish(*pending)
