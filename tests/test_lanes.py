@@ -170,23 +170,6 @@ def test_unsupported_functions_raise_and_fall_back_to_vmap(fn):
     )
 
 
-def test_the_fallback_vmaps_the_trace_it_has():
-    """Where `lane_vmap` gives up after tracing, the fallback vmaps that jaxpr: the
-    function is traced once, not twice (for a robot arm a trace takes seconds), and
-    the result is vmap's, bit for bit; shared arguments stay shared."""
-    calls = []
-
-    def fn(x, scale):
-        calls.append(None)
-        return {"solved": jnp.linalg.solve(jnp.eye(5) * 2.0 + jnp.outer(x, x), x) * scale}
-
-    xs = jnp.asarray(RNG.normal(size=(5, N)))
-    out = jax.jit(lambda a: lane_vmap_or_vmap(fn, (-1, None))(a, 3.0))(xs)
-    assert len(calls) == 1
-    expected = jax.jit(lambda a: jax.vmap(fn, in_axes=(-1, None), out_axes=-1)(a, 3.0))(xs)
-    np.testing.assert_array_equal(out["solved"], expected["solved"])
-
-
 def test_a_non_finite_member_stays_in_its_own_lane():
     system = phadapt.planar_2r()
     controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())

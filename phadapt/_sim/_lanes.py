@@ -29,7 +29,6 @@ whose element count makes unrolling unreasonable (`max_scalar_ops`).
 
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -727,24 +726,18 @@ def lane_vmap(
             return flat
 
         closed = jax.make_jaxpr(member)(*structs)
-        try:
-            _check_per_member_primitives(closed.jaxpr, axes)
-            lanes = _Lanes(n, max_scalar_ops)
-            inputs = []
-            for leaf, lane in zip(leaves, axes, strict=True):
-                if lane:
-                    rows = jnp.reshape(leaf, (-1, n))
-                    shape = leaf.shape[:-1]
-                    inputs.append(_object_array(shape, [rows[i] for i in range(rows.shape[0])]))
-                else:
-                    inputs.append(lanes.from_constant(leaf))
-            consts = [lanes.from_constant(c) for c in closed.consts]
-            outs = lanes.jaxpr(closed.jaxpr, consts, inputs)
-        except NotLaneable as error:
-            # The function is traced already: `lane_vmap_or_vmap` vmaps this trace
-            # instead of tracing it again (seconds for a robot arm's right-hand side).
-            error.traced = _Traced(closed, out_tree[0], leaves, axes)
-            raise
+        _check_per_member_primitives(closed.jaxpr, axes)
+        lanes = _Lanes(n, max_scalar_ops)
+        inputs = []
+        for leaf, lane in zip(leaves, axes, strict=True):
+            if lane:
+                rows = jnp.reshape(leaf, (-1, n))
+                shape = leaf.shape[:-1]
+                inputs.append(_object_array(shape, [rows[i] for i in range(rows.shape[0])]))
+            else:
+                inputs.append(lanes.from_constant(leaf))
+        consts = [lanes.from_constant(c) for c in closed.consts]
+        outs = lanes.jaxpr(closed.jaxpr, consts, inputs)
         results = []
         for value, var in zip(outs, closed.jaxpr.outvars, strict=True):
             dtype = var.aval.dtype
@@ -756,35 +749,16 @@ def lane_vmap(
     return batched
 
 
-class _Traced(NamedTuple):
-    """What `lane_vmap` traced before it gave up: the member's jaxpr, its output
-    structure, and the flat arguments with whether each is batched (last axis)."""
-
-    closed: jex.core.ClosedJaxpr
-    out_tree: jax.tree_util.PyTreeDef
-    leaves: list
-    lanes: list[bool]
-
-    def vmap(self):
-        """``jax.vmap`` of the traced jaxpr (as `fn` itself would be), batch last."""
-        fn = jex.core.jaxpr_as_fun(self.closed)
-        axes = tuple(-1 if lane else None for lane in self.lanes)
-        flat = jax.vmap(fn, in_axes=axes, out_axes=-1)(*self.leaves)
-        return jax.tree.unflatten(self.out_tree, flat)
-
-
 def lane_vmap_or_vmap(fn: Callable, in_axes: Sequence[int | None]) -> Callable:
-    """`lane_vmap` where it applies, else ``jax.vmap(fn, in_axes, out_axes=-1)`` (of the
-    jaxpr `lane_vmap` traced, where it got that far)."""
+    """`lane_vmap` where it applies, else ``jax.vmap(fn, in_axes, out_axes=-1)``."""
     lanes = lane_vmap(fn, in_axes)
     fallback = jax.vmap(fn, in_axes=tuple(in_axes), out_axes=-1)
 
     def batched(*args):
         try:
             return lanes(*args)
-        except NotLaneable as error:
-            traced = getattr(error, "traced", None)
-            return fallback(*args) if traced is None else traced.vmap()
+        except NotLaneable:
+            return fallback(*args)
 
     return batched
 
