@@ -10,7 +10,7 @@ RK45 at rtol 1e-6, atol 1e-8). Rows:
 - scipy ``solve_ivp`` + Pinocchio (`scipy_pinocchio.PinocchioLoop`) per trajectory, on the
   first `scipy_members` of the same members, and its agreement with phadapt at ``t1``;
 - one right-hand side per member (phadapt, ``jit(vmap)`` at N) against Pinocchio's C++
-  ``crba + rnea`` at one configuration.
+  ``crba + rnea`` at one configuration (the minimum of five interleaved rounds each).
 """
 
 import time
@@ -66,12 +66,17 @@ def bench_panda(n=256, t1=40.0, scipy_members=2, save_hz=1000.0):
     )
     field = jax.jit(jax.vmap(lambda x: vector_field(0.3, x, (system, controller))))
     jax.block_until_ready(field(xs))
-    start, repeats = time.perf_counter(), 20
-    for _ in range(repeats):
-        out = field(xs)
-    jax.block_until_ready(out)
-    rhs_us = (time.perf_counter() - start) / repeats / n * 1e6
-    pin_us = scipy_pinocchio.rnea_crba_time() * 1e6
+    # Interleaved rounds, the minimum of each side: both are short and the machine is
+    # shared, so one pass of either moves by up to ~1.5x.
+    rhs_rounds, pin_rounds = [], []
+    for _ in range(5):
+        start, repeats = time.perf_counter(), 20
+        for _ in range(repeats):
+            out = field(xs)
+        jax.block_until_ready(out)
+        rhs_rounds.append((time.perf_counter() - start) / repeats / n * 1e6)
+        pin_rounds.append(scipy_pinocchio.rnea_crba_time() * 1e6)
+    rhs_us, pin_us = min(rhs_rounds), min(pin_rounds)
     scipy_s = float(np.mean(scipy_times))
     steady = walls[1] / n
     return {

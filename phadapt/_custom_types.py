@@ -28,6 +28,7 @@ MassFormGradientFn: TypeAlias = Callable[[Vector, Vector, Vector, Params], Vecto
 #: ``(q, products, rates, gravity, params) -> Params``: the gradient in ``params`` of
 #: ``sum x^T M y + sum x^T M'[u] y + gravity^T rho`` (`MechanicalSystem`).
 InertiaCovectorFn: TypeAlias = Callable[..., Params]
+InertialTorqueFn: TypeAlias = Callable[[Vector, Vector, Vector, Vector, Params], Vector]
 DampingFn: TypeAlias = Callable[[Vector, Vector, Params], Matrix]
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "MassActionFn",
     "PotentialFn",
     "InertiaCovectorFn",
+    "InertialTorqueFn",
     "MassFormGradientFn",
     "DampingFn",
 ]

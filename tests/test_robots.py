@@ -157,6 +157,43 @@ def test_against_pinocchio(robot):
     assert max(errors.values()) < TOL, errors
 
 
+def _pin_mass(model, q):
+    qp = pin.integrate(model, pin.neutral(model), q)
+    mass = pin.crba(model, model.createData(), qp)
+    return np.triu(mass) + np.triu(mass, 1).T
+
+
+def test_inertial_torque_against_pinocchio(robot):
+    """The one-recursion model terms of (30), ``M a + M'[u] w - 1/2 d/dq (u^T M u) + rho``:
+    at ``w = u`` they are the inverse dynamics ``M a + C(q, u) u + g``, Pinocchio's
+    ``rnea(q, u, a)``; for another ``w`` they gain ``M'[u] (w - u)``, against central
+    differences of Pinocchio's ``crba`` along ``u``. With and without the payload."""
+    _, spec, model = robot
+    bare, loaded = _pin_models(spec)
+    system = model.system
+    k = system.dof
+    assert system.inertial_torque is not None
+    torque = jax.jit(system.inertial_torque)
+    rng = np.random.default_rng(31)
+    h = 1e-6
+    for theta, reference in ((system.nominal, bare), (system.real, loaded)):
+        data = reference.createData()
+        params = system.params(theta)
+        for _ in range(10):
+            q, u, a, w = rng.uniform(-np.pi, np.pi, k), *rng.normal(size=(3, k))
+            qp = pin.integrate(reference, pin.neutral(reference), q)
+            tau = pin.rnea(reference, data, qp, u, a).copy()
+            ours = np.asarray(torque(*map(jnp.asarray, (q, a, u, u)), params))
+            np.testing.assert_allclose(ours, tau, rtol=0, atol=1e-10 * np.abs(tau).max())
+
+            rate = (_pin_mass(reference, q + h * u) - _pin_mass(reference, q - h * u)) / (2 * h)
+            expected = tau + rate @ (w - u)
+            ours = np.asarray(torque(*map(jnp.asarray, (q, a, u, w)), params))
+            np.testing.assert_allclose(
+                ours, expected, rtol=0, atol=1e-7 * np.abs(expected).max()
+            )
+
+
 def test_inertial_parameter_order(robot):
     """Body parameters (links merged, payload added) are Pinocchio's body inertias, in
     ``toDynamicParameters()`` order."""
@@ -420,6 +457,7 @@ def test_recursive_closed_loop_equals_generic():
     generic = load_robot(robot_path(spec["path"]), recursive=False, **common).system
     assert fast.mass_action is not None and generic.mass_action is None
     assert fast.inertia_covector is not None and generic.inertia_covector is None
+    assert fast.inertial_torque is not None and generic.inertial_torque is None
     k = fast.dof
     trajectory = phadapt.Sinusoid(
         amplitude=0.3 * np.ones(k), frequency=0.5 * np.ones(k), offset=np.zeros(k)
@@ -543,8 +581,9 @@ def test_bilinear_covector_is_the_inertia_form():
 
 
 def test_written_out_derivatives_must_be_right():
-    """A wrong `mass_form_gradient` or `inertia_covector` is refused when the system is
-    built (checked against the system's own M and V)."""
+    """A wrong `mass_form_gradient`, `inertia_covector` or `inertial_torque` is refused
+    when the system is built (checked against the system's own M and V); a right
+    `inertial_torque` gives the law's input of the generic path."""
 
     def mass(q, p):
         return p["m"] * jnp.diag(jnp.stack([2.0 + jnp.cos(q[1]), 1.0])) + 0.1 * jnp.eye(2)
@@ -585,6 +624,21 @@ def test_written_out_derivatives_must_be_right():
         build(mass_form_gradient=lambda q, x, y, p: 2.0 * form_gradient(q, x, y, p))
     with pytest.raises(ValueError, match="inertia_covector"):
         build(inertia_covector=lambda *a: {"m": 1.01 * covector(*a)["m"]})
+
+    def inertial_torque(q, a, u, w, p):
+        # M a + M'[u] w - 1/2 d/dq (u^T M u) + rho, by autodiff of the same M and V
+        rate = jax.jvp(lambda r: mass(r, p), (q,), (u,))[1]
+        kinetic = jax.grad(lambda r: u @ mass(r, p) @ u)(q)
+        return mass(q, p) @ a + rate @ w - 0.5 * kinetic + jax.grad(energy)(q, p)
+
+    fused = build(inertial_torque=inertial_torque)
+    np.testing.assert_allclose(
+        phadapt.AdaptivePH(fused, trajectory, gains).control(fused, 0.4, q, v, theta)[0],
+        phadapt.AdaptivePH(system, trajectory, gains).control(system, 0.4, q, v, theta)[0],
+        rtol=1e-12,
+    )
+    with pytest.raises(ValueError, match="inertial_torque"):
+        build(inertial_torque=lambda q, a, u, w, p: inertial_torque(q, a, u, 1.1 * w, p))
 
 
 def test_large_right_hand_sides_keep_the_stage_loop():

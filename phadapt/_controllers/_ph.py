@@ -47,12 +47,20 @@ def tracking_input(
     """
     qd, qd1, qd2 = trajectory.derivatives(t)
     params = system.params(theta)
+    qbar = q - qd
+    ybar = y - qd1
+    if system.inertial_torque is not None:  # one recursion (the robots' chains)
+        model = system.inertial_torque(q, qd2, qd1, 0.5 * (qd1 + y), params)
+        return (
+            model
+            + matvec(system.damping(q, y, params), qd1)
+            - matvec(gains.kp, qbar)
+            - matvec(gains.kd, ybar)
+        )
     inertial, rate, grad_kinetic_qd1 = _mass_products(system, params, q, qd1, qd2, qd1 + y)
     coriolis_like = (
         -0.5 * grad_kinetic_qd1 + 0.5 * rate + matvec(system.damping(q, y, params), qd1)
     )
-    qbar = q - qd
-    ybar = y - qd1
     return (
         inertial
         + coriolis_like

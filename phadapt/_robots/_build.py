@@ -25,6 +25,7 @@ from .._systems import MechanicalSystem
 from ._kinematics import (
     frame_pose,
     inertia_covector,
+    inertial_torque,
     mass_action,
     mass_form_gradient,
     mass_matrix,
@@ -166,6 +167,10 @@ def load_robot(
         _, pullback = jax.vjp(body_parameters, params)
         return pullback(inertia_covector(chain, q, products, rates, gravity))[0]
 
+    @jax.jit
+    def model_torque(q, a, u, w, params):
+        return inertial_torque(chain, q, a, u, w, body_parameters(params))
+
     damping = jax.jit(_damping_fn(chain.dof, friction))
     system = MechanicalSystem(
         mass_matrix=mass,
@@ -174,6 +179,7 @@ def load_robot(
         mass_action=action if recursive else None,
         mass_form_gradient=form_gradient if recursive else None,
         inertia_covector=covector if recursive else None,
+        inertial_torque=model_torque if recursive else None,
         dof=chain.dof,
         uncertain=uncertain_pairs,
         constants=constants,
@@ -280,6 +286,13 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
     return pairs
 
 
+def _add_terms(terms):
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
 def _body_parameters_fn(chain: Chain, payloads):
     """``params -> (k, 10)`` body parameters: links through their constant maps, plus
     payloads through ``T_body,frame T_frame,payload``."""
@@ -293,16 +306,23 @@ def _body_parameters_fn(chain: Chain, payloads):
     members = [[i for i, b in enumerate(bodies) if b == body] for body in range(chain.dof)]
 
     def body_parameters(params):
-        # Constant maps applied as multiplies and sums (no batched dot under vmap).
-        values = [jnp.stack([params[n] for n in group]) for group in names]
-        return jnp.stack(
-            [
-                sum(jnp.sum(maps[i] * values[i], axis=1) for i in member)
-                if member
-                else jnp.zeros(10, values[0].dtype)
-                for member in members
-            ]
-        )
+        # The constant maps as their nonzero entries, multiplies and adds: under vmap a
+        # sum over a 10 x 10 map is a reduction kernel of its own, and most entries of
+        # a link's or a payload's map are zero.
+        dtype = jnp.result_type(*(params[n] for n in names[0]))
+        rows = []
+        for member in members:
+            entries = [[] for _ in range(10)]
+            for i in member:
+                for r, c in zip(*np.nonzero(maps[i]), strict=True):
+                    value = params[names[i][c]]
+                    entries[r].append(value if maps[i][r, c] == 1.0 else maps[i][r, c] * value)
+            rows.append(
+                jnp.stack(
+                    [_add_terms(terms) if terms else jnp.zeros((), dtype) for terms in entries]
+                )
+            )
+        return jnp.stack(rows)
 
     return body_parameters
 

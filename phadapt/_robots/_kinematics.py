@@ -75,6 +75,14 @@ def _sum_last(x):
     return _add([x[..., i] for i in range(x.shape[-1])])
 
 
+def _cross(a, b):
+    """``a x b`` along the last axis. ``jnp.cross`` stacks the components first and moves
+    the axis last, a transpose that under ``vmap`` is a copy of each operand."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _mm(a, b):
     """``a @ b`` for (batches of) small matrices."""
     return _add([a[..., :, j, None] * b[..., None, j, :] for j in range(a.shape[-1])])
@@ -147,7 +155,7 @@ def motion_axes(chain: Chain, rotations, positions):
     z = _mv(rotations, np.asarray(chain.axes, float))
     revolute = np.asarray([t == "revolute" for t in chain.joint_types])[:, None]
     omega = jnp.where(revolute, z, 0.0)
-    return jnp.concatenate([omega, jnp.where(revolute, jnp.cross(positions, z), z)], axis=1)
+    return jnp.concatenate([omega, jnp.where(revolute, _cross(positions, z), z)], axis=1)
 
 
 def inertia_apply(pi, motion):
@@ -166,9 +174,7 @@ def inertia_apply(pi, motion):
         ],
         axis=-1,
     )
-    return jnp.concatenate(
-        [rotational + jnp.cross(h, v), mass * v - jnp.cross(h, omega)], axis=-1
-    )
+    return jnp.concatenate([rotational + _cross(h, v), mass * v - _cross(h, omega)], axis=-1)
 
 
 def to_base(bodies, rotations, positions):
@@ -211,13 +217,13 @@ def mass_matrix(chain: Chain, q, bodies):
 def _motion_cross(a, b):
     """``a x b`` of motions (Featherstone's ``crm``): ``[wa x wb; wa x vb + va x wb]``."""
     wa, va, wb, vb = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
-    return jnp.concatenate([jnp.cross(wa, wb), jnp.cross(wa, vb) + jnp.cross(va, wb)], -1)
+    return jnp.concatenate([_cross(wa, wb), _cross(wa, vb) + _cross(va, wb)], -1)
 
 
 def _force_cross(a, f):
     """``a x* f`` of a motion and a force (``crf``): ``[wa x n + va x f; wa x f]``."""
     wa, va, n, force = a[..., :3], a[..., 3:], f[..., :3], f[..., 3:]
-    return jnp.concatenate([jnp.cross(wa, n) + jnp.cross(va, force), jnp.cross(wa, force)], -1)
+    return jnp.concatenate([_cross(wa, n) + _cross(va, force), _cross(wa, force)], -1)
 
 
 def _action(axes, base, v):
@@ -303,13 +309,47 @@ def mass_form_gradient(chain: Chain, q, x, y, bodies):
     ) + _sum_last(_motion_cross(y_velocities, axes) * _reverse_cumsum(x_momenta))
 
 
+def inertial_torque(chain: Chain, q, a, u, w, bodies):
+    """``M(q) a + M'[u] w - 1/2 d/dq (u^T M(q) u) + rho(q)`` in one ``O(k)`` recursion: the
+    model terms of the tracking input (30) (``a = q_d''``, ``u = q_d'``, ``w = (q_d' + y)/2``).
+
+    The three products share the body velocities ``U_b = sum_{i<=b} s_i u_i`` and the axis
+    rates ``r_i = U_i x s_i``. With ``W_b``, ``A_b`` the body velocities of ``w`` and
+    ``a`` and ``a_g = [0; -g]``, `mass_action`'s tangent, `mass_form_gradient` at
+    ``x = y = u`` and `potential`'s gradient add up to (every term linear in the body
+    inertias, so the momenta are summed before they are accumulated along the chain)
+
+        tau_i = s_i^T sum_{b>=i} [I_b (A_b + a_g + dW_b - U_b x W_b) + U_b x* I_b W_b]
+              + r_i^T sum_{b>=i} I_b (W_b - U_b),        dW_b = sum_{j<=b} r_j w_j,
+
+    with three inertia products per body where the separate products take six."""
+    axes, base = base_frame(chain, q, bodies)
+    moving = _cumsum(axes * u[:, None])  # U_b
+    axis_rates = _motion_cross(moving, axes)  # r_i
+    velocities = _cumsum(axes * w[:, None])  # W_b
+    lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+    accelerations = (
+        _cumsum(axes * a[:, None])
+        + lifted
+        + _cumsum(axis_rates * w[:, None])
+        - _motion_cross(moving, velocities)
+    )
+    along_axes = inertia_apply(base, accelerations) + _force_cross(
+        moving, inertia_apply(base, velocities)
+    )
+    along_rates = inertia_apply(base, velocities - moving)
+    return _sum_last(axes * _reverse_cumsum(along_axes)) + _sum_last(
+        axis_rates * _reverse_cumsum(along_rates)
+    )
+
+
 def bilinear_covector(a, b):
     """The gradient in ``pi`` (``(..., 10)``, base frame) of ``a^T I(pi) b`` for motions
     `a`, `b` (``(..., 6)``), `inertia_apply`'s bilinear form: symmetric in `a` and `b`,
     ``bilinear_covector(a, b) . pi = a . inertia_apply(pi, b)``."""
     wa, va, wb, vb = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
     mass = _sum_last(va * vb)[..., None]
-    first = jnp.cross(va, wb) - jnp.cross(wa, vb)
+    first = _cross(va, wb) - _cross(wa, vb)
     rotational = jnp.stack(
         [
             wa[..., 0] * wb[..., 0],

@@ -13,9 +13,13 @@ from .._custom_types import Array, Bool, Float, Matrix, Scalar, Vector
 
 
 def matvec(a: Matrix, x: Vector) -> Vector:
-    """``a @ x`` as a multiply and a sum: under ``vmap`` XLA fuses it with its
-    neighbours, where a batched ``dot_general`` of a tiny matrix is a separate kernel."""
-    return jnp.sum(a * x, axis=-1)
+    """``a @ x`` as multiplies and adds: under ``vmap`` XLA fuses them with their
+    neighbours, where a batched ``dot_general`` of a tiny matrix, or a sum over its
+    rows, is a separate kernel."""
+    total = a[..., 0] * x[..., 0]
+    for j in range(1, a.shape[-1]):
+        total = total + a[..., j] * x[..., j]
+    return total
 
 
 def quadratic(x: Vector, a: Matrix, y: Vector) -> Scalar:

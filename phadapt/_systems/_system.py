@@ -10,6 +10,7 @@ import numpy as np
 from .._custom_types import (
     DampingFn,
     InertiaCovectorFn,
+    InertialTorqueFn,
     MassActionFn,
     MassFormGradientFn,
     MassMatrixFn,
@@ -78,6 +79,12 @@ class MechanicalSystem(eqx.Module):
       chains write it as one product per body. Checked against `mass_matrix` and
       `potential` (unit steps in the parameters, central differences in ``q``) at one
       configuration when the system is built.
+    - `inertial_torque`: ``(q, a, u, w, params) -> M(q) a + M'[u] w - 1/2 d/dq (u^T M(q) u)
+      + rho(q)``, optional: the model terms of the tracking input (30) (``a = q_d''``,
+      ``u = q_d'``, ``w = (q_d' + y)/2``) as one recursion (the robots' chains), instead
+      of `mass_action`, its derivative, `mass_form_gradient` and ``rho`` one by one.
+      Checked against central differences of `mass_matrix` and `potential` when the
+      system is built.
 
     ``params`` handed to the functions is a dict holding both the constants and the
     uncertain parameters (nominal, estimated or real, depending on who calls).
@@ -94,6 +101,7 @@ class MechanicalSystem(eqx.Module):
     mass_action: MassActionFn | None = eqx.field(static=True)
     mass_form_gradient: MassFormGradientFn | None = eqx.field(static=True)
     inertia_covector: InertiaCovectorFn | None = eqx.field(static=True)
+    inertial_torque: InertialTorqueFn | None = eqx.field(static=True)
     dof: int = eqx.field(static=True)
     parameter_names: tuple[str, ...] = eqx.field(static=True)
     nominal: ParamVector
@@ -111,6 +119,7 @@ class MechanicalSystem(eqx.Module):
         mass_action: MassActionFn | None = None,
         mass_form_gradient: MassFormGradientFn | None = None,
         inertia_covector: InertiaCovectorFn | None = None,
+        inertial_torque: InertialTorqueFn | None = None,
     ):
         if not callable(mass_matrix):
             raise ValueError("`mass_matrix` must be a function M(q, params) -> (k, k).")
@@ -142,6 +151,11 @@ class MechanicalSystem(eqx.Module):
                 "`inertia_covector` must be a function (q, products, rates, gravity, params)."
             )
         self.inertia_covector = inertia_covector
+        if inertial_torque is not None and not callable(inertial_torque):
+            raise ValueError(
+                "`inertial_torque` must be a function (q, a, u, w, params) -> (k,)."
+            )
+        self.inertial_torque = inertial_torque
         self.dof = dof
         self.parameter_names = tuple(uncertain)
         dtype = jnp.result_type(float)
@@ -303,6 +317,8 @@ def _validate(system: MechanicalSystem) -> None:
         _validate_form_gradient(system, qs[1], qdots)
     if system.inertia_covector is not None and system.num_parameters:
         _validate_covector(system, qs[1], qdots)
+    if system.inertial_torque is not None:
+        _validate_inertial_torque(system, qs[1], qdots)
 
 
 #: Central-difference step (relative to ``1 + |q|``) of the checks of the written-out
@@ -377,5 +393,38 @@ def _validate_covector(system: MechanicalSystem, q, vectors) -> None:
         expected,
         "`inertia_covector` must equal the gradient in params of "
         "x^T M y + x^T M'[u] y + g^T rho (of `mass_matrix` and `potential`)",
+        q,
+    )
+
+
+def _validate_inertial_torque(system: MechanicalSystem, q, vectors) -> None:
+    """The system's `inertial_torque` against its own `mass_matrix` and `potential` at one
+    configuration: ``M a`` exactly, ``M'[u] w``, ``d/dq (u^T M u)`` and ``rho`` by central
+    differences in ``q``."""
+    a, u, w = vectors[:3]
+    params = system.params(system.real)
+
+    def mass_at(q_):
+        return np.asarray(system.mass_matrix(q_, params), float)
+
+    def energy(q_):
+        return float(system.potential(q_, params))
+
+    eye = np.eye(system.dof)
+    kinetic_gradient = [
+        _central_difference(lambda r: float(u @ mass_at(r) @ u), q, jnp.asarray(e)) for e in eye
+    ]
+    rho = [_central_difference(energy, q, jnp.asarray(e)) for e in eye]
+    expected = (
+        mass_at(q) @ np.asarray(a)
+        + _central_difference(mass_at, q, u) @ np.asarray(w)
+        - 0.5 * np.asarray(kinetic_gradient)
+        + np.asarray(rho)
+    )
+    _check_close(
+        system.inertial_torque(q, a, u, w, params),
+        expected,
+        "`inertial_torque(q, a, u, w, params)` must equal M a + M'[u] w - 1/2 d/dq "
+        "(u^T M u) + rho (of `mass_matrix` and `potential`)",
         q,
     )
