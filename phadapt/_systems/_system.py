@@ -1,5 +1,6 @@
 """Fully actuated port-Hamiltonian mechanical systems, eq. (12)-(13)."""
 
+import concurrent.futures
 from collections.abc import Mapping
 
 import equinox as eqx
@@ -313,12 +314,19 @@ def _validate(system: MechanicalSystem) -> None:
                 raise ValueError(
                     f"`potential` must return a scalar, got shape {potential.shape}."
                 )
+    checks = []
     if system.mass_form_gradient is not None:
-        _validate_form_gradient(system, qs[1], qdots)
+        checks.append(_validate_form_gradient)
     if system.inertia_covector is not None and system.num_parameters:
-        _validate_covector(system, qs[1], qdots)
+        checks.append(_validate_covector)
     if system.inertial_torque is not None:
-        _validate_inertial_torque(system, qs[1], qdots)
+        checks.append(_validate_inertial_torque)
+    # Each check compiles its function (a robot arm's: about a second each), and XLA
+    # compiles without the GIL: side by side on the cores. The first failure is raised.
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(checks))) as pool:
+        futures = [pool.submit(check, system, qs[1], qdots) for check in checks]
+    for future in futures:
+        future.result()
 
 
 #: Central-difference step (relative to ``1 + |q|``) of the checks of the written-out
