@@ -1,5 +1,7 @@
 """The closed loop against scipy, the energy balance (38), and the exact-model case."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import closed_loop_rhs_2r
@@ -162,3 +164,36 @@ def test_observe_saved_traces_the_observation_once(count):
     traces.clear()
     alone = jax.jit(lambda a, b: observe_saved(observation, a, b))(ts, ys)
     assert len(traces) == 1 and alone["y"].shape == (count, 3)
+
+
+def test_written_out_lyapunov_rate_equals_its_jvp():
+    """The PH laws' H (36) and its rate along the field, written out
+    (`ph_lyapunov_and_rate`: ``1/2 ybar^T M ybar``, no ``M^{-1}``), equal a JVP of
+    `lyapunov` in the direction ``(1, f(t, x))``, for the adaptive law, the nominal
+    law (30) and computed torque (through the mass action on a robot chain, through
+    ``M(q)`` here), and the law's own H (Slotine-Li) keeps the JVP."""
+    from phadapt._sim import initial_state
+    from phadapt._sim._closed_loop import lyapunov, observe, vector_field
+
+    case = phadapt.case("planar_2r")
+    system = case.system
+    rng = np.random.default_rng(4)
+    for law in (phadapt.AdaptivePH, phadapt.NominalTracking, phadapt.ComputedTorque):
+        controller = law(system, case.trajectory, case.gains)
+        x0 = initial_state(system, controller, case.trajectory(0.0) + 0.05, None, None)
+
+        def reference(t, x, controller=controller):
+            xdot = vector_field(t, x, (system, controller))
+            return jax.jvp(
+                lambda t_, x_: lyapunov(t_, x_, system, controller),
+                (t, x),
+                (jnp.ones(()), xdot),
+            )
+
+        for _ in range(3):
+            x = x0 + 0.2 * jnp.asarray(rng.normal(size=x0.shape))
+            t = jnp.asarray(rng.uniform(0.0, 3.0))
+            obs = observe(t, x, system, controller)
+            value, rate = reference(t, x)
+            assert abs(float(obs.lyapunov - value)) <= 1e-13 * abs(float(value))
+            assert abs(float(obs.lyapunov_rate - rate)) <= 1e-12 * abs(float(rate))

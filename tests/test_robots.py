@@ -641,6 +641,35 @@ def test_written_out_derivatives_must_be_right():
         build(inertial_torque=lambda q, a, u, w, p: inertial_torque(q, a, u, 1.1 * w, p))
 
 
+def test_written_out_lyapunov_rate_on_a_robot():
+    """On a chain with a mass action, the PH law's written-out H (36) and its rate equal
+    a JVP of `lyapunov` along the field (which differentiates ``M(q)^{-1}``)."""
+    from phadapt._sim import initial_state
+    from phadapt._sim._closed_loop import lyapunov, observe, vector_field
+
+    case = phadapt.case("panda", joints=3)
+    system = case.system
+    assert system.mass_action is not None
+    controller = phadapt.AdaptivePH(system, case.trajectory, case.gains)
+    x0 = initial_state(system, controller, case.trajectory(0.0) + 0.05, None, None)
+
+    @jax.jit
+    def both(t, x):
+        xdot = vector_field(t, x, (system, controller))
+        reference = jax.jvp(
+            lambda t_, x_: lyapunov(t_, x_, system, controller), (t, x), (jnp.ones(()), xdot)
+        )
+        obs = observe(t, x, system, controller)
+        return (obs.lyapunov, obs.lyapunov_rate), reference
+
+    rng = np.random.default_rng(8)
+    for _ in range(3):
+        x = x0 + 0.2 * jnp.asarray(rng.normal(size=x0.shape))
+        (value, rate), (value_ref, rate_ref) = both(jnp.asarray(rng.uniform(0, 3)), x)
+        assert abs(float(value - value_ref)) <= 1e-13 * abs(float(value_ref))
+        assert abs(float(rate - rate_ref)) <= 1e-12 * abs(float(rate_ref))
+
+
 def test_large_right_hand_sides_keep_the_stage_loop():
     """`fast_solver` unrolls the stages of a small right-hand side, keeps diffrax's own
     loop for one of more than `UNROLL_MAX_EQUATIONS` equations (the Panda's adaptive loop)."""

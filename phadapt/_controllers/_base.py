@@ -123,6 +123,25 @@ class AbstractController(eqx.Module):
     ) -> Scalar:
         """``-dH/dt`` as the law's certificate states it (eq. (38) for the PH laws)."""
 
+    def lyapunov_and_rate(
+        self,
+        system: MechanicalSystem,
+        t: ScalarLike,
+        q: Vector,
+        p: Vector,
+        zhat: ParamVector,
+        rates: tuple[Vector, Vector, ParamVector],
+    ) -> tuple[Scalar, Scalar]:
+        """``(H, dH/dt)``: the `lyapunov` value and its rate along the closed loop's flow,
+        `rates` being ``(q', p', zhat')`` there (``q' = M(q)^{-1} p``, real parameters).
+        By default one JVP of `lyapunov` in the direction ``(1, q', p', zhat')``."""
+        t = jnp.asarray(t, q.dtype)
+        return jax.jvp(
+            lambda t_, q_, p_, z_: self.lyapunov(system, t_, q_, p_, z_),
+            (t, q, p, zhat),
+            (jnp.ones((), q.dtype), *rates),
+        )
+
 
 def ph_lyapunov(
     controller: AbstractController,
@@ -147,6 +166,54 @@ def ph_lyapunov(
         + 0.5 * quadratic(qbar, controller.gains.kp, qbar)
         + controller.adaptation_energy(system, zhat)
     )
+
+
+def ph_lyapunov_and_rate(
+    controller: AbstractController,
+    system: MechanicalSystem,
+    t: ScalarLike,
+    q: Vector,
+    p: Vector,
+    zhat: ParamVector,
+    rates: tuple[Vector, Vector, ParamVector],
+) -> tuple[Scalar, Scalar]:
+    """H of eq. (36) and its rate along the flow, written out rather than by a JVP
+    through ``M(q)^{-1}``: with ``q' = M^{-1} p``, ``pbar = M ybar``, so
+
+        H = 1/2 ybar^T M ybar + 1/2 qbar^T Kp qbar + adaptation energy,
+        dH/dt = ybar^T (p' - M qd'' - 1/2 M'[q'] (q' + qd')) + qbar^T Kp ybar
+              + d/dt adaptation energy
+
+    (``d pbar/dt = p' - M'[q'] qd' - M qd''``, ``d M^{-1}/dt = -M^{-1} M'[q'] M^{-1}``).
+    Where the system has a `mass_action` (the robots' chains) no ``k x k`` matrix is
+    formed or differentiated."""
+    qdot, pdot, zhat_dot = rates
+    qd, qd1, qd2 = controller.trajectory.derivatives(t)
+    params = system.params(system.real)
+    qbar, ybar = q - qd, qdot - qd1
+    if system.mass_action is not None:
+
+        def action(q_, v):
+            return system.mass_action(q_, v, params)
+
+        momentum_error = action(q, ybar)
+        inertial = action(q, qd2)
+        _, rate = jax.jvp(lambda q_: action(q_, qdot + qd1), (q,), (qdot,))
+    else:
+        mass, mass_rate = jax.jvp(lambda q_: system.mass_matrix(q_, params), (q,), (qdot,))
+        momentum_error, inertial = matvec(mass, ybar), matvec(mass, qd2)
+        rate = matvec(mass_rate, qdot + qd1)
+    kp = controller.gains.kp
+    energy, energy_rate = jax.jvp(
+        lambda z: controller.adaptation_energy(system, z), (zhat,), (zhat_dot,)
+    )
+    value = 0.5 * ybar @ momentum_error + 0.5 * quadratic(qbar, kp, qbar) + energy
+    power = (
+        ybar @ (pdot - inertial - 0.5 * rate)
+        + qbar @ matvec(0.5 * (kp + kp.T), ybar)
+        + energy_rate
+    )
+    return value, power
 
 
 def ph_dissipation(
@@ -197,6 +264,11 @@ class AbstractNominalLaw(AbstractController):
 
     def lyapunov(self, system, t, q, p, zhat):
         return ph_lyapunov(self, system, t, q, p, zhat)
+
+    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
+        if type(self).lyapunov is not AbstractNominalLaw.lyapunov:  # a law's own H
+            return super().lyapunov_and_rate(system, t, q, p, zhat, rates)
+        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
     def dissipation(self, system, t, q, y):
         return ph_dissipation(self, system, t, q, y)

@@ -11,6 +11,7 @@ from ._base import (
     parameter_jacobian,
     ph_dissipation,
     ph_lyapunov,
+    ph_lyapunov_and_rate,
 )
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
@@ -223,6 +224,9 @@ class AdaptivePH(AbstractAdaptiveLaw):
 
     def lyapunov(self, system, t, q, p, zhat):
         return ph_lyapunov(self, system, t, q, p, zhat)
+
+    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
+        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
     def dissipation(self, system, t, q, y):
         return ph_dissipation(self, system, t, q, y)

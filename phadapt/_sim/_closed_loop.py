@@ -125,6 +125,16 @@ def lyapunov(t, x, system: MechanicalSystem, controller: AbstractController):
     return controller.lyapunov(system, t, q, p, _zhat_or_zeros(system, zhat))
 
 
+def lyapunov_and_rate(t, x, xdot, system, controller):
+    """`lyapunov` at ``(t, x)`` and its rate along ``xdot`` (the closed loop's field, or
+    the sampled loop's held flow): `AbstractController.lyapunov_and_rate`."""
+    layout = _layout(system, controller)
+    q, p, zhat, _ = layout.split(x)
+    qdot, pdot, zhat_dot, _ = layout.split(xdot)
+    zhat, zhat_dot = _zhat_or_zeros(system, zhat), _zhat_or_zeros(system, zhat_dot)
+    return controller.lyapunov_and_rate(system, t, q, p, zhat, (qdot, pdot, zhat_dot))
+
+
 class Observation(eqx.Module):
     qbar: Vector
     ybar: Vector
@@ -165,11 +175,7 @@ def _observe_and_rate(t, x, system, controller):
     q = layout.split(x)[0]
     qd, qd1, _ = controller.trajectory.derivatives(t)
     qbar, ybar = q - qd, qdot - qd1
-    value, rate = jax.jvp(
-        lambda t_, x_: lyapunov(t_, x_, system, controller),
-        (jnp.asarray(t, x.dtype), x),
-        (jnp.ones((), x.dtype), xdot),
-    )
+    value, rate = lyapunov_and_rate(t, x, xdot, system, controller)
     total_damping = system.damping_matrix(q, qdot, system.real) + controller.gains.kd
     sym = 0.5 * (total_damping + total_damping.T)
     obs = Observation(

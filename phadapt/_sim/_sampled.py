@@ -35,7 +35,7 @@ from ._closed_loop import (
     Observation,
     _layout,
     _zhat_or_zeros,
-    lyapunov,
+    lyapunov_and_rate,
     solution_from_states,
 )
 from ._hardware import Actuator, Sensor
@@ -271,11 +271,7 @@ def _observe_held(t, x, memory: _Memory, system, controller, deployment) -> Obse
     dist = 0.0 if disturbance is None else disturbance.torque(t, memory.disturbance)
     pdot = system.momentum_rate(q, qdot, memory.u_applied + dist, system.real)
     xdot = layout.join(qdot, pdot, jnp.zeros_like(zhat), jnp.zeros(3, x.dtype))
-    value, rate = jax.jvp(
-        lambda t_, x_: lyapunov(t_, x_, system, controller),
-        (jnp.asarray(t, x.dtype), x),
-        (jnp.ones((), x.dtype), xdot),
-    )
+    value, rate = lyapunov_and_rate(t, x, xdot, system, controller)
     qd, qd1, _ = controller.trajectory.derivatives(t)
     total = system.damping_matrix(q, qdot, system.real) + controller.gains.kd
     return Observation(
