@@ -23,6 +23,7 @@ import numpy as np
 
 from .._systems import MechanicalSystem
 from ._kinematics import (
+    _add,
     frame_pose,
     inertia_covector,
     inertial_torque,
@@ -286,13 +287,6 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
     return pairs
 
 
-def _add_terms(terms):
-    total = terms[0]
-    for term in terms[1:]:
-        total = total + term
-    return total
-
-
 def _body_parameters_fn(chain: Chain, payloads):
     """``params -> (k, 10)`` body parameters: links through their constant maps, plus
     payloads through ``T_body,frame T_frame,payload``."""
@@ -318,9 +312,7 @@ def _body_parameters_fn(chain: Chain, payloads):
                     value = params[names[i][c]]
                     entries[r].append(value if maps[i][r, c] == 1.0 else maps[i][r, c] * value)
             rows.append(
-                jnp.stack(
-                    [_add_terms(terms) if terms else jnp.zeros((), dtype) for terms in entries]
-                )
+                jnp.stack([_add(terms) if terms else jnp.zeros((), dtype) for terms in entries])
             )
         return jnp.stack(rows)
 
