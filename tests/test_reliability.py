@@ -391,12 +391,35 @@ def test_kill_at_every_write_of_a_command(command, tmp_path, monkeypatch, capsys
         break
 
 
+@pytest.mark.filterwarnings("error::UserWarning")  # no degenerate figure either
 def test_montecarlo_all_failed_exits_non_zero(tmp_path, capsys):
     out = tmp_path / "mc"
     args = ["montecarlo", "--out", str(out), "--n", "2", "--t1", "1", "--num-save", "5"]
     assert main([*args, "--max-steps", "2", "--compare-n", "0", "--no-progress"]) == 1
     assert "all 2 members failed" in capsys.readouterr().err
     assert strict_json(out / "summary.json")["n_failed"] == 2  # written all the same
+    assert (out / "envelope.png").stat().st_size > 0
+
+
+def test_envelope_of_failed_runs_says_so():
+    """A run with no successful member is named in the legend, not drawn as NaN; the
+    others are drawn as usual."""
+    import equinox as eqx
+
+    from phadapt.plot import plot_envelope
+
+    case = phadapt.case("planar_2r")
+    controller = phadapt.AdaptivePH(case.system, case.trajectory, case.gains)
+    ok = phadapt.monte_carlo(case.system, controller, 3, t1=1.0, num_save=5, progress=False)
+    failed = eqx.tree_at(lambda r: r.metrics.status, ok, np.full_like(ok.status, 1))
+    assert not failed.succeeded.any() and ok.succeeded.all()
+    for results, drawn in (({"a": failed}, 0), ({"a": ok, "b": failed}, 1)):
+        fig = plot_envelope(results)
+        ax = fig.axes[0]
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert any(lab.endswith("all 3 members failed") for lab in labels)
+        assert sum(lab.endswith("median (n=3)") for lab in labels) == drawn
+        assert np.isfinite(ax.get_ylim()).all() and ax.get_ylim()[0] < ax.get_ylim()[1]
 
 
 def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):

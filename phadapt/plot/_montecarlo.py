@@ -18,13 +18,20 @@ def plot_envelope(results: dict[str, MonteCarloResult], ax=None):
     **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
     """
     fig, ax = figure(ax)
+    ax.set_yscale("log")
+    drawn = 0
     for label, res in results.items():
+        succeeded = int(res.succeeded.sum())
+        if not succeeded:  # nothing to draw: say so in the legend, not as a flat line
+            ax.plot([], [], " ", label=f"{label}: all {res.n} members failed")
+            continue
         low, mid, high = envelope(res)
-        (line,) = ax.semilogy(
-            res.ts, mid, label=f"{label} median (n={int(res.succeeded.sum())})"
-        )
+        (line,) = ax.plot(res.ts, mid, label=f"{label} median (n={succeeded})")
         ax.fill_between(res.ts, low, high, color=line.get_color(), alpha=0.25, lw=0)
+        drawn += 1
     tol = next(iter(results.values())).settle_tol
+    if not drawn:  # a scale to show the tolerance on
+        ax.set_ylim(tol / 10, tol * 10)
     ax.axhline(tol, color="0.4", ls=":", lw=1, label=f"settling tolerance {tol:g} rad")
     ax.set(
         xlabel="time [s]",
