@@ -8,7 +8,8 @@ from ._figure import figure, plt
 
 def plot_envelope(results: dict[str, MonteCarloResult], ax=None):
     """Median and 5-95 % band of ``||qbar||(t)`` over the successful members, per run, on a
-    log scale.
+    log scale. A run with no successful member is named in the legend as failed and not
+    drawn.
 
     **Arguments:**
 
