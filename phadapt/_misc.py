@@ -123,16 +123,98 @@ _nan_mode_lock = threading.Lock()
 _nan_mode = {"users": 0, "saved": None}
 
 
-def host_checked_jit(fn):
-    """``eqx.filter_jit(fn)``, traced under `checks_without_callbacks` when every array
-    argument is concrete (called from the host, inputs validated there); inside another
-    trace the checks keep the user's mode."""
-    import equinox as eqx
+# XLA:CPU's MLIR fusion emitters (its default) compile each of a closed loop's several
+# hundred small fusions in a separate, slower pipeline; the classic emitters compile the
+# same programs faster and run them as fast or faster (benchmarks/README.md).
+_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
+
+@functools.cache
+def compiler_options() -> dict:
+    """The XLA compile options of phadapt's own programs (``jax.jit(...,
+    compiler_options=...)``; the user's programs keep XLA's defaults).
+
+    On CPU, XLA's classic kernel emitters instead of its MLIR fusion emitters. Empty off
+    CPU, where the user chose ``xla_cpu_use_fusion_emitters`` in ``XLA_FLAGS`` themselves,
+    and where the installed XLA does not take the option. Asks for the backend, so it is
+    called at the first compile, never at import (``import phadapt`` configures the
+    devices before the backend starts).
+    """
+    import os
+
+    if "xla_cpu_use_fusion_emitters" in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    if jax.default_backend() != "cpu":
+        return {}
+    try:  # an XLA without the option refuses it at compile time
+        probe = jax.jit(lambda x: x + 1, compiler_options=_CPU_COMPILER_OPTIONS)
+        probe.lower(0.0).compile()
+    except Exception:  # noqa: BLE001 - any refusal means: compile with the defaults
+        return {}
+    return dict(_CPU_COMPILER_OPTIONS)
+
+
+def _at_top_level() -> bool:
+    """Whether no JAX trace is active in this thread (JAX takes compile options only on
+    a top-level jit; with no public test for it, an older or newer JAX without this
+    private one is treated as nested: its programs compile with the defaults)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:
+        return False
+    return trace_state_clean()
+
+
+class _Jit:
+    """`jit`'s function: ``eqx.filter_jit(fn, compiler_options=compiler_options())``
+    where it is called at the top level, plain ``eqx.filter_jit(fn)`` inside another
+    trace. Each is built at its first use (`compiler_options` must not run at import);
+    attributes such as ``lower`` are those of the one the caller's context selects."""
+
+    def __init__(self, fn):
+        self._fn = fn
+        self._top_level = None
+        self._nested = None
+        self._lock = threading.Lock()
+        functools.update_wrapper(self, fn)
+
+    def _selected(self):
+        import equinox as eqx
+
+        top_level = _at_top_level()
+        name = "_top_level" if top_level else "_nested"
+        if getattr(self, name) is None:
+            with self._lock:  # one build each: two would be two trace caches, two compiles
+                if getattr(self, name) is None:
+                    options = compiler_options() if top_level else {}
+                    setattr(
+                        self, name, eqx.filter_jit(self._fn, compiler_options=options or None)
+                    )
+        return getattr(self, name)
+
+    def __call__(self, *args, **kwargs):
+        return self._selected()(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self._selected(), name)
+
+
+def jit(fn):
+    """``eqx.filter_jit(fn)``, compiled with phadapt's `compiler_options` when it is
+    called outside any other trace."""
+    return _Jit(fn)
+
+
+def host_checked_jit(fn):
+    """`jit` of `fn`, traced under `checks_without_callbacks` when every array argument
+    is concrete (called from the host, inputs validated there); inside another trace the
+    checks keep the user's mode."""
     # Two compiled twins: their traces are cached, so one mode must not leak into the other.
     # (equinox caches per function object, hence the second, distinct wrapper).
-    from_host = eqx.filter_jit(fn)
-    in_trace = eqx.filter_jit(functools.wraps(fn)(lambda *args, **kwargs: fn(*args, **kwargs)))
+    from_host = jit(fn)
+    in_trace = jit(functools.wraps(fn)(lambda *args, **kwargs: fn(*args, **kwargs)))
 
     @functools.wraps(fn)
     def call(*args, **kwargs):

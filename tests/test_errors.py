@@ -82,6 +82,33 @@ def test_gains_must_be_positive_definite():
         phadapt.Gains.diagonal([1.0, 1.0], [-1.0, 1.0], [1.0])
 
 
+def test_jit_takes_compile_options_only_at_the_top_level(monkeypatch):
+    """phadapt's own programs compile with `compiler_options` when called outside any
+    trace, and without them inside one (JAX refuses options on a nested jit, even where
+    every argument is concrete); the user's choice in ``XLA_FLAGS`` wins."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from phadapt import _misc
+
+    expected = {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
+    assert _misc.compiler_options() == expected
+    built = []
+    filter_jit = eqx.filter_jit
+    monkeypatch.setattr(
+        eqx, "filter_jit", lambda fn, **kwargs: built.append(kwargs) or filter_jit(fn, **kwargs)
+    )
+    f = _misc.jit(lambda x: jnp.sin(x) + x)
+    assert float(f(jnp.array(1.0))) == pytest.approx(np.sin(1.0) + 1.0, rel=1e-15)
+    nested = jax.jit(lambda: f(jnp.array(1.0)))  # concrete argument, inside a trace
+    assert float(nested()) == pytest.approx(np.sin(1.0) + 1.0, rel=1e-15)
+    assert float(f(jnp.array(2.0))) == pytest.approx(np.sin(2.0) + 2.0, rel=1e-15)
+    assert built == [{"compiler_options": expected or None}, {"compiler_options": None}]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert _misc.compiler_options.__wrapped__() == {}
+
+
 def test_host_checked_jit_keeps_checks_without_host_callbacks():
     """Called from the host, an equinox check compiles to a NaN (no host callback, so the
     program can be cached); inside the user's own trace it still raises."""

@@ -18,7 +18,7 @@ import optax
 from .._controllers import AbstractController, Gains
 from .._custom_types import Array, Float
 from .._io import json_safe, write_atomic
-from .._misc import host_checked_jit
+from .._misc import host_checked_jit, jit
 from .._sim import (
     JOB_DEFAULTS,
     SolverOptions,
@@ -235,7 +235,7 @@ def batch_cost_and_grad(
     return value, status, grads
 
 
-@eqx.filter_jit
+@jit
 def _adam_step(params, opt_state, grads, optimizer):
     # optax mixes int32 step counts with floats; allow that under strict promotion.
     with jax.numpy_dtype_promotion("standard"):
