@@ -166,30 +166,28 @@ def _at_top_level() -> bool:
 
 
 class _Jit:
-    """`jit`'s function: ``eqx.filter_jit(fn, compiler_options=compiler_options())``
-    where it is called at the top level, plain ``eqx.filter_jit(fn)`` inside another
-    trace. Each is built at its first use (`compiler_options` must not run at import);
-    attributes such as ``lower`` are those of the one the caller's context selects."""
+    """`jit`'s function: ``jitter(fn, compiler_options=compiler_options())`` where it is
+    called at the top level, plain ``jitter(fn)`` inside another trace. Each is built at
+    its first use (`compiler_options` must not run at import); attributes such as
+    ``lower`` are those of the one the caller's context selects."""
 
-    def __init__(self, fn):
+    def __init__(self, fn, jitter):
         self._fn = fn
+        self._jitter = jitter
         self._top_level = None
         self._nested = None
         self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
 
     def _selected(self):
-        import equinox as eqx
-
         top_level = _at_top_level()
         name = "_top_level" if top_level else "_nested"
         if getattr(self, name) is None:
             with self._lock:  # one build each: two would be two trace caches, two compiles
                 if getattr(self, name) is None:
                     options = compiler_options() if top_level else {}
-                    setattr(
-                        self, name, eqx.filter_jit(self._fn, compiler_options=options or None)
-                    )
+                    jitted = self._jitter(self._fn, compiler_options=options or None)
+                    setattr(self, name, jitted)
         return getattr(self, name)
 
     def __call__(self, *args, **kwargs):
@@ -201,10 +199,13 @@ class _Jit:
         return getattr(self._selected(), name)
 
 
-def jit(fn):
-    """``eqx.filter_jit(fn)``, compiled with phadapt's `compiler_options` when it is
-    called outside any other trace."""
-    return _Jit(fn)
+def jit(fn, *, arrays_only: bool = False):
+    """``eqx.filter_jit(fn)`` (``jax.jit(fn)`` with `arrays_only`, for functions of
+    arrays alone), compiled with phadapt's `compiler_options` when it is called outside
+    any other trace."""
+    import equinox as eqx
+
+    return _Jit(fn, jax.jit if arrays_only else eqx.filter_jit)
 
 
 def host_checked_jit(fn):

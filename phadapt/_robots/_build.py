@@ -14,6 +14,7 @@ A.4, eq. (25), the rest are constants at their URDF values):
 
 import dataclasses
 import difflib
+import functools
 import time
 from collections.abc import Mapping, Sequence
 
@@ -21,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._misc import jit
 from .._systems import MechanicalSystem
 from ._kinematics import (
     _add,
@@ -146,33 +148,33 @@ def load_robot(
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def mass(q, params):
         return mass_matrix(chain, q, body_parameters(params))
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def energy(q, params):
         return potential(chain, q, body_parameters(params))
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def action(q, v, params):
         return mass_action(chain, q, v, body_parameters(params))
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def form_gradient(q, x, y, params):
         return mass_form_gradient(chain, q, x, y, body_parameters(params))
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def covector(q, products, rates, gravity, params):
         # body parameters are linear in params: pull the bodies' gradient back through them
         _, pullback = jax.vjp(body_parameters, params)
         return pullback(inertia_covector(chain, q, products, rates, gravity))[0]
 
-    @jax.jit
+    @functools.partial(jit, arrays_only=True)
     def model_torque(q, a, u, w, params):
         return inertial_torque(chain, q, a, u, w, body_parameters(params))
 
-    damping = jax.jit(_damping_fn(chain.dof, friction))
+    damping = jit(_damping_fn(chain.dof, friction), arrays_only=True)
     system = MechanicalSystem(
         mass_matrix=mass,
         potential=energy,
