@@ -199,23 +199,31 @@ class _Jit:
         return getattr(self._selected(), name)
 
 
-def jit(fn, *, arrays_only: bool = False):
+def jit(fn, *, arrays_only: bool = False, xla_defaults: bool = False):
     """``eqx.filter_jit(fn)`` (``jax.jit(fn)`` with `arrays_only`, for functions of
     arrays alone), compiled with phadapt's `compiler_options` when it is called outside
-    any other trace."""
+    any other trace (never with `xla_defaults`: for programs that run slower with them,
+    such as a reverse pass through the solve)."""
     import equinox as eqx
 
-    return _Jit(fn, jax.jit if arrays_only else eqx.filter_jit)
+    jitter = jax.jit if arrays_only else eqx.filter_jit
+    if xla_defaults:
+        return jitter(fn)
+    return _Jit(fn, jitter)
 
 
-def host_checked_jit(fn):
+def host_checked_jit(fn=None, *, xla_defaults: bool = False):
     """`jit` of `fn`, traced under `checks_without_callbacks` when every array argument
     is concrete (called from the host, inputs validated there); inside another trace the
-    checks keep the user's mode."""
+    checks keep the user's mode. `xla_defaults` as in `jit`."""
+    if fn is None:
+        return functools.partial(host_checked_jit, xla_defaults=xla_defaults)
     # Two compiled twins: their traces are cached, so one mode must not leak into the other.
     # (equinox caches per function object, hence the second, distinct wrapper).
-    from_host = jit(fn)
-    in_trace = jit(functools.wraps(fn)(lambda *args, **kwargs: fn(*args, **kwargs)))
+    from_host = jit(fn, xla_defaults=xla_defaults)
+    in_trace = jit(
+        functools.wraps(fn)(lambda *args, **kwargs: fn(*args, **kwargs)), xla_defaults=True
+    )
 
     @functools.wraps(fn)
     def call(*args, **kwargs):

@@ -105,6 +105,8 @@ def test_jit_takes_compile_options_only_at_the_top_level(monkeypatch):
     assert float(nested()) == pytest.approx(np.sin(1.0) + 1.0, rel=1e-15)
     assert float(f(jnp.array(2.0))) == pytest.approx(np.sin(2.0) + 2.0, rel=1e-15)
     assert built == [{"compiler_options": expected or None}, {"compiler_options": None}]
+    _misc.jit(lambda x: x, xla_defaults=True)  # e.g. the gradient: no options anywhere
+    assert built[2:] == [{}]
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
     assert _misc.compiler_options.__wrapped__() == {}
 

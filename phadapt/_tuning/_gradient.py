@@ -216,7 +216,8 @@ def batch_cost(
     return jnp.mean(costs), status
 
 
-@host_checked_jit
+# Its reverse pass ran 1.2x slower with the classic emitters (benchmarks/README.md).
+@host_checked_jit(xla_defaults=True)
 def batch_cost_and_grad(
     params: PositiveGains, system, controller, x0s, cost: TuningCost, deployment=None
 ):
