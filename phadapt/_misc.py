@@ -124,8 +124,9 @@ _nan_mode = {"users": 0, "saved": None}
 
 
 # XLA:CPU's MLIR fusion emitters (its default) compile each of a closed loop's several
-# hundred small fusions in a separate, slower pipeline; the classic emitters compile the
-# same programs faster and run them as fast or faster (benchmarks/README.md).
+# hundred small fusions in a slower pipeline; the classic emitters compile the same
+# programs faster and run the forward solves as fast or faster (a reverse pass through
+# the solve ran slower: `xla_defaults`; benchmarks/README.md).
 _CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
@@ -197,6 +198,9 @@ class _Jit:
         if name.startswith("_"):
             raise AttributeError(name)
         return getattr(self._selected(), name)
+
+    def __repr__(self):
+        return f"<phadapt jit of {self._fn!r}>"
 
 
 def jit(fn, *, arrays_only: bool = False, xla_defaults: bool = False):
