@@ -155,15 +155,15 @@ def compiler_options() -> dict:
     return dict(_CPU_COMPILER_OPTIONS)
 
 
+try:  # JAX takes compile options only on a top-level jit, and has no public test for it
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:  # an older or newer JAX: treated as nested, compiled with the defaults
+    _trace_state_clean = None
+
+
 def _at_top_level() -> bool:
-    """Whether no JAX trace is active in this thread (JAX takes compile options only on
-    a top-level jit; with no public test for it, an older or newer JAX without this
-    private one is treated as nested: its programs compile with the defaults)."""
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:
-        return False
-    return trace_state_clean()
+    """Whether no JAX trace is active in this thread."""
+    return _trace_state_clean is not None and _trace_state_clean()
 
 
 class _Jit:
@@ -175,21 +175,19 @@ class _Jit:
     def __init__(self, fn, jitter):
         self._fn = fn
         self._jitter = jitter
-        self._top_level = None
-        self._nested = None
+        self._built = {}  # top level (bool) -> jitted function
         self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
 
     def _selected(self):
         top_level = _at_top_level()
-        name = "_top_level" if top_level else "_nested"
-        if getattr(self, name) is None:
-            with self._lock:  # one build each: two would be two trace caches, two compiles
-                if getattr(self, name) is None:
-                    options = compiler_options() if top_level else {}
-                    jitted = self._jitter(self._fn, compiler_options=options or None)
-                    setattr(self, name, jitted)
-        return getattr(self, name)
+        with self._lock:  # one build each: two would be two trace caches, two compiles
+            if top_level not in self._built:
+                options = compiler_options() if top_level else None
+                self._built[top_level] = self._jitter(
+                    self._fn, compiler_options=options or None
+                )
+        return self._built[top_level]
 
     def __call__(self, *args, **kwargs):
         return self._selected()(*args, **kwargs)

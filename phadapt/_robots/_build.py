@@ -147,34 +147,35 @@ def load_robot(
     uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
+    jit_arrays = functools.partial(jit, arrays_only=True)
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def mass(q, params):
         return mass_matrix(chain, q, body_parameters(params))
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def energy(q, params):
         return potential(chain, q, body_parameters(params))
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def action(q, v, params):
         return mass_action(chain, q, v, body_parameters(params))
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def form_gradient(q, x, y, params):
         return mass_form_gradient(chain, q, x, y, body_parameters(params))
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def covector(q, products, rates, gravity, params):
         # body parameters are linear in params: pull the bodies' gradient back through them
         _, pullback = jax.vjp(body_parameters, params)
         return pullback(inertia_covector(chain, q, products, rates, gravity))[0]
 
-    @functools.partial(jit, arrays_only=True)
+    @jit_arrays
     def model_torque(q, a, u, w, params):
         return inertial_torque(chain, q, a, u, w, body_parameters(params))
 
-    damping = jit(_damping_fn(chain.dof, friction), arrays_only=True)
+    damping = jit_arrays(_damping_fn(chain.dof, friction))
     system = MechanicalSystem(
         mass_matrix=mass,
         potential=energy,
