@@ -3,6 +3,7 @@
 Each case runs in a fresh interpreter: the device count is fixed when JAX's backend starts.
 """
 
+import json
 import os
 import subprocess
 import sys
@@ -41,6 +42,35 @@ def test_the_users_choice_wins():
     assert _devices({"PHADAPT_CPU_DEVICES": "0"}) == "1"  # JAX's own default
     chosen = "import jax; jax.config.update('jax_num_cpu_devices', 3); " + SCRIPT
     assert _devices({}, chosen) == "3"
+
+
+def test_import_leaves_the_choice_open():
+    """Importing phadapt starts no JAX computation, so the count can still be chosen."""
+    script = (
+        "import phadapt\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge._backends, 'import phadapt started the backend'\n"
+        "phadapt.use_cpu_devices(3)\n"
+        "import jax; print(len(jax.devices()))"
+    )
+    assert _devices({}, script) == "3"
+
+
+def test_the_command_lines_device_count_is_used(tmp_path):
+    args = ["montecarlo", "--out", str(tmp_path), "--n", "3", "--chunk", "3", "--t1", "0.5"]
+    args += ["--num-save", "6", "--compare-n", "0", "--no-progress", "--devices", "3"]
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PHADAPT_CPU_DEVICES")}
+    env["PHADAPT_CACHE_DIR"] = ""
+    proc = subprocess.run(
+        [sys.executable, "-m", "phadapt", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "cannot change" not in proc.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["devices"] == 3
 
 
 def test_too_late_is_a_warning_not_a_silent_change():

@@ -9,6 +9,7 @@ import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .._custom_types import Array, Float, Vector
 from .._misc import is_concrete
@@ -20,8 +21,10 @@ DISTURBANCES = ("constant", "sine", "noise")
 
 
 def _check_non_negative(name, value):
-    if is_concrete(value) and not bool(jnp.all(jnp.isfinite(value) & (value >= 0))):
-        raise ValueError(f"`{name}` must be finite and >= 0, got {value}.")
+    if is_concrete(value):
+        checked = np.asarray(value)  # on the host: no program compiled for a check
+        if not np.all(np.isfinite(checked) & (checked >= 0)):
+            raise ValueError(f"`{name}` must be finite and >= 0, got {value}.")
 
 
 class Sensor(eqx.Module):
@@ -188,8 +191,8 @@ class Actuator(eqx.Module):
 
     def __check_init__(self):
         if self.torque_limit is not None:
-            limit = jnp.asarray(self.torque_limit)
-            if is_concrete(limit) and not bool(jnp.all(limit > 0)):
+            limit = self.torque_limit
+            if is_concrete(limit) and not np.all(np.asarray(limit) > 0):
                 raise ValueError(f"`torque_limit` must be positive, got {limit}.")
 
     @property

@@ -95,8 +95,10 @@ class Deployment(eqx.Module):
 
     sample_rate: float | None = eqx.field(static=True, default=None)
     delay_samples: int = eqx.field(static=True, default=0)
-    sensor: Sensor = Sensor()
-    actuator: Actuator = Actuator()
+    # Built per instance: a default made at class creation would start JAX's backend at
+    # `import phadapt`, before the user (or `--devices`) could choose the device count.
+    sensor: Sensor = eqx.field(default_factory=Sensor)
+    actuator: Actuator = eqx.field(default_factory=Actuator)
     substeps: int = eqx.field(static=True, default=1)
     blend_time: Float[Array, ""] | None = None
     samples_per_save: int | None = eqx.field(static=True, default=None)
