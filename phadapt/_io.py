@@ -131,7 +131,8 @@ class RunFolder:
 
     Every file goes into ``OUT.partial`` beside ``OUT`` (created with ``os.mkdir``, so
     two runs cannot share it); `commit` writes the manifest ``run.json`` (run id,
-    command, versions, devices, the files and their sizes) and renames the folder onto
+    command and its `arguments`, versions, devices, the files and their sizes) and
+    renames the folder onto
     ``OUT``. A reader sees the previous complete run or the new complete one; a run
     killed before `commit` leaves ``OUT.partial``, which ``resume=True`` continues (or
     ``overwrite=True`` discards).
@@ -142,8 +143,17 @@ class RunFolder:
     `overwrite`).
     """
 
-    def __init__(self, out, command: str, *, overwrite: bool = False, resume: bool = False):
+    def __init__(
+        self,
+        out,
+        command: str,
+        *,
+        overwrite: bool = False,
+        resume: bool = False,
+        arguments: dict | None = None,
+    ):
         out = check_output_location(out)
+        self.arguments = arguments
         if out.name.endswith(_PARTIAL):
             out = out.with_name(out.name[: -len(_PARTIAL)])
         self.final, self.command = out, command
@@ -192,7 +202,10 @@ class RunFolder:
     def _new_manifest(self) -> dict:
         run_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
         started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        return {"run_id": run_id, "command": self.command, "started": started}
+        manifest = {"run_id": run_id, "command": self.command, "started": started}
+        if self.arguments is not None:
+            manifest["arguments"] = self.arguments
+        return manifest
 
     @property
     def run_id(self) -> str:

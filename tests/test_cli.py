@@ -98,6 +98,11 @@ def test_deployment_options_reach_the_files(tmp_path):
     assert npz["saturation_fraction"].shape == (2, 2) and npz["estimate_error_max"].shape == (
         2,
     )
+    # run.json says how the run was made: every argument, the defaults too
+    arguments = json.loads((tmp_path / "run.json").read_text())["arguments"]
+    assert arguments["velocity"] == ["filtered", 0.02] and arguments["torque_limit"] == [6.0]
+    assert arguments["n"] == 2 and arguments["seed"] == 0 and arguments["rtol"] == 1e-6
+    assert "handler" not in arguments
 
 
 def test_bad_deployment_values_are_refused_in_one_line(capsys):

@@ -135,9 +135,32 @@ def run_folder(args, command: str):
             "--resume continues the run in its own folder: give --out the same folder as "
             "--resume, or leave --out out."
         )
-    folder = RunFolder(out, command, overwrite=args.overwrite, resume=resume is not None)
+    folder = RunFolder(
+        out,
+        command,
+        overwrite=args.overwrite,
+        resume=resume is not None,
+        arguments=recorded_arguments(args),
+    )
     args.out = str(folder.final)
     return folder
+
+
+def recorded_arguments(args) -> dict:
+    """Every parsed argument, defaults included (what the run's numbers came from, for
+    ``run.json``): JSON values as they are, anything else as its text."""
+    import json
+
+    recorded = {}
+    for name, value in sorted(vars(args).items()):
+        if callable(value):  # the subcommand's handler
+            continue
+        try:
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError):
+            value = str(value)
+        recorded[name] = value
+    return recorded
 
 
 # -- deployment: sampled-data control, sensors, actuators, robust adaptation ------------
