@@ -80,16 +80,12 @@ _PARTIAL = ".partial"
 
 
 def _versions() -> dict:
-    from importlib import metadata
-
     import jax
 
-    try:
-        phadapt_version = metadata.version("phadapt")
-    except metadata.PackageNotFoundError:
-        phadapt_version = "unknown"
+    from ._misc import package_version
+
     return {
-        "phadapt_version": phadapt_version,
+        "phadapt_version": package_version(),
         "jax_version": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
     }

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+import phadapt
 from phadapt.cli import main
 
 
@@ -99,7 +100,9 @@ def test_deployment_options_reach_the_files(tmp_path):
         2,
     )
     # run.json says how the run was made: every argument, the defaults too
-    arguments = json.loads((tmp_path / "run.json").read_text())["arguments"]
+    manifest = json.loads((tmp_path / "run.json").read_text())
+    assert manifest["phadapt_version"] == phadapt.__version__
+    arguments = manifest["arguments"]
     assert arguments["velocity"] == ["filtered", 0.02] and arguments["torque_limit"] == [6.0]
     assert arguments["n"] == 2 and arguments["seed"] == 0 and arguments["rtol"] == 1e-6
     assert "handler" not in arguments

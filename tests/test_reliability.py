@@ -552,3 +552,22 @@ def test_the_comparison_starts_once_the_main_run_has_traced():
     with pytest.raises(engine.Stopped):
         stopped.result()
     assert never == []
+
+
+def test_the_manifest_names_the_version_of_a_source_checkout(monkeypatch):
+    """Run from a checkout that is not installed, run.json still names the version
+    (pyproject.toml's), as ``phadapt.__version__`` does."""
+    import importlib.metadata
+    import tomllib
+
+    from phadapt._io import _versions
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    pyproject = pathlib.Path(phadapt.__file__).resolve().parents[1] / "pyproject.toml"
+    if not pyproject.exists():
+        pytest.skip("phadapt is imported from an installed copy, not a checkout")
+    monkeypatch.setattr(importlib.metadata, "version", not_installed)
+    expected = tomllib.loads(pyproject.read_text())["project"]["version"]
+    assert _versions()["phadapt_version"] == expected
