@@ -73,7 +73,7 @@ from ._controllers import (
     slotine_li_regressor as slotine_li_regressor,
     tracking_input as tracking_input,
 )
-from ._misc import package_version as _package_version
+from ._io import package_version as _package_version
 from ._robots import (
     Friction as Friction,
     Payload as Payload,

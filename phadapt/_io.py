@@ -79,10 +79,30 @@ MANIFEST = "run.json"
 _PARTIAL = ".partial"
 
 
+def package_version() -> str:
+    """The version, defined once (``[project] version`` in pyproject.toml): the installed
+    distribution's, or in a source checkout that is not installed, its pyproject.toml's.
+
+    **Returns:** the version string (``"0+unknown"`` if neither is found).
+    """
+    import importlib.metadata
+    import pathlib
+
+    try:
+        return importlib.metadata.version("phadapt")
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    pyproject = pathlib.Path(__file__).resolve().parents[1] / "pyproject.toml"
+    try:
+        import tomllib
+
+        return tomllib.loads(pyproject.read_text())["project"]["version"]
+    except (OSError, KeyError, ValueError):
+        return "0+unknown"
+
+
 def _versions() -> dict:
     import jax
-
-    from ._misc import package_version
 
     return {
         "phadapt_version": package_version(),

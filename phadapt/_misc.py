@@ -13,28 +13,6 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
-def package_version() -> str:
-    """The version, defined once (``[project] version`` in pyproject.toml): the installed
-    distribution's, or in a source checkout that is not installed, its pyproject.toml's.
-
-    **Returns:** the version string (``"0+unknown"`` if neither is found).
-    """
-    import importlib.metadata
-    import pathlib
-
-    try:
-        return importlib.metadata.version("phadapt")
-    except importlib.metadata.PackageNotFoundError:
-        pass
-    pyproject = pathlib.Path(__file__).resolve().parents[1] / "pyproject.toml"
-    try:
-        import tomllib
-
-        return tomllib.loads(pyproject.read_text())["project"]["version"]
-    except (OSError, KeyError, ValueError):
-        return "0+unknown"
-
-
 def warn_if_float32(where: str) -> None:
     """Warn that the certificates are only as good as float32 when ``jax_enable_x64`` is
     off (``PHADAPT_ENABLE_X64=0``, or turned off after importing phadapt).
