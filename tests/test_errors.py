@@ -58,6 +58,44 @@ def test_mass_matrix_wrong_shape():
         )
 
 
+def _diag_mass(q, th):
+    return jnp.diag(jnp.array([2.0, 1.0 + jnp.cos(q[1]) ** 2])) * th["m"]
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (
+            {"mass_matrix": lambda q, th: jnp.array([[2.0, 0.5], [0.0, 2.0]]) * th["m"]},
+            r"`mass_matrix` is not symmetric at q=",
+        ),
+        ({"damping": lambda q, qd, th: -jnp.eye(2)}, r"`damping` is not positive semidefinite"),
+        ({"damping": lambda q, qd, th: jnp.eye(3)}, r"`damping` must return a \(2, 2\) array"),
+        ({"potential": lambda q, th: q * th["m"]}, r"`potential` must return a scalar"),
+        (
+            {"mass_action": lambda q, v, th: 2.0 * _diag_mass(q, th) @ v},
+            r"`mass_action\(q, v, params\)` must equal",
+        ),
+        ({"uncertain": {"m": (1.0, float("nan"))}}, r"real parameter values contain NaN"),
+        ({"constants": {"g": float("inf")}}, r"constant `g` is NaN or inf"),
+    ],
+)
+def test_each_model_check_refuses_its_case(changes, message):
+    """Every eager check of a new MechanicalSystem, against a model broken in that way
+    only (the others pass: the unbroken model builds)."""
+    model = dict(
+        mass_matrix=_diag_mass,
+        dof=2,
+        uncertain={"m": (1.0, 1.2)},
+        potential=lambda q, th: th["m"] * jnp.sum(1.0 - jnp.cos(q)),
+        damping=lambda q, qd, th: 0.1 * jnp.eye(2),
+        mass_action=lambda q, v, th: _diag_mass(q, th) @ v,
+    )
+    phadapt.MechanicalSystem(**model)
+    with pytest.raises(ValueError, match=message):
+        phadapt.MechanicalSystem(**{**model, **changes})
+
+
 def test_wrong_shapes_of_state_and_gains(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)

@@ -47,7 +47,13 @@ class Gains(eqx.Module):
     @classmethod
     def diagonal(cls, kp, kd, ka) -> "Gains":
         """Gains from their diagonals, as in the paper (``Kp = diag(20, 20)``...)."""
-        return cls(*(jnp.diag(jnp.atleast_1d(jnp.asarray(g, float))) for g in (kp, kd, ka)))
+
+        def matrix(g):
+            if is_concrete(g):  # on the host: no program compiled for a diagonal
+                return np.diag(np.atleast_1d(np.asarray(g, float)))
+            return jnp.diag(jnp.atleast_1d(jnp.asarray(g, float)))
+
+        return cls(*(matrix(g) for g in (kp, kd, ka)))
 
     def diagonals(self) -> dict[str, list[float]]:
         """``{"kp": [...], "kd": [...], "ka": [...]}`` (for JSON)."""

@@ -6,6 +6,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._custom_types import Array, Float, ScalarLike, Vector
 from .._misc import is_concrete
@@ -51,11 +52,16 @@ class Sinusoid(AbstractTrajectory):
 
     def __init__(self, amplitude=(1.0, 1.0), frequency=None, phase=None, offset=None):
         dtype = jnp.result_type(float)
-        self.amplitude = jnp.asarray(amplitude, dtype)
-        zeros = jnp.zeros_like(self.amplitude)
-        self.frequency = zeros + (1.0 if frequency is None else jnp.asarray(frequency, dtype))
-        self.phase = zeros if phase is None else jnp.asarray(phase, dtype) + zeros
-        self.offset = zeros if offset is None else jnp.asarray(offset, dtype) + zeros
+        # NumPy where concrete: no program compiled for the broadcasts
+        xp = np if is_concrete(amplitude, frequency, phase, offset) else jnp
+        amplitude = xp.asarray(amplitude, dtype)
+        zeros = xp.zeros_like(amplitude)
+        frequency = zeros + (1.0 if frequency is None else xp.asarray(frequency, dtype))
+        phase = zeros if phase is None else xp.asarray(phase, dtype) + zeros
+        offset = zeros if offset is None else xp.asarray(offset, dtype) + zeros
+        self.amplitude, self.frequency, self.phase, self.offset = (
+            jnp.asarray(x) for x in (amplitude, frequency, phase, offset)
+        )
         if self.amplitude.ndim != 1:
             raise ValueError(
                 f"`amplitude` must be one value per joint, got shape {self.amplitude.shape}."

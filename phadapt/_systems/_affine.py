@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import BoundedCache, jit
+from .._misc import BoundedCache, is_concrete, jit
 from ._system import MechanicalSystem, sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
@@ -53,8 +53,12 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
     if key is not None and key in _PASSED:
         return
     qs, qdots = sample_points(system, seed=1)
-    # Evaluate at the midpoint of nominal and real, away from special values like zero.
-    theta = 0.5 * (system.nominal + system.real) + 0.1
+    # Evaluate at the midpoint of nominal and real, away from special values like zero
+    # (in NumPy where concrete: no program compiled for it).
+    nominal, real = system.nominal, system.real
+    if is_concrete(nominal, real):
+        nominal, real = np.asarray(nominal), np.asarray(real)
+    theta = 0.5 * (nominal + real) + 0.1
     terms = (
         lambda q, qdot, th: system.mass(q, th),
         lambda q, qdot, th: system.damping_matrix(q, qdot, th),

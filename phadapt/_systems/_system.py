@@ -22,7 +22,7 @@ from .._custom_types import (
     Scalar,
     Vector,
 )
-from .._misc import is_concrete
+from .._misc import is_concrete, jit
 from ._linalg import matvec, quadratic, solve_spd
 
 
@@ -257,63 +257,91 @@ def sample_points(system: MechanicalSystem, n: int = 6, seed: int = 0):
     return jnp.asarray(qs), jnp.asarray(qdots)
 
 
+def _model_terms(system: MechanicalSystem, qs, qdots) -> dict:
+    """``M``, ``D`` and ``V`` (and the mass action, where given) of the user's functions
+    at the sample points, for the nominal and the real parameters (leading axes: point,
+    then nominal/real), as NumPy arrays. One compiled program: called eagerly, every
+    operation of the user's functions would compile on its own (about 20 ms each)."""
+    return jax.tree.map(np.asarray, _model_terms_jit(system, qs, qdots))
+
+
+@jit
+def _model_terms_jit(system: MechanicalSystem, qs, qdots):
+    def at(q, qdot, theta):
+        params = system.params(theta)
+        terms = {
+            "mass": system.mass_matrix(q, params),
+            "damping": system.damping(q, qdot, params),
+            "potential": system.potential(q, params),
+        }
+        if system.mass_action is not None:
+            terms["action"] = system.mass_action(q, qdot, params)
+        return terms
+
+    thetas = jnp.stack([system.nominal, system.real])
+    per_point = jax.vmap(at, in_axes=(None, None, 0))
+    return jax.vmap(per_point, in_axes=(0, 0, None))(qs, qdots, thetas)
+
+
 def _validate(system: MechanicalSystem) -> None:
     k = system.dof
     for label, theta in (("nominal", system.nominal), ("real", system.real)):
-        if not bool(jnp.all(jnp.isfinite(theta))):
+        if not np.all(np.isfinite(np.asarray(theta))):
             raise ValueError(f"The {label} parameter values contain NaN or inf: {theta}.")
     for name, value in system.constants.items():
-        if not bool(jnp.all(jnp.isfinite(value))):
+        if not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
-    for q, qdot in zip(qs, qdots, strict=True):
-        for label, theta in (("nominal", system.nominal), ("real", system.real)):
-            mass = jnp.asarray(system.mass(q, theta))
-            if mass.shape != (k, k):
+    terms = _model_terms(system, qs, qdots)
+    for name, shape in (("mass_matrix", (k, k)), ("damping", (k, k))):
+        got = terms["mass" if name == "mass_matrix" else "damping"].shape[2:]
+        if got != shape:
+            raise ValueError(
+                f"`{name}` must return a ({k}, {k}) array for dof={k}, got shape {got}."
+            )
+    if terms["potential"].shape[2:] != ():
+        raise ValueError(
+            f"`potential` must return a scalar, got shape {terms['potential'].shape[2:]}."
+        )
+    if "action" in terms and terms["action"].shape[2:] != (k,):
+        raise ValueError(
+            f"`mass_action(q, v, params)` must return shape ({k},), got "
+            f"{terms['action'].shape[2:]}."
+        )
+    for i, (q, qdot) in enumerate(zip(np.asarray(qs), np.asarray(qdots), strict=True)):
+        for j, label in enumerate(("nominal", "real")):
+            mass = terms["mass"][i, j]
+            scale = float(np.max(np.abs(mass))) + 1e-300
+            if float(np.max(np.abs(mass - mass.T))) > 1e-10 * scale:
                 raise ValueError(
-                    f"`mass_matrix` must return a ({k}, {k}) array for dof={k}, "
-                    f"got shape {mass.shape}."
-                )
-            scale = float(jnp.max(jnp.abs(mass))) + 1e-300
-            if float(jnp.max(jnp.abs(mass - mass.T))) > 1e-10 * scale:
-                raise ValueError(
-                    f"`mass_matrix` is not symmetric at q={np.asarray(q).round(3)} with the "
+                    f"`mass_matrix` is not symmetric at q={q.round(3)} with the "
                     f"{label} parameters."
                 )
-            smallest = float(jnp.linalg.eigvalsh(mass)[0])
+            smallest = float(np.linalg.eigvalsh(mass)[0])
             if not smallest > 1e-12 * scale:
                 raise ValueError(
-                    f"`mass_matrix` is not positive definite at q={np.asarray(q).round(3)} "
+                    f"`mass_matrix` is not positive definite at q={q.round(3)} "
                     f"with the {label} parameters (smallest eigenvalue {smallest:.3g}). "
                     "Check the parameter values and the formula."
                 )
-            damping = jnp.asarray(system.damping_matrix(q, qdot, theta))
-            if damping.shape != (k, k):
-                raise ValueError(
-                    f"`damping` must return a ({k}, {k}) array, got shape {damping.shape}."
-                )
+            damping = terms["damping"][i, j]
             sym = 0.5 * (damping + damping.T)
-            dscale = float(jnp.max(jnp.abs(sym))) + 1.0
-            if float(jnp.linalg.eigvalsh(sym)[0]) < -1e-10 * dscale:
+            dscale = float(np.max(np.abs(sym))) + 1.0
+            if float(np.linalg.eigvalsh(sym)[0]) < -1e-10 * dscale:
                 raise ValueError(
-                    f"`damping` is not positive semidefinite at q={np.asarray(q).round(3)} "
+                    f"`damping` is not positive semidefinite at q={q.round(3)} "
                     f"with the {label} parameters: it would inject energy."
                 )
-            if system.mass_action is not None:
-                action = jnp.asarray(system.mass_action(q, qdot, system.params(theta)))
-                if action.shape != (k,) or float(
-                    jnp.max(jnp.abs(action - mass @ qdot))
-                ) > 1e-10 * scale * (1.0 + float(jnp.max(jnp.abs(qdot)))):
+            if "action" in terms:
+                action = terms["action"][i, j]
+                if float(np.max(np.abs(action - mass @ qdot))) > 1e-10 * scale * (
+                    1.0 + float(np.max(np.abs(qdot)))
+                ):
                     raise ValueError(
                         f"`mass_action(q, v, params)` must equal `mass_matrix(q, params) @ v` "
-                        f"(shape ({k},)); it differs at q={np.asarray(q).round(3)} with the "
+                        f"(shape ({k},)); it differs at q={q.round(3)} with the "
                         f"{label} parameters."
                     )
-            potential = jnp.asarray(system.potential(q, system.params(theta)))
-            if potential.shape != ():
-                raise ValueError(
-                    f"`potential` must return a scalar, got shape {potential.shape}."
-                )
     checks = []
     if system.mass_form_gradient is not None:
         checks.append(_validate_form_gradient)
