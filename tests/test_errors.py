@@ -78,6 +78,14 @@ def _diag_mass(q, th):
         ),
         ({"uncertain": {"m": (1.0, float("nan"))}}, r"real parameter values contain NaN"),
         ({"constants": {"g": float("inf")}}, r"constant `g` is NaN or inf"),
+        (
+            {"damping": lambda q, qd, th: jnp.eye(2) / q[0]},
+            r"`damping` returns NaN or inf at q=",
+        ),
+        (
+            {"mass_matrix": lambda q, th: _diag_mass(q, th) * th["m"] ** 5000},
+            r"`mass_matrix` returns NaN or inf at q=\[0\. 0\.\] with the real parameters",
+        ),
     ],
 )
 def test_each_model_check_refuses_its_case(changes, message):

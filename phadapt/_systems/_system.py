@@ -308,7 +308,21 @@ def _validate(system: MechanicalSystem) -> None:
             f"`mass_action(q, v, params)` must return shape ({k},), got "
             f"{terms['action'].shape[2:]}."
         )
-    for i, (q, qdot) in enumerate(zip(np.asarray(qs), np.asarray(qdots), strict=True)):
+    points = np.asarray(qs)
+    for name, key in (
+        ("mass_matrix", "mass"),
+        ("damping", "damping"),
+        ("potential", "potential"),
+    ):
+        values = terms[key]
+        finite = np.isfinite(values.reshape(*values.shape[:2], -1)).all(axis=2)
+        if not finite.all():
+            i, j = np.argwhere(~finite)[0]
+            raise ValueError(
+                f"`{name}` returns NaN or inf at q={points[i].round(3)} with the "
+                f"{('nominal', 'real')[j]} parameters."
+            )
+    for i, (q, qdot) in enumerate(zip(points, np.asarray(qdots), strict=True)):
         for j, label in enumerate(("nominal", "real")):
             mass = terms["mass"][i, j]
             scale = float(np.max(np.abs(mass))) + 1e-300
