@@ -159,13 +159,16 @@ class _Jit:
 
     def _selected(self):
         top_level = _at_top_level()
-        with self._lock:  # one build each: two would be two trace caches, two compiles
-            if top_level not in self._built:
-                options = compiler_options() if top_level else None
-                self._built[top_level] = self._jitter(
-                    self._fn, compiler_options=options or None
-                )
-        return self._built[top_level]
+        built = self._built.get(top_level)
+        if built is None:
+            with self._lock:  # one build each: two would be two trace caches, two compiles
+                if top_level not in self._built:
+                    options = compiler_options() if top_level else None
+                    self._built[top_level] = self._jitter(
+                        self._fn, compiler_options=options or None
+                    )
+            built = self._built[top_level]
+        return built
 
     def __call__(self, *args, **kwargs):
         return self._selected()(*args, **kwargs)

@@ -293,28 +293,20 @@ def _validate(system: MechanicalSystem) -> None:
             raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
     terms = _model_terms(system, qs, qdots)
-    for name, shape in (("mass_matrix", (k, k)), ("damping", (k, k))):
-        got = terms["mass" if name == "mass_matrix" else "damping"].shape[2:]
-        if got != shape:
-            raise ValueError(
-                f"`{name}` must return a ({k}, {k}) array for dof={k}, got shape {got}."
-            )
-    if terms["potential"].shape[2:] != ():
-        raise ValueError(
-            f"`potential` must return a scalar, got shape {terms['potential'].shape[2:]}."
-        )
-    if "action" in terms and terms["action"].shape[2:] != (k,):
-        raise ValueError(
-            f"`mass_action(q, v, params)` must return shape ({k},), got "
-            f"{terms['action'].shape[2:]}."
-        )
     points = np.asarray(qs)
-    for name, key in (
-        ("mass_matrix", "mass"),
-        ("damping", "damping"),
-        ("potential", "potential"),
+    for name, key, shape, what in (
+        ("mass_matrix", "mass", (k, k), f"a ({k}, {k}) array"),
+        ("damping", "damping", (k, k), f"a ({k}, {k}) array"),
+        ("potential", "potential", (), "a scalar"),
+        ("mass_action(q, v, params)", "action", (k,), f"shape ({k},)"),
     ):
+        if key not in terms:
+            continue
         values = terms[key]
+        if values.shape[2:] != shape:
+            raise ValueError(
+                f"`{name}` must return {what} for dof={k}, got shape {values.shape[2:]}."
+            )
         finite = np.isfinite(values.reshape(*values.shape[:2], -1)).all(axis=2)
         if not finite.all():
             i, j = np.argwhere(~finite)[0]

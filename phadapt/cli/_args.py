@@ -148,7 +148,8 @@ def run_folder(args, command: str):
 
 def recorded_arguments(args) -> dict:
     """Every parsed argument, defaults included (what the run's numbers came from, for
-    ``run.json``): JSON values as they are, anything else as its text."""
+    ``run.json``): JSON values as they are (`write_json` makes non-finite floats null),
+    anything else as its text."""
     import json
 
     recorded = {}
@@ -156,8 +157,8 @@ def recorded_arguments(args) -> dict:
         if callable(value):  # the subcommand's handler
             continue
         try:
-            json.dumps(value, allow_nan=False)
-        except (TypeError, ValueError):
+            json.dumps(value)
+        except TypeError:
             value = str(value)
         recorded[name] = value
     return recorded
