@@ -702,3 +702,46 @@ def test_mass_action_must_equal_the_mass_matrix():
     phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: p["m"] * v)
     with pytest.raises(ValueError, match="mass_action"):
         phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: 2 * v)
+
+
+# Serial arms of other makers from the same maintained package, each as its URDF comes
+# (default base and tip), so that `load_robot` is checked beyond the catalog's three:
+# continuous joints, fixed links between joints, other inertia conventions.
+MORE_ARMS = {
+    "ur3": "ur_description/urdf/ur3_robot.urdf",
+    "xarm7": "xarm_description/urdf/xarm7.urdf",
+    "so101": "so_arm_description/urdf/so101.urdf",
+    "talos_left_arm": "talos_data/robots/talos_left_arm.urdf",
+    "double_pendulum": "double_pendulum_description/urdf/double_pendulum_continuous.urdf",
+}
+
+
+@pytest.mark.parametrize("name", sorted(MORE_ARMS))
+def test_more_arms_against_pinocchio(name):
+    """M, gravity, C q' and the inverse dynamics of each URDF in `MORE_ARMS`, bare and
+    with a payload at its tip, against Pinocchio's model of the same file."""
+    try:
+        path = robot_path(MORE_ARMS[name])
+    except FileNotFoundError:
+        pytest.skip(f"this example-robot-data does not ship {MORE_ARMS[name]}")
+    full = pin.buildModelFromUrdf(path)
+    # phadapt's default tip: the child link of the last movable joint.
+    last = full.njoints - 1
+    tip = next(f.name for f in full.frames if f.parentJoint == last and f.type == pin.BODY)
+    payload = Payload(tip, mass=0.7, com=(0.01, -0.02, 0.04), inertia=np.eye(3) * 2e-3)
+    model = load_robot(path, payload=payload, uncertain={"payload": (np.zeros(10), None)})
+    assert model.chain.tip_link == tip
+    bare, loaded = _pin_models(dict(path=MORE_ARMS[name], locked={}, payload=payload))
+    system = model.system
+    assert system.dof == bare.nv
+    assert model.chain.joint_names == tuple(bare.names[1:])
+    rng = np.random.default_rng(7)
+    qs = rng.uniform(-np.pi, np.pi, (20, system.dof))
+    vs, accs = rng.normal(size=(2, 20, system.dof))
+    evaluate = _batched_dynamics(system)
+    for theta, reference_model in ((system.nominal, bare), (system.real, loaded)):
+        ours = jax.tree.map(np.asarray, evaluate(theta, *map(jnp.asarray, (qs, vs, accs))))
+        reference = _pin_reference(reference_model, qs, vs, accs)
+        for quantity in ours:
+            error = _relative_error(ours[quantity], reference[quantity])
+            assert error < TOL, (name, quantity, error)
