@@ -350,3 +350,25 @@ def test_affine_check_runs_once_per_system(monkeypatch):
     assert len(calls) == 1
     phadapt.AdaptivePH(system.with_real(system.real * 1.1), trajectory, gains)
     assert len(calls) == 2
+
+
+@pytest.mark.parametrize(
+    "build",
+    [phadapt.planar_2r, phadapt.vertical_2r, phadapt.pendulum, lambda: phadapt.planar_chain(3)],
+    ids=["planar_2r", "vertical_2r", "pendulum", "planar_chain"],
+)
+def test_a_second_build_reuses_what_the_first_compiled(build):
+    """Two builds of a built-in model have equal static parts (the same functions), so a
+    program traced for the first serves the second: no new trace, no new compile."""
+    first, second = build(), build()
+    assert jax.tree_util.tree_structure(first) == jax.tree_util.tree_structure(second)
+    traces = []
+
+    @eqx.filter_jit
+    def energy(system):
+        traces.append(None)
+        return system.potential(jnp.zeros(system.dof), system.params(system.real))
+
+    energy(first)
+    energy(second)
+    assert len(traces) == 1

@@ -198,6 +198,18 @@ PENDULUM_PARAMETERS = {"m": (0.8, 1.0), "c": (0.0, 0.3)}
 PENDULUM_CONSTANTS = {"l": 0.5, "g": GRAVITY}
 
 
+def pendulum_mass_matrix(q, params):
+    return jnp.reshape(params["m"] * params["l"] ** 2, (1, 1)) + 0 * q[0]
+
+
+def pendulum_potential(q, params):
+    return params["m"] * params["g"] * params["l"] * (1 - jnp.cos(q[0]))
+
+
+def pendulum_damping(q, qdot, params):
+    return jnp.reshape(params["c"], (1, 1)) + 0 * q[0]
+
+
 def pendulum(uncertain=None, constants=None) -> MechanicalSystem:
     """A 1-DOF pendulum: point mass ``m`` on a massless rod ``l``, viscous friction ``c``::
 
@@ -212,9 +224,11 @@ def pendulum(uncertain=None, constants=None) -> MechanicalSystem:
     **Returns:** a `MechanicalSystem` with ``dof = 1``.
     """
     return MechanicalSystem(
-        mass_matrix=lambda q, th: jnp.reshape(th["m"] * th["l"] ** 2, (1, 1)) + 0 * q[0],
-        potential=lambda q, th: th["m"] * th["g"] * th["l"] * (1 - jnp.cos(q[0])),
-        damping=lambda q, qdot, th: jnp.reshape(th["c"], (1, 1)) + 0 * q[0],
+        # Module-level functions, not lambdas: two calls give equal static fields, so
+        # what was compiled for one pendulum serves the next.
+        mass_matrix=pendulum_mass_matrix,
+        potential=pendulum_potential,
+        damping=pendulum_damping,
         dof=1,
         uncertain=PENDULUM_PARAMETERS if uncertain is None else uncertain,
         constants={**PENDULUM_CONSTANTS, **(constants or {})},
