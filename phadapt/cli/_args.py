@@ -63,6 +63,12 @@ def solver_options_from(args):
     """The `SolverOptions` of the arguments `add_solver_arguments` added."""
     from .._sim import solver_options
 
+    defaults = JOB_DEFAULTS[args.solver_job]
+    if args.fixed_step is not None and (args.rtol, args.atol) != (defaults.rtol, defaults.atol):
+        # A constant step has no error control: tolerances given with it would be ignored.
+        raise ValueError(
+            "--fixed-step takes no --rtol or --atol (a constant step has no error control)."
+        )
     return solver_options(
         args.solver_job,
         rtol=args.rtol,

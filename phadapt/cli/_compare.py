@@ -27,8 +27,8 @@ def add_parser(sub) -> None:
         "shared Monte Carlo set (the paper's 2R case by default)",
     )
     add_output_arguments(cmp)
-    add_system_arguments(cmp)
-    cmp.add_argument("--model", choices=("planar_2r", "vertical_2r"), help="as --system")
+    which = add_system_arguments(cmp)
+    which.add_argument("--model", choices=("planar_2r", "vertical_2r"), help="as --system")
     cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
     cmp.add_argument("--seed", type=seed, default=0)
     cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
@@ -58,6 +58,7 @@ def run(args) -> int:
     chosen = case_from(args)
     system = chosen.system
     deployment, adaptation = deployment_from(args, system)
+    options = solver_options_from(args)
     check_memory(system, args.n, args.num_save)
     folder = run_folder(args, "compare")
     grid = {name: getattr(args, name) for name in ("n", "seed", "t1", "num_save", "settle_tol")}
@@ -69,7 +70,7 @@ def run(args) -> int:
         controllers=tuple(args.controllers),
         sampler=sampler,
         chunk=args.chunk,
-        options=solver_options_from(args),
+        options=options,
         deployment=deployment,
         adaptation=adaptation,
         **grid,

@@ -4,6 +4,7 @@
 
 import argparse
 import os
+import re
 import sys
 
 from . import _compare, _montecarlo, _reproduce, _systems, _tune
@@ -13,6 +14,14 @@ COMMANDS = (_reproduce, _tune, _montecarlo, _compare, _systems)
 
 
 class Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # Any negative number is a value, not an option: argparse before Python 3.13
+        # takes "-1e-3" for an option ("--q0 -1e-3 0: expected 2 arguments").
+        self._negative_number_matcher = re.compile(
+            r"^-(\d+\.?\d*|\.\d+)(e[-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE
+        )
+
     def error(self, message):  # one clear line, exit status 2, no usage dump
         self.exit(2, f"{self.prog}: error: {message}\n")
 

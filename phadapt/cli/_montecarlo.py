@@ -217,7 +217,7 @@ def run(args) -> int:
     if result.trajectories is not None:
         _save_trajectories(result, out / "trajectories.npz")
     if args.sweep:
-        _sweep(system, laws["adaptive"], args, out)
+        _sweep(system, laws["adaptive"], args, out, deployment)
     shutil.rmtree(out / "chunks")
     final = folder.commit()
     _report(summary, final)
@@ -290,13 +290,22 @@ def _save_trajectories(result, path) -> None:
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-def _sweep(system, controller, args, out) -> None:
+def _sweep(system, controller, args, out, deployment) -> None:
     from .._io import write_json
     from ..paper import initial_error_sweep, sec5_finding
     from ..plot import plot_sweep, save
 
-    kwargs = dict(t1=args.t1, num_save=args.num_save, settle_tol=args.settle_tol)
-    kwargs["options"] = solver_options_from(args)
+    # The sweep runs the loop the main run ran: same solver, deployment and batching.
+    kwargs = dict(
+        t1=args.t1,
+        num_save=args.num_save,
+        settle_tol=args.settle_tol,
+        options=solver_options_from(args),
+        deployment=deployment,
+        batching=args.batching,
+        chunk=args.chunk,
+        progress=not args.no_progress,
+    )
     sweeps = {
         "p(0) = 0 (paper)": initial_error_sweep(system, controller, velocity="p", **kwargs),
         "ybar(0) = 0": initial_error_sweep(system, controller, velocity="ybar", **kwargs),

@@ -1,9 +1,10 @@
 """``phadapt systems``: the names ``--system`` takes, and the shared system arguments."""
 
 
-def add_system_arguments(parser) -> None:
+def add_system_arguments(parser):
     """``--system NAME`` | ``--urdf PATH``, ``--payload MASS``, ``--uncertain SPEC``
-    (read back by `case_from`)."""
+    (read back by `case_from`). Returns the group of ``--system`` and ``--urdf``, whose
+    options exclude each other."""
     from ._args import non_negative
 
     which = parser.add_mutually_exclusive_group()
@@ -24,6 +25,7 @@ def add_system_arguments(parser) -> None:
         help="robots: unknown parameters, NAME or NAME=NOMINAL:REAL, comma-separated "
         "(default: payload, its 10 inertial parameters; e.g. payload.m,d1=0:0.5)",
     )
+    return which
 
 
 def case_from(args):
