@@ -3,7 +3,8 @@ inertias, payload and joint friction are uncertain parameters in robot units, an
 parameter combinations a motion can identify.
 
     import phadapt
-    arm = phadapt.robots.load_robot("panda.urdf", tip_link="panda_link8",
+    urdf = phadapt.robots.robot_path("panda_description/urdf/panda.urdf")  # or your file
+    arm = phadapt.robots.load_robot(urdf, tip_link="panda_link8",
                                     locked_joints={"panda_finger_joint1": 0.0,
                                                    "panda_finger_joint2": 0.0},
                                     payload=phadapt.robots.Payload("panda_link8", mass=1.0))
