@@ -434,6 +434,11 @@ def test_lr_sets_the_adam_step_and_no_baseline_skips_nelder_mead(tmp_path):
     for name, lr in (("fast", 0.2), ("default", 0.05)):
         report, arguments = reports[name]
         assert arguments["lr"] == lr
+        assert report["optimizer"] == {
+            "name": "adam",
+            "learning_rate": lr,
+            "parameterization": "log",
+        }
         for gain in ("kp", "kd", "ka"):
             step = np.log(np.divide(report["final_gains"][gain], report["initial_gains"][gain]))
             np.testing.assert_allclose(np.abs(step), lr, rtol=1e-3)

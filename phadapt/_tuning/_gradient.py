@@ -255,6 +255,8 @@ class TuningResult:
     - `loss_history`: the training cost per step.
     - `heldout`: J on the held-out batch, before and after.
     - `wall_time_s`, `steps`, `seed`.
+    - `optimizer`: how the gains were trained: ``{"name": "adam", "learning_rate": ...}``
+      (``"name": "custom"`` for a given optax transformation) and the `parameterization`.
     - `params`: the final `PositiveGains`.
     """
 
@@ -266,6 +268,7 @@ class TuningResult:
     wall_time_s: float
     steps: int
     seed: int
+    optimizer: dict
     params: PositiveGains = dataclasses.field(repr=False)
 
     def to_json(self) -> dict:
@@ -437,6 +440,11 @@ def tune(
     _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
     cost = TuningCost() if cost is None else cost
     deployment = check_deployment(deployment, [0.0, cost.horizon])
+    trained_by = (
+        {"name": "adam", "learning_rate": float(learning_rate)}
+        if optimizer is None
+        else {"name": "custom", "learning_rate": None}
+    ) | {"parameterization": parameterization}
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
     x_train = sample_initial_states(system, controller, cost, train_batch, key_train)
@@ -496,6 +504,7 @@ def tune(
         wall_time_s=time.perf_counter() - start,
         steps=steps,
         seed=seed,
+        optimizer=trained_by,
         params=params,
     )
 
