@@ -133,6 +133,56 @@ def compiler_options() -> dict:
     return dict(_CPU_COMPILER_OPTIONS)
 
 
+# Programs that run once (a model's checks when it is built, the A.4 check) are compiled
+# without LLVM's optimisation: their compile is their whole cost.
+_ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0}
+_one_shot = threading.local()
+
+
+@contextlib.contextmanager
+def one_shot_compiles():
+    """Within this context, this thread's calls of phadapt's `jit` functions compile for
+    one evaluation (`one_shot_compiler_options`): for checks, whose compile is their whole
+    cost. The programs are cached apart from the optimised ones."""
+    before = getattr(_one_shot, "active", False)
+    _one_shot.active = True
+    try:
+        yield
+    finally:
+        _one_shot.active = before
+
+
+def in_one_shot(fn):
+    """`fn` running under `one_shot_compiles` in whichever thread calls it (a worker
+    thread does not inherit the caller's)."""
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        with one_shot_compiles():
+            return fn(*args, **kwargs)
+
+    return call
+
+
+@functools.cache
+def one_shot_compiler_options() -> dict:
+    """`compiler_options` plus, on CPU, LLVM at optimisation level 0, unless `XLA_FLAGS`
+    names the level or the installed XLA refuses the option."""
+    import os
+
+    options = compiler_options()
+    if jax.default_backend() != "cpu" or "xla_backend_optimization_level" in os.environ.get(
+        "XLA_FLAGS", ""
+    ):
+        return options
+    try:
+        probe = jax.jit(lambda x: x + 1, compiler_options=options | _ONE_SHOT_OPTIONS)
+        probe.lower(0.0).compile()
+    except Exception:  # noqa: BLE001 - any refusal means: the usual options
+        return options
+    return options | _ONE_SHOT_OPTIONS
+
+
 try:  # JAX takes compile options only on a top-level jit, and has no public test for it
     from jax._src.core import trace_state_clean as _trace_state_clean
 except ImportError:  # an older or newer JAX: treated as nested, compiled with the defaults
@@ -153,21 +203,24 @@ class _Jit:
     def __init__(self, fn, jitter):
         self._fn = fn
         self._jitter = jitter
-        self._built = {}  # top level (bool) -> jitted function
+        self._built = {}  # 0 nested, 1 top level, 2 top level one-shot -> jitted function
         self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
 
     def _selected(self):
         top_level = _at_top_level()
-        built = self._built.get(top_level)
+        # Nested: the enclosing program's options; at the top level, phadapt's (for one
+        # evaluation under `one_shot_compiles`).
+        kind = 0 if not top_level else 2 if getattr(_one_shot, "active", False) else 1
+        built = self._built.get(kind)
         if built is None:
             with self._lock:  # one build each: two would be two trace caches, two compiles
-                if top_level not in self._built:
-                    options = compiler_options() if top_level else None
-                    self._built[top_level] = self._jitter(
-                        self._fn, compiler_options=options or None
+                if kind not in self._built:
+                    options = (None, compiler_options, one_shot_compiler_options)[kind]
+                    self._built[kind] = self._jitter(
+                        self._fn, compiler_options=(options and options()) or None
                     )
-            built = self._built[top_level]
+            built = self._built[kind]
         return built
 
     def __call__(self, *args, **kwargs):

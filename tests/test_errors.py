@@ -157,6 +157,44 @@ def test_jit_takes_compile_options_only_at_the_top_level(monkeypatch):
     assert _misc.compiler_options.__wrapped__() == {}
 
 
+def test_one_shot_compiles_only_where_asked(monkeypatch):
+    """Under `one_shot_compiles` (a model's checks, the A.4 check) phadapt's programs
+    compile without LLVM's optimisation, cached apart from the optimised ones, in this
+    thread only (`in_one_shot` carries it into a worker); the numbers are the same."""
+    import concurrent.futures
+
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from phadapt import _misc
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the one-shot option is XLA:CPU's")
+    usual = _misc.compiler_options()
+    assert _misc.one_shot_compiler_options() == usual | {"xla_backend_optimization_level": 0}
+    built = []
+    filter_jit = eqx.filter_jit
+    monkeypatch.setattr(
+        eqx, "filter_jit", lambda fn, **kwargs: built.append(kwargs) or filter_jit(fn, **kwargs)
+    )
+    f = _misc.jit(lambda x: jnp.sin(x) * x)
+    with _misc.one_shot_compiles():
+        once = float(f(jnp.array(0.7)))
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # another thread: not asked
+            other = pool.submit(f, jnp.array(0.7)).result()
+    # The same arithmetic, optimised or not (to rounding: LLVM may contract differently).
+    assert float(f(jnp.array(0.7))) == pytest.approx(once, rel=1e-14)
+    assert float(other) == pytest.approx(once, rel=1e-14)
+    options = [b["compiler_options"] for b in built]
+    assert options == [_misc.one_shot_compiler_options(), usual or None]
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        assert float(pool.submit(_misc.in_one_shot(f), jnp.array(0.7)).result()) == once
+    assert len(built) == 2  # the one-shot program was reused
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=2")
+    assert _misc.one_shot_compiler_options.__wrapped__() == usual
+
+
 def test_host_checked_jit_keeps_checks_without_host_callbacks():
     """Called from the host, an equinox check compiles to a NaN (no host callback, so the
     program can be cached); inside the user's own trace it still raises."""

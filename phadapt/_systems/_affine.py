@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import BoundedCache, is_concrete, jit
+from .._misc import BoundedCache, is_concrete, jit, one_shot_compiles
 from ._system import MechanicalSystem, sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
@@ -77,7 +77,8 @@ def check_affine(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
             rows.append(jnp.max(hess, axis=(0, 2)) / scale)
         return jnp.stack(rows)  # (terms, m)
 
-    curvature = np.asarray(jit(jax.vmap(relative_curvature))(qs, qdots))
+    with one_shot_compiles():  # evaluated once: compiled for one evaluation
+        curvature = np.asarray(jit(jax.vmap(relative_curvature))(qs, qdots))
     for t, label in enumerate(_TERMS):
         for s in range(qs.shape[0]):
             row = curvature[s, t]

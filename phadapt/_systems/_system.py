@@ -22,7 +22,7 @@ from .._custom_types import (
     Scalar,
     Vector,
 )
-from .._misc import is_concrete, jit
+from .._misc import in_one_shot, is_concrete, jit, one_shot_compiles
 from ._linalg import matvec, quadratic, solve_spd
 
 
@@ -292,7 +292,8 @@ def _validate(system: MechanicalSystem) -> None:
         if not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
-    terms = _model_terms(system, qs, qdots)
+    with one_shot_compiles():  # checked once: compiled for one evaluation
+        terms = _model_terms(system, qs, qdots)
     points = np.asarray(qs)
     for name, key, shape, what in (
         ("mass_matrix", "mass", (k, k), f"a ({k}, {k}) array"),
@@ -358,7 +359,7 @@ def _validate(system: MechanicalSystem) -> None:
     # Each check compiles its function (a robot arm's: about a second each), and XLA
     # compiles without the GIL: side by side on the cores. The first failure is raised.
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(checks))) as pool:
-        futures = [pool.submit(check, system, qs[1], qdots) for check in checks]
+        futures = [pool.submit(in_one_shot(check), system, qs[1], qdots) for check in checks]
     for future in futures:
         future.result()
 
