@@ -15,6 +15,7 @@ from .._controllers import (
 )
 from .._io import save_figure, write_json
 from .._sim import ClosedLoopSolution, simulate
+from .._misc import one_shot_compiles
 from .._systems import planar_2r
 from ..plot import plot_estimates, plot_tracking_errors
 
@@ -86,8 +87,11 @@ def reproduce(
     trajectory = paper_trajectory()
     gains = Gains.diagonal(kp, kd, ka)
     kwargs = dict(q0=q0, p0=p0, t1=t1, num_save=num_save)
-    nominal = simulate(system, NominalTracking(system, trajectory, gains), **kwargs)
-    adaptive = simulate(system, AdaptivePH(system, trajectory, gains), **kwargs)
+    # Each law is solved once: compiled for one evaluation, which costs less than the
+    # optimised compile saves (the same numbers to rounding).
+    with one_shot_compiles():
+        nominal = simulate(system, NominalTracking(system, trajectory, gains), **kwargs)
+        adaptive = simulate(system, AdaptivePH(system, trajectory, gains), **kwargs)
     save_figure(
         plot_tracking_errors(nominal, "Fig. 2: tracking errors without adaptation"),
         out / "fig2.png",
