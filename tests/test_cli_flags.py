@@ -458,3 +458,25 @@ def test_lr_sets_the_adam_step_and_no_baseline_skips_nelder_mead(tmp_path):
 def test_bad_learning_rate_is_refused(lr, refused):
     line = refused("tune", "--lr", lr)
     assert f"argument --lr: must be positive and finite, got {lr}" in line
+
+
+@pytest.mark.parametrize(("n", "one_shot"), [("4", True), ("8", False)])
+def test_compare_compiles_each_law_for_one_evaluation_when_it_is_one_chunk(
+    n, one_shot, tmp_path, monkeypatch
+):
+    """With ``--n <= --chunk`` each law's program runs once: it is compiled for one
+    evaluation (`one_shot_compiles`); with more chunks, optimised."""
+    from phadapt import _misc
+
+    class Recorded(Exception):
+        pass
+
+    def spy(*args, **kwargs):
+        raise Recorded(getattr(_misc._one_shot, "active", False))
+
+    monkeypatch.setattr(phadapt, "compare", spy)
+    argv = ["compare", "--out", str(tmp_path / "cmp"), *CMP]
+    argv[argv.index("--n") + 1] = n
+    with pytest.raises(Recorded) as recorded:
+        main(argv)
+    assert recorded.value.args[0] is one_shot

@@ -1,5 +1,6 @@
 """``phadapt compare``: the controllers on one shared Monte Carlo set, table and figure."""
 
+import contextlib
 import time
 
 from ._args import (
@@ -49,6 +50,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from .. import UniformSampler, compare, format_table
     from .._batch import check_memory, write_comparison
+    from .._misc import one_shot_compiles
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()
@@ -63,18 +65,22 @@ def run(args) -> int:
     folder = run_folder(args, "compare")
     grid = {name: getattr(args, name) for name in ("n", "seed", "t1", "num_save", "settle_tol")}
     sampler = UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread)
-    comparison = compare(
-        chosen.system,
-        chosen.trajectory,
-        chosen.gains,
-        controllers=tuple(args.controllers),
-        sampler=sampler,
-        chunk=args.chunk,
-        options=options,
-        deployment=deployment,
-        adaptation=adaptation,
-        **grid,
-    )
+    # One chunk per law (the default): each law's program runs once, so it is compiled
+    # for one evaluation; with more chunks, optimised.
+    single = one_shot_compiles() if args.n <= args.chunk else contextlib.nullcontext()
+    with single:
+        comparison = compare(
+            chosen.system,
+            chosen.trajectory,
+            chosen.gains,
+            controllers=tuple(args.controllers),
+            sampler=sampler,
+            chunk=args.chunk,
+            options=options,
+            deployment=deployment,
+            adaptation=adaptation,
+            **grid,
+        )
     write_comparison(comparison, folder.dir, run_id=folder.run_id)
     save(plot_comparison(comparison), folder.path("compare.png"))
     final = folder.commit()
