@@ -63,8 +63,16 @@ class Excitation(eqx.Module):
 
 def _window_steps(ts: np.ndarray, window: float) -> int:
     dt = np.diff(ts)
-    if ts.ndim != 1 or ts.shape[0] < 2 or not np.allclose(dt, dt[0], rtol=1e-9, atol=0):
+    if (
+        ts.ndim != 1
+        or ts.shape[0] < 2
+        or not np.all(np.isfinite(ts))
+        or not dt[0] > 0
+        or not np.allclose(dt, dt[0], rtol=1e-9, atol=0)
+    ):
         raise ValueError("`ts` must be a uniform, increasing 1-D time grid.")
+    if not np.isfinite(window):
+        raise ValueError(f"`window` must be finite, got {window}.")
     steps = int(round(window / dt[0]))
     if not 1 <= steps < ts.shape[0] or not np.isclose(steps * dt[0], window, rtol=1e-6):
         raise ValueError(
@@ -96,9 +104,19 @@ def excitation(
       Slotine-Li ``Y`` instead).
 
     **Returns:** an `Excitation`.
+
+    **Raises:** `ValueError` if `ts` is not a uniform increasing grid, `q` or `y` is not
+    ``(len(ts), k)``, or `window` is not a positive multiple of the grid step shorter
+    than the span.
     """
     ts_np = np.asarray(ts, float)
     steps = _window_steps(ts_np, float(window))
+    for name, samples in (("q", q), ("y", y)):
+        if np.shape(samples) != (ts_np.shape[0], system.dof):
+            raise ValueError(
+                f"`{name}` must have shape (len(ts), dof) = ({ts_np.shape[0]}, {system.dof}), "
+                f"got {np.shape(samples)}."
+            )
     if regressor_fn is None:
 
         def regressor_fn(t, q_, y_):

@@ -198,16 +198,27 @@ def compare(
 
     **Returns:** a `Comparison`.
 
-    **Raises:** `ValueError` for an unknown controller name, an empty `controllers` or a
-    non-positive `n`.
+    **Raises:** `ValueError` for an unknown controller name, `controllers` given as one
+    string or empty, a non-positive `n`, an `adaptation` that is not an
+    `AbstractAdaptation`, and as `monte_carlo`.
     """
     system = planar_2r() if system is None else system
     trajectory = paper_trajectory() if trajectory is None else trajectory
     gains = paper_gains() if gains is None else gains
-    if not isinstance(n, int) or n < 1:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"`n` must be a positive int, got {n!r}.")
+    if isinstance(controllers, str):
+        raise ValueError(
+            f"`controllers` must be a sequence of names, got the string {controllers!r}; "
+            f"write ({controllers!r},)."
+        )
     if not controllers:
         raise ValueError("`controllers` is empty.")
+    if adaptation is not None and not isinstance(adaptation, AbstractAdaptation):
+        raise ValueError(
+            "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
+            f"DeadZone), got {type(adaptation).__name__}."
+        )
     built = {name: _build(name, system, trajectory, gains, adaptation) for name in controllers}
     batch = dict(seed=seed, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
     batch |= dict(options=options, chunk=chunk, progress=False, deployment=deployment)

@@ -24,14 +24,17 @@ from .._sim import (
     Deployment,
     SolverOptions,
     Status,
+    check_closed_loop,
     check_deployment,
+    check_key,
+    check_save_grid,
     solver_options,
 )
 from .._systems import MechanicalSystem
 from ._checkpoint import ChunkStore, fingerprint
 from ._engine import chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics
-from ._samplers import Sampler, UniformSampler
+from ._samplers import RadialSampler, Sampler, UniformSampler
 from ._summary import save_results, summarize
 
 
@@ -88,7 +91,8 @@ class MonteCarloResult(eqx.Module):
         return summarize(self, max_listed)
 
     def save(self, out) -> pathlib.Path:
-        """Write ``results.npz`` (per-member arrays) and ``summary.json`` into `out`."""
+        """Write ``results.npz`` (per-member arrays) and ``summary.json`` into the folder
+        `out` (`save_results`; `ValueError` if `out` is empty or a file)."""
         return save_results(self, out)
 
 
@@ -99,10 +103,10 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         raise ValueError(
             f"`controller` must be an AbstractController, got {type(controller).__name__}."
         )
-    if not (isinstance(n, int | np.integer) and n >= 1):
-        raise ValueError(f"`n` must be a positive integer, got {n!r}.")
-    if not (isinstance(chunk, int | np.integer) and chunk >= 1):
-        raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
+    check_closed_loop(system, controller)
+    for name, value in (("n", n), ("chunk", chunk)):
+        if isinstance(value, bool) or not (isinstance(value, int | np.integer) and value >= 1):
+            raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
     if ts.ndim != 1 or ts.shape[0] < 2 or not np.all(np.diff(ts) > 0) or ts[0] != 0:
         raise ValueError(
             "`ts` must be a strictly increasing 1-D array of >= 2 times from 0 (members "
@@ -110,6 +114,30 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         )
     if not (np.isfinite(settle_tol) and settle_tol > 0):
         raise ValueError(f"`settle_tol` must be positive, got {settle_tol}.")
+
+
+def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
+    """`monte_carlo`'s sampler and randomness: a callable sampler (a `RadialSampler` with
+    at least `n` distinct members), an integer `seed`, a JAX `key`, and a sequence of
+    `trajectories` indices."""
+    if not callable(sampler):
+        raise ValueError(
+            "`sampler` must be a function sampler(key, index, system, controller) -> "
+            f"Sample (e.g. UniformSampler()), got {type(sampler).__name__}."
+        )
+    if isinstance(sampler, RadialSampler) and n > sampler.num_members:
+        raise ValueError(
+            f"n={n} members, but the RadialSampler has {sampler.num_members} "
+            f"({len(sampler.radii)} radii x {sampler.num_directions} directions): the rest "
+            "would repeat its last radius."
+        )
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"`seed` must be an integer, got {seed!r}.")
+    check_key(key)
+    if isinstance(trajectories, str) or not hasattr(trajectories, "__iter__"):
+        raise ValueError(
+            f"`trajectories` must be a sequence of member indices, got {trajectories!r}."
+        )
 
 
 def check_memory(system: MechanicalSystem, n: int, num_save: int) -> None:
@@ -209,23 +237,35 @@ def monte_carlo(
     solver failure, non-finite input or state) are kept with their status and excluded
     from `MonteCarloResult.summary` statistics, which counts and lists them.
 
-    **Raises:** `ValueError` for a `system` or `controller` of the wrong type, a
-    non-positive `n` or `chunk`, save times that do not start at 0 and increase, a
-    non-positive `settle_tol`, an unknown `batching`, `options` that are not a
-    `SolverOptions` or `trajectories` indices outside ``[0, n)``.
+    **Raises:** `ValueError` for a `system` or `controller` of the wrong type or a
+    controller built for a system of other sizes, a non-positive `n` or `chunk`, a
+    non-positive `t1`, `num_save` not an integer >= 2, save times that do not start at 0
+    and increase, a non-positive `settle_tol`, an unknown `batching`, `options` that are
+    not a `SolverOptions`, a `sampler` that is not callable (or a `RadialSampler` with
+    fewer than `n` members), a `seed` that is not an integer or a `key` that is not a
+    ``jax.random.key``, a `deployment` that does not fit the system, or `trajectories`
+    that are not a sequence of indices in ``[0, n)``.
     """
     start = time.perf_counter()
-    ts = np.linspace(0.0, float(t1), int(num_save)) if ts is None else np.asarray(ts, float)
+    if ts is None:
+        check_save_grid(0.0, t1, num_save)
+        ts = np.linspace(0.0, float(t1), int(num_save))
+    else:
+        try:
+            ts = np.asarray(ts, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"`ts` must be an array of times, got {ts!r}.") from None
     check_inputs(system, controller, n, chunk, ts, settle_tol)
     check_memory(system, n, ts.shape[0])
     if batching not in ("per-member", "shared-step"):
         raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
-    key = jax.random.key(seed) if key is None else key
     sampler = UniformSampler() if sampler is None else sampler
+    check_batch_arguments(sampler, n, seed, key, trajectories)
+    key = jax.random.key(seed) if key is None else key
     options = solver_options("batch") if options is None else options
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
-    deployment = check_deployment(deployment, ts)
+    deployment = check_deployment(deployment, ts, system)
     if deployment is not None and batching != "per-member":
         raise ValueError('A `deployment` needs batching="per-member".')
     mesh = mesh_of(devices)
@@ -286,10 +326,10 @@ def describe(deployment) -> dict | None:
         "sample_rate": deployment.sample_rate,
         "delay_samples": deployment.delay_samples,
         "substeps": deployment.substeps,
-        "q_noise": float(sensor.q_noise),
+        "q_noise": np.asarray(sensor.q_noise, float).tolist(),
         "encoder_counts": sensor.encoder_counts,
         "velocity": sensor.velocity,
-        "velocity_tau": float(sensor.tau),
+        "velocity_tau": np.asarray(sensor.tau, float).tolist(),
         "torque_limit": None
         if actuator.torque_limit is None
         else np.asarray(actuator.torque_limit, float).tolist(),
@@ -298,7 +338,7 @@ def describe(deployment) -> dict | None:
         else {
             "kind": dist.kind,
             "amplitude": np.asarray(dist.amplitude, float).tolist(),
-            "frequency": float(dist.frequency),
+            "frequency": np.asarray(dist.frequency, float).tolist(),
         },
         "blend_time": None if deployment.blend_time is None else float(deployment.blend_time),
     }

@@ -9,6 +9,7 @@ import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, Int, ParamVector, Vector
+from .._misc import is_concrete
 from .._systems import MechanicalSystem
 
 
@@ -56,7 +57,9 @@ class UniformSampler(eqx.Module):
     - `center`: ``"real"`` or ``"nominal"``: the centre of the parameter draws.
     - `p0_center`: the centre of ``p0`` (zeros).
 
-    **Raises:** `ValueError` for an unknown `velocity` or `center`.
+    **Raises:** `ValueError` for an unknown `velocity` or `center`, a spread that is not
+    a finite number in its range, a `p0_center` that is not finite, or (when drawn) a
+    `p0_center` that is not one value per joint.
     """
 
     q0_spread: Float[Array, ""]
@@ -76,6 +79,13 @@ class UniformSampler(eqx.Module):
         center: str = "real",
         p0_center=None,
     ):
+        for name, value in (
+            ("q0_spread", q0_spread),
+            ("velocity_spread", velocity_spread),
+            ("param_spread", param_spread),
+        ):
+            if not _is_number(value):
+                raise ValueError(f"`{name}` must be a number, got {value!r}.")
         for name, value in (("q0_spread", q0_spread), ("velocity_spread", velocity_spread)):
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"`{name}` must be finite and >= 0, got {value}.")
@@ -93,12 +103,19 @@ class UniformSampler(eqx.Module):
         self.velocity_spread = jnp.asarray(velocity_spread, dtype)
         self.param_spread = jnp.asarray(param_spread, dtype)
         self.p0_center = None if p0_center is None else jnp.asarray(p0_center, dtype)
+        if self.p0_center is not None and not np.all(np.isfinite(np.asarray(self.p0_center))):
+            raise ValueError(f"`p0_center` must be finite, got {self.p0_center}.")
         self.velocity = velocity
         self.center = center
 
     def __call__(self, key, index, system, controller) -> Sample:
         del index
         k, m = system.dof, system.num_parameters
+        if self.p0_center is not None and self.p0_center.shape not in ((), (1,), (k,)):
+            raise ValueError(
+                f"`p0_center` must be one value per joint ({k},), got shape "
+                f"{self.p0_center.shape}."
+            )
         kq, kv, kt = jax.random.split(key, 3)
         dtype = system.real.dtype
         centre = system.real if self.center == "real" else system.nominal
@@ -114,6 +131,14 @@ class UniformSampler(eqx.Module):
         return Sample(q0=q0, p0=p0, theta=theta)
 
 
+def _is_number(value) -> bool:
+    """A real scalar (Python, NumPy or a concrete JAX scalar), not a bool or a string."""
+    return np.ndim(value) == 0 and (
+        np.issubdtype(np.asarray(value).dtype, np.integer)
+        or np.issubdtype(np.asarray(value).dtype, np.floating)
+    )
+
+
 class RadialSampler(eqx.Module):
     """The Sec. V sampler: member ``i`` starts at ``qbar(0) = radii[i // D] * direction_i``
     with ``D`` = `num_directions`, the real parameters of the system (no parameter spread).
@@ -126,11 +151,39 @@ class RadialSampler(eqx.Module):
     - `num_directions`: ``D``, the members per radius.
     - `velocity`: ``"p"`` (``p0 = 0``, the paper's start) or ``"ybar"`` (``ybar(0) = 0``:
       on the desired velocity, so only the position error differs from zero).
+
+    It draws ``len(radii) * num_directions`` distinct members (`num_members`);
+    `phadapt.monte_carlo` refuses a larger `n`.
+
+    **Raises:** `ValueError` for `radii` that are not a 1-D array of finite non-negative
+    values (when concrete), a `num_directions` that is not a positive integer, or an
+    unknown `velocity`.
     """
 
     radii: Float[Array, " r"]
     num_directions: int = eqx.field(static=True)
     velocity: str = eqx.field(static=True)
+
+    def __check_init__(self):
+        if isinstance(self.num_directions, bool) or not (
+            isinstance(self.num_directions, int | np.integer) and self.num_directions >= 1
+        ):
+            raise ValueError(
+                f"`num_directions` must be a positive integer, got {self.num_directions!r}."
+            )
+        if self.velocity not in ("p", "ybar"):
+            raise ValueError(f'`velocity` must be "p" or "ybar", got {self.velocity!r}.')
+        if np.ndim(self.radii) != 1:
+            raise ValueError(f"`radii` must be a 1-D array, got shape {np.shape(self.radii)}.")
+        if is_concrete(self.radii):
+            radii = np.asarray(self.radii, float)
+            if not np.all(np.isfinite(radii) & (radii >= 0)):
+                raise ValueError(f"`radii` must be finite and >= 0, got {radii}.")
+
+    @property
+    def num_members(self) -> int:
+        """``len(radii) * num_directions``: the distinct members it draws."""
+        return int(np.shape(self.radii)[0]) * self.num_directions
 
     def __call__(self, key, index, system, controller) -> Sample:
         radius = self.radii[index // self.num_directions]

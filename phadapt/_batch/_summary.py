@@ -1,5 +1,6 @@
 """Statistics over the successful members, and the files of a Monte Carlo run."""
 
+import os
 import pathlib
 from typing import TYPE_CHECKING
 
@@ -81,7 +82,13 @@ def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
     - `max_listed`: at most this many failed members are listed.
 
     **Returns:** a JSON-ready dict (also `MonteCarloResult.summary()`).
+
+    **Raises:** `ValueError` if `max_listed` is not an integer >= 0.
     """
+    if isinstance(max_listed, bool) or not (
+        isinstance(max_listed, int | np.integer) and max_listed >= 0
+    ):
+        raise ValueError(f"`max_listed` must be an integer >= 0, got {max_listed!r}.")
     ok = result.succeeded
     counts = {s.name: int(np.sum(result.status == s)) for s in Status if s != Status.SUCCESS}
     summary = {
@@ -133,8 +140,22 @@ def envelope(result: "MonteCarloResult", quantiles=(5, 50, 95)) -> np.ndarray:
 
 
 def save_results(result: "MonteCarloResult", out) -> pathlib.Path:
-    """Write results.npz and summary.json into `out`; returns the folder."""
+    """Write results.npz and summary.json into `out`; returns the folder.
+
+    **Arguments:**
+
+    - `result`: a `MonteCarloResult`.
+    - `out`: the folder (created if missing).
+
+    **Returns:** the folder, a ``pathlib.Path``.
+
+    **Raises:** `ValueError` if `out` is empty or an existing file.
+    """
+    if not isinstance(out, str | os.PathLike) or not os.fspath(out):
+        raise ValueError(f"`out` must name a folder, got {out!r}.")
     out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"`out` {str(out)!r} is a file, not a folder.")
     out.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(result, name) for name in NPZ_FIELDS}
     env = envelope(result)

@@ -182,15 +182,19 @@ def case(
     **Returns:** a `Case`: system, trajectory, gains, and for robots the torque limits
     and the `phadapt.robots.RobotModel`.
 
-    **Raises:** `ValueError` for an unknown name, a malformed ``chain:K``, ``panda:K`` or
-    `uncertain` item, robot arguments given to a built-in model, or a robot with nothing
-    uncertain; `ModuleNotFoundError` naming ``pip install "phadapt[robots]"`` when a
-    robot needs the missing extra.
+    **Raises:** `ValueError` for an unknown name (or one that is not a string), a
+    malformed ``chain:K``, ``panda:K`` or `uncertain` item, robot arguments given to a
+    built-in model, or a robot with nothing uncertain; `ModuleNotFoundError` naming
+    ``pip install "phadapt[robots]"`` when a robot needs the missing extra.
     """
     if isinstance(uncertain, str):
         uncertain = parse_uncertain(uncertain)
     if urdf is not None:
         return _urdf_case(urdf, payload_mass, uncertain)
+    if not isinstance(name, str):
+        raise ValueError(
+            f"`name` must be a string, one of {sorted(SYSTEMS)}, got {type(name).__name__}."
+        )
     robot_name, _, count = name.partition(":")
     if robot_name in ROBOTS and count:
         if not count.isdigit():

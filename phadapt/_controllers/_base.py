@@ -18,11 +18,13 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._custom_types import ParamVector, Scalar, ScalarLike, Vector
+from .._misc import is_concrete
 from .._systems import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
 from ._gains import Gains
-from ._robust import AbstractAdaptation, PlainAdaptation
+from ._robust import AbstractAdaptation, PlainAdaptation, Projection
 from ._trajectory import AbstractTrajectory, as_trajectory
 
 
@@ -290,8 +292,10 @@ class AbstractAdaptiveLaw(AbstractController):
     - `adaptation`: an `AbstractAdaptation`: `PlainAdaptation` (the law as written, the
       default), `Projection`, `SigmaModification` or `DeadZone`.
 
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
-    assumption A.4 fails (`check_affine`).
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, if
+    assumption A.4 fails (`check_affine`), or if the `adaptation` does not fit: bounds or
+    a prior that are not one value per uncertain parameter, or a `Projection` with a
+    (concrete) ``Ka`` that is not diagonal.
     """
 
     adaptation: AbstractAdaptation
@@ -311,6 +315,19 @@ class AbstractAdaptiveLaw(AbstractController):
                 f"The projection bounds need {system.num_parameters} values (one per "
                 f"uncertain parameter), got {lower.shape}."
             )
+        prior = getattr(adaptation, "prior", None)
+        if prior is not None and np.shape(prior) != (system.num_parameters,):
+            raise ValueError(
+                f"The sigma-modification `prior` needs {system.num_parameters} values (one "
+                f"per uncertain parameter), got shape {np.shape(prior)}."
+            )
+        if isinstance(adaptation, Projection) and is_concrete(gains.ka):
+            ka = np.asarray(gains.ka)  # on the host: no program compiled for a check
+            if np.any(ka != np.diag(np.diag(ka))):
+                raise ValueError(
+                    "Projection onto a box needs a diagonal `ka` (the adaptation gain); "
+                    f"got {ka.tolist()}."
+                )
         self.adaptation = adaptation
 
     @property

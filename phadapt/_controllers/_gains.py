@@ -24,8 +24,8 @@ class Gains(eqx.Module):
     - `kd`: ``Kd`` (k x k, or its diagonal), the damping injection ``ubar = -Kd ybar``.
     - `ka`: ``Ka`` (m x m, or its diagonal), the adaptation gain of eq. (34).
 
-    **Raises:** `ValueError` if a gain is not square, not finite, not symmetric or not
-    positive definite, or if `kp` and `kd` differ in shape.
+    **Raises:** `ValueError` if a gain is not numbers, not square, not finite, not
+    symmetric or not positive definite, or if `kp` and `kd` differ in shape.
     """
 
     kp: Float[Array, "k k"]
@@ -34,7 +34,9 @@ class Gains(eqx.Module):
 
     def __init__(self, kp, kd, ka):
         dtype = jnp.result_type(float)
-        self.kp, self.kd, self.ka = (_as_matrix(g, dtype) for g in (kp, kd, ka))
+        self.kp, self.kd, self.ka = (
+            _as_matrix(name, g, dtype) for name, g in (("kp", kp), ("kd", kd), ("ka", ka))
+        )
         for name, g in (("kp", self.kp), ("kd", self.kd), ("ka", self.ka)):
             if g.ndim != 2 or g.shape[0] != g.shape[1]:
                 raise ValueError(f"Gain `{name}` must be square, got shape {g.shape}.")
@@ -46,14 +48,34 @@ class Gains(eqx.Module):
 
     @classmethod
     def diagonal(cls, kp, kd, ka) -> "Gains":
-        """Gains from their diagonals, as in the paper (``Kp = diag(20, 20)``...)."""
+        """Gains from their diagonals, as in the paper (``Kp = diag(20, 20)``...).
 
-        def matrix(g):
+        **Arguments:**
+
+        - `kp`, `kd`, `ka`: the diagonals (a scalar or a 1-D array each).
+
+        **Returns:** a `Gains`.
+
+        **Raises:** `ValueError` for a diagonal that is a matrix (pass matrices to
+        ``Gains(kp, kd, ka)``) and as `Gains`.
+        """
+
+        for name, g in (("kp", kp), ("kd", kd), ("ka", ka)):
+            if np.ndim(g) > 1:
+                raise ValueError(
+                    f"`{name}` must be a diagonal (a scalar or a 1-D array), got shape "
+                    f"{np.shape(g)}; pass full matrices to Gains(kp, kd, ka)."
+                )
+
+        def matrix(name, g):
             if is_concrete(g):  # on the host: no program compiled for a diagonal
-                return np.diag(np.atleast_1d(np.asarray(g, float)))
+                try:
+                    return np.diag(np.atleast_1d(np.asarray(g, float)))
+                except (TypeError, ValueError):
+                    raise ValueError(f"`{name}` must be numbers, got {g!r}.") from None
             return jnp.diag(jnp.atleast_1d(jnp.asarray(g, float)))
 
-        return cls(*(matrix(g) for g in (kp, kd, ka)))
+        return cls(*(matrix(name, g) for name, g in (("kp", kp), ("kd", kd), ("ka", ka))))
 
     def diagonals(self) -> dict[str, list[float]]:
         """``{"kp": [...], "kd": [...], "ka": [...]}`` (for JSON)."""
@@ -77,6 +99,9 @@ def _check_concrete(name: str, g: np.ndarray) -> None:
         raise ValueError(f"Gain `{name}` must be positive definite, got {g.tolist()}.")
 
 
-def _as_matrix(g, dtype):
-    g = jnp.asarray(g, dtype)
+def _as_matrix(name, g, dtype):
+    try:
+        g = jnp.asarray(g, dtype)
+    except (TypeError, ValueError):
+        raise ValueError(f"Gain `{name}` must be numbers, got {g!r}.") from None
     return jnp.diag(g) if g.ndim == 1 else g

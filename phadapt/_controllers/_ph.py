@@ -196,8 +196,8 @@ class AdaptivePH(AbstractAdaptiveLaw):
     - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
     - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`).
 
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
-    assumption A.4 fails (`check_affine`).
+    **Raises:** `ValueError` if the gains, the trajectory or the `adaptation` do not fit
+    the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
     """
 
     def control(self, system, t, q, y, zhat):

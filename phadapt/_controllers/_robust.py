@@ -28,6 +28,24 @@ from .._custom_types import Matrix, ParamVector, Vector
 from .._misc import is_concrete
 
 
+def _as_number(value) -> float:
+    """`value` as a float; NaN (refused by the caller) for what is not one number."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _as_prior(prior):
+    """A prior as a float array (a list would fail inside the traced law), or None."""
+    if prior is None:
+        return None
+    try:
+        return jnp.asarray(prior, jnp.result_type(float))
+    except (TypeError, ValueError):
+        raise ValueError(f"`prior` must be numbers, got {prior!r}.") from None
+
+
 class AbstractAdaptation(eqx.Module):
     """How an adaptive law turns its raw update ``tau`` into ``zhat'``: the base of the
     robust modifications of the adaptation law (34) (and of Slotine-Li's
@@ -98,8 +116,8 @@ class Projection(AbstractAdaptation):
     - `upper`: the upper bounds, same shape (``inf`` for none).
 
     **Raises:** `ValueError` if `lower` and `upper` are not 1-D of the same shape, or if
-    ``lower > upper`` somewhere. At use, `ValueError` if the law's ``Ka`` is not
-    diagonal.
+    ``lower > upper`` somewhere. When the law is built (or at use, if its gains were
+    traced then), `ValueError` if the law's ``Ka`` is not diagonal.
     """
 
     lower: ParamVector
@@ -174,16 +192,25 @@ class SigmaModification(AbstractAdaptation):
     - `prior`: ``z0``, one value per uncertain parameter (default ``None``: zeros, the
       nominal values).
 
-    **Raises:** `ValueError` if a concrete `sigma` is negative.
+    **Raises:** `ValueError` if a concrete `sigma` is negative or not finite, or a
+    concrete `prior` is not a finite vector; when the law is built, if `prior` is not one
+    value per uncertain parameter.
     """
 
     sigma: float
-    prior: ParamVector | None = None
+    prior: ParamVector | None = eqx.field(default=None, converter=_as_prior)
     balance: ClassVar[str] = "none"
 
     def __check_init__(self):
-        if is_concrete(self.sigma) and not float(self.sigma) >= 0:
-            raise ValueError(f"`sigma` must be >= 0, got {self.sigma}.")
+        if is_concrete(self.sigma) and not 0 <= _as_number(self.sigma) < np.inf:
+            raise ValueError(f"`sigma` must be finite and >= 0, got {self.sigma!r}.")
+        if self.prior is not None and is_concrete(self.prior):
+            prior = np.asarray(self.prior, float)
+            if prior.ndim != 1 or not np.all(np.isfinite(prior)):
+                raise ValueError(
+                    f"`prior` must be a finite vector, one value per uncertain parameter, "
+                    f"got {prior}."
+                )
 
     def rate(self, tau, zhat, nominal, ka, error):
         prior = jnp.zeros_like(zhat) if self.prior is None else self.prior
@@ -202,15 +229,15 @@ class DeadZone(AbstractAdaptation):
     - `width`: the dead-zone radius ``delta >= 0`` in the units of ``ybar`` [rad/s] (or
       of ``s``); pick it above the noise level of the error.
 
-    **Raises:** `ValueError` if a concrete `width` is negative.
+    **Raises:** `ValueError` if a concrete `width` is negative or not finite.
     """
 
     width: float
     balance: ClassVar[str] = "none"
 
     def __check_init__(self):
-        if is_concrete(self.width) and not float(self.width) >= 0:
-            raise ValueError(f"`width` must be >= 0, got {self.width}.")
+        if is_concrete(self.width) and not 0 <= _as_number(self.width) < np.inf:
+            raise ValueError(f"`width` must be finite and >= 0, got {self.width!r}.")
 
     def rate(self, tau, zhat, nominal, ka, error):
         return jnp.where(error @ error > self.width**2, tau, 0.0)

@@ -105,8 +105,8 @@ class SlotineLi(AbstractAdaptiveLaw):
     - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`; `DeadZone` acts
       on ``s``).
 
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or if
-    assumption A.4 fails (`check_affine`).
+    **Raises:** `ValueError` if the gains, the trajectory or the `adaptation` do not fit
+    the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
     """
 
     def control(self, system, t, q, y, zhat):

@@ -42,7 +42,9 @@ class Sinusoid(AbstractTrajectory):
     - `frequency`: ``omega`` in rad/s (default one).
     - `phase`, `offset`: default zero (extensions of the paper's motion).
 
-    **Raises:** `ValueError` if `amplitude` is not one value per joint.
+    **Raises:** `ValueError` if `amplitude` is not one value per joint, if `frequency`,
+    `phase` or `offset` is neither a scalar nor one value per joint, or if a concrete value
+    is not finite.
     """
 
     amplitude: Vector
@@ -53,8 +55,24 @@ class Sinusoid(AbstractTrajectory):
     def __init__(self, amplitude=(1.0, 1.0), frequency=None, phase=None, offset=None):
         dtype = jnp.result_type(float)
         # NumPy where concrete: no program compiled for the broadcasts
-        xp = np if is_concrete(amplitude, frequency, phase, offset) else jnp
-        amplitude = xp.asarray(amplitude, dtype)
+        concrete = is_concrete(amplitude, frequency, phase, offset)
+        xp = np if concrete else jnp
+        try:
+            amplitude = xp.asarray(amplitude, dtype)
+            frequency, phase, offset = (
+                None if v is None else xp.asarray(v, dtype) for v in (frequency, phase, offset)
+            )
+        except (TypeError, ValueError):
+            raise ValueError(
+                "`amplitude`, `frequency`, `phase` and `offset` must be numbers, got "
+                f"{amplitude!r}, {frequency!r}, {phase!r}, {offset!r}."
+            ) from None
+        for name, value in (("frequency", frequency), ("phase", phase), ("offset", offset)):
+            if value is not None and not _broadcasts_to(np.shape(value), amplitude.shape):
+                raise ValueError(
+                    f"`{name}` must be a scalar or one value per joint like `amplitude` "
+                    f"{amplitude.shape}, got shape {np.shape(value)}."
+                )
         zeros = xp.zeros_like(amplitude)
         frequency = zeros + (1.0 if frequency is None else xp.asarray(frequency, dtype))
         phase = zeros if phase is None else xp.asarray(phase, dtype) + zeros
@@ -66,9 +84,21 @@ class Sinusoid(AbstractTrajectory):
             raise ValueError(
                 f"`amplitude` must be one value per joint, got shape {self.amplitude.shape}."
             )
+        if concrete:
+            for name in ("amplitude", "frequency", "phase", "offset"):
+                value = np.asarray(getattr(self, name))
+                if not np.all(np.isfinite(value)):
+                    raise ValueError(f"`{name}` must be finite, got {value}.")
 
     def __call__(self, t):
         return self.offset + self.amplitude * jnp.sin(self.frequency * t + self.phase)
+
+
+def _broadcasts_to(shape, target) -> bool:
+    try:
+        return np.broadcast_shapes(shape, target) == target
+    except ValueError:
+        return False
 
 
 class FunctionTrajectory(AbstractTrajectory):
@@ -125,8 +155,9 @@ class BlendedTrajectory(AbstractTrajectory):
     - `qdot0`: the initial velocity ``q'(0)`` [rad/s], one value per joint.
     - `blend_time`: ``T`` [s], the time after which ``q_r = q_d``.
 
-    **Raises:** `ValueError` if `q0` or `qdot0` does not have the trajectory's shape, or
-    if a concrete `blend_time` is not positive.
+    **Raises:** `ValueError` if `q0` or `qdot0` does not have the trajectory's shape or
+    (when concrete) is not finite, or if a concrete `blend_time` is not positive and
+    finite.
     """
 
     desired: AbstractTrajectory
@@ -146,8 +177,13 @@ class BlendedTrajectory(AbstractTrajectory):
                 f"`q0` and `qdot0` must have the trajectory's shape {qd.shape}, got "
                 f"{self.e0.shape} and {self.e1.shape}."
             )
-        if is_concrete(self.blend_time) and not float(self.blend_time) > 0:
-            raise ValueError(f"`blend_time` must be positive, got {float(self.blend_time)}.")
+        if is_concrete(self.blend_time) and not 0 < float(self.blend_time) < np.inf:
+            raise ValueError(
+                f"`blend_time` must be positive and finite, got {float(self.blend_time)}."
+            )
+        for name, value, error in (("q0", q0, self.e0), ("qdot0", qdot0, self.e1)):
+            if is_concrete(error) and not np.all(np.isfinite(np.asarray(error))):
+                raise ValueError(f"`{name}` must be finite, got {np.asarray(value)}.")
 
     def __call__(self, t):
         return self.desired(t) + quintic_blend(t / self.blend_time) * (self.e0 + t * self.e1)

@@ -131,7 +131,8 @@ def load_robot(
     kinematics and the build time.
 
     **Raises:** `ValueError` for unknown link, joint or parameter names, non-serial chains
-    and unsupported joints (see `parse_chain`).
+    and unsupported joints, locked positions or a `gravity` that are not finite numbers
+    (see `parse_chain`), or a `payload` that is not a `Payload`.
     """
     start = time.perf_counter()
     chain = parse_chain(
@@ -195,6 +196,9 @@ def _as_payloads(payload) -> tuple[Payload, ...]:
     if payload is None:
         return ()
     payloads = (payload,) if isinstance(payload, Payload) else tuple(payload)
+    for p in payloads:
+        if not isinstance(p, Payload):
+            raise ValueError(f"`payload` must be a Payload (or several), got {p!r}.")
     names = [p.name for p in payloads]
     if len(set(names)) != len(names):
         raise ValueError(f"Payload names must be distinct, got {names}.")

@@ -109,8 +109,9 @@ def identifiability(
 
     **Returns:** an `Identifiability`.
 
-    **Raises:** `ValueError` for a shape that does not match `parameter_names` or an
-    unknown `method`.
+    **Raises:** `ValueError` for a shape that does not match `parameter_names`, repeated
+    names, a regressor with no rows or with NaN or inf, an `rtol` that is not a finite
+    number >= 0, or an unknown `method`.
     """
     names = tuple(parameter_names)
     y = np.asarray(regressors, float)
@@ -118,6 +119,22 @@ def identifiability(
     m = len(names)
     if y.shape[1] != m:
         raise ValueError(f"The regressor has {y.shape[1]} columns for {m} parameter names.")
+    if len(set(names)) != m:
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"`parameter_names` must be distinct; repeated: {repeated}.")
+    if y.shape[0] == 0:
+        raise ValueError("The regressor has no rows: give at least one sample.")
+    if not np.all(np.isfinite(y)):
+        rows = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
+        raise ValueError(
+            f"The regressor holds NaN or inf (rows {rows[:10].tolist()}): check the samples."
+        )
+    try:
+        tolerance = float(rtol)
+    except (TypeError, ValueError):
+        tolerance = np.nan
+    if not 0 <= tolerance < np.inf:
+        raise ValueError(f"`rtol` must be a finite number >= 0, got {rtol!r}.")
     if method not in ("ordered", "pivoted"):
         raise ValueError(f"`method` must be 'ordered' or 'pivoted', got {method!r}.")
     norms = np.linalg.norm(y, axis=0)
@@ -195,11 +212,17 @@ def identifiable_parameters(
 
     **Returns:** an `Identifiability`.
 
-    **Raises:** `ValueError` for samples of the wrong shape (and as `identifiability`).
+    **Raises:** `ValueError` for samples of the wrong shape or of different counts (and
+    as `identifiability`).
     """
     q, qdot, qddot = (jnp.asarray(a, float) for a in (q, qdot, qddot))
     for label, a in (("q", q), ("qdot", qdot), ("qddot", qddot)):
         if a.ndim != 2 or a.shape[1] != system.dof:
             raise ValueError(f"`{label}` must have shape (n, {system.dof}), got {a.shape}.")
+    if not q.shape == qdot.shape == qddot.shape:
+        raise ValueError(
+            f"`q`, `qdot` and `qddot` must hold the same samples, got {q.shape[0]}, "
+            f"{qdot.shape[0]} and {qddot.shape[0]}."
+        )
     stack = jax.jit(jax.vmap(lambda a, b, c: torque_regressor(system, a, b, c)))(q, qdot, qddot)
     return identifiability(stack, system.parameter_names, rtol=rtol, method=method)

@@ -115,6 +115,15 @@ def transform_matrix(pose: np.ndarray) -> np.ndarray:
     return np.stack([transform(e, pose[:3, :3], pose[:3, 3]) for e in basis], axis=1)
 
 
+def _inertia_matrix(inertia) -> np.ndarray:
+    """A 3 x 3 inertia from a matrix or its six values ``(ixx, ixy, iyy, ixz, iyz, izz)``."""
+    inertia = np.asarray(inertia, float)
+    if inertia.shape == (6,):
+        ixx, ixy, iyy, ixz, iyz, izz = inertia
+        inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    return inertia
+
+
 def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None) -> np.ndarray:
     """The 10 inertial parameters ``pi`` of a body (Pinocchio's ``toDynamicParameters``
     order, about the body frame origin).
@@ -130,24 +139,31 @@ def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None)
 
     **Returns:** ``pi``, a numpy array of shape ``(10,)``.
 
-    **Raises:** `ValueError` for an inertia of the wrong shape or a negative mass.
+    **Raises:** `ValueError` for a mass that is not a finite number >= 0, a `com` that is
+    not 3 finite numbers, or an inertia or rotation of the wrong shape or not finite.
     """
-    com = np.asarray(com, float).reshape(3)
+    com = np.asarray(com, float)
+    if com.shape != (3,) or not np.all(np.isfinite(com)):
+        raise ValueError(f"`com` must be 3 finite numbers (m), got {com.tolist()}.")
     if inertia_com is None:
         inertia_com = np.zeros((3, 3))
-    inertia_com = np.asarray(inertia_com, float)
-    if inertia_com.shape == (6,):
-        ixx, ixy, iyy, ixz, iyz, izz = inertia_com
-        inertia_com = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    inertia_com = _inertia_matrix(inertia_com)
     if inertia_com.shape != (3, 3):
         raise ValueError(
             f"`inertia` must be a 3 x 3 matrix or (ixx, ixy, iyy, ixz, iyz, izz), got shape "
             f"{inertia_com.shape}."
         )
-    if not mass >= 0:
-        raise ValueError(f"`mass` must be non-negative, got {mass!r}.")
+    if not np.all(np.isfinite(inertia_com)):
+        raise ValueError(f"`inertia` must be finite, got {inertia_com.tolist()}.")
+    kind = np.asarray(mass).dtype
+    real = np.issubdtype(kind, np.integer) or np.issubdtype(kind, np.floating)
+    if not (np.ndim(mass) == 0 and real and 0 <= float(mass) < np.inf):
+        raise ValueError(f"`mass` must be a finite number >= 0, got {mass!r}.")
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, float)
+    if rotation.shape != (3, 3):
+        raise ValueError(f"`rotation` must be a 3 x 3 matrix, got shape {rotation.shape}.")
     pose = np.eye(4)
-    pose[:3, :3] = np.eye(3) if rotation is None else np.asarray(rotation, float)
+    pose[:3, :3] = rotation
     pose[:3, 3] = com
     at_com = pack(float(mass), np.zeros(3), inertia_com)
     return transform_matrix(pose) @ at_com
@@ -193,6 +209,11 @@ class Payload:
     Its parameters are its own (``payload.m`` ...), added to the body of `frame` through a
     constant linear map, so they stay affine (A.4); a payload on the last body is then
     collinear with that body's own parameters (see `identifiability`).
+
+    **Raises:** `ValueError` for a `frame` or `name` that is not a non-empty string, a
+    `mass` that is not a finite number >= 0, a `com` that is not 3 finite numbers, an
+    `inertia` of the wrong shape, not finite or not positive semidefinite, or an `origin`
+    that is not a finite 4 x 4 pose.
     """
 
     frame: str
@@ -201,6 +222,29 @@ class Payload:
     inertia: Sequence[float] | np.ndarray | None = None
     origin: np.ndarray | None = None
     name: str = "payload"
+
+    def __post_init__(self):
+        for label in ("frame", "name"):
+            value = getattr(self, label)
+            if not (isinstance(value, str) and value):
+                raise ValueError(f"`{label}` must be a non-empty string, got {value!r}.")
+        self.parameters()  # the mass, com and inertia, checked by `from_com`
+        if self.inertia is not None:
+            # the symmetric inertia of the upper triangle, the entries `pack` keeps
+            inertia = rotational_inertia(pack(0.0, np.zeros(3), _inertia_matrix(self.inertia)))
+            scale = float(np.max(np.abs(inertia)))
+            if float(np.linalg.eigvalsh(inertia)[0]) < -1e-12 * scale:
+                raise ValueError(
+                    f"`inertia` must be positive semidefinite (a rigid body's), got "
+                    f"{inertia.tolist()}."
+                )
+        if self.origin is not None:
+            origin = np.asarray(self.origin, float)
+            if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):
+                raise ValueError(
+                    f"`origin` must be a finite 4 x 4 pose (see pose_from_xyz_rpy), got "
+                    f"shape {origin.shape}."
+                )
 
     def parameters(self) -> np.ndarray:
         """``pi`` about the payload frame (the values its names default to)."""

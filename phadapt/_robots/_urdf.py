@@ -135,14 +135,17 @@ def parse_chain(
 
     **Raises:** `ValueError` for unknown link or joint names, joint types other than
     revolute, continuous, prismatic and fixed on the modelled part, locked joints that are
-    not movable, zero joint axes, mimic joints left free, and non-serial trees.
+    not movable or held at a position that is not a finite number, a `gravity` that is
+    not 3 finite numbers, zero joint axes, mimic joints left free, and non-serial trees.
     """
     locked = dict(locked_joints or {})
     joints = {j.name: j for j in robot.robot.joints}
     links = {link.name: link for link in robot.robot.links}
+    gravity = _finite_vector("gravity", gravity, 3)
     for name in locked:
         if name not in joints:
             raise _unknown("joint in `locked_joints`", name, joints)
+        locked[name] = float(_finite_vector(f"locked_joints[{name!r}]", locked[name], None))
         if joints[name].type not in MOVABLE:
             raise ValueError(
                 f"`locked_joints[{name!r}]`: a {joints[name].type} joint cannot be locked at "
@@ -219,8 +222,21 @@ def parse_chain(
         link_maps=np.stack([transform_matrix(body_of[n][1]) for n in moving]),
         link_parameters=link_params,
         frames=body_of,
-        gravity=root_to_base[:3, :3].T @ np.asarray(gravity, float).reshape(3),
+        gravity=root_to_base[:3, :3].T @ gravity,
     )
+
+
+def _finite_vector(name: str, value, size: int | None) -> np.ndarray:
+    """`value` as finite floats: `size` of them, or one number for ``size=None``."""
+    try:
+        array = np.asarray(value, float)
+    except (TypeError, ValueError):
+        array = None
+    shape = () if size is None else (size,)
+    if array is None or array.shape != shape or not np.all(np.isfinite(array)):
+        what = "a finite number" if size is None else f"{size} finite numbers"
+        raise ValueError(f"`{name}` must be {what}, got {value!r}.")
+    return array
 
 
 def _root_to_base(base_link, parent_joint, locked) -> np.ndarray:

@@ -8,6 +8,7 @@ from ._closed_loop import (
     Observation as Observation,
     StateLayout as StateLayout,
     Status as Status,
+    check_closed_loop as check_closed_loop,
     initial_state as initial_state,
     lyapunov as lyapunov,
     observe as observe,
@@ -44,6 +45,8 @@ from ._shared_step import (
 )
 from ._solve import (
     check_deployment as check_deployment,
+    check_key as check_key,
+    check_save_grid as check_save_grid,
     simulate as simulate,
     solve as solve,
     solve_deployed as solve_deployed,

@@ -71,6 +71,26 @@ def _layout(system: MechanicalSystem, controller: AbstractController) -> StateLa
     return StateLayout(system.dof, controller.num_adaptive_states(system))
 
 
+def check_closed_loop(system, controller) -> None:
+    """Refuse a `system` or `controller` of the wrong type, or a controller built for a
+    system of other sizes (its gains and trajectory fit ``controller.dof`` joints and
+    ``controller.num_parameters`` uncertain parameters). Static: safe under a trace."""
+    if not isinstance(system, MechanicalSystem):
+        raise ValueError(f"`system` must be a MechanicalSystem, got {type(system).__name__}.")
+    if not isinstance(controller, AbstractController):
+        raise ValueError(
+            f"`controller` must be an AbstractController, got {type(controller).__name__}."
+        )
+    built = (controller.dof, controller.num_parameters)
+    if built != (system.dof, system.num_parameters):
+        raise ValueError(
+            f"The controller was built for a system with dof={built[0]} and {built[1]} "
+            f"uncertain parameters; this `system` has dof={system.dof} and "
+            f"{system.num_parameters} ({list(system.parameter_names)}): build the "
+            "controller with this system."
+        )
+
+
 def _zhat_or_zeros(system, zhat):
     # The non-adaptive law carries no estimates; it sees zhat = 0.
     if zhat.shape[0] == system.num_parameters:
@@ -363,8 +383,10 @@ def initial_state(
 
     **Returns:** the state vector, float64 (with x64 on).
 
-    **Raises:** `ValueError` for a part of the wrong shape or with NaN or inf.
+    **Raises:** `ValueError` for a part that is not numbers, of the wrong shape or with
+    NaN or inf, or for a controller built for a system of other sizes.
     """
+    check_closed_loop(system, controller)
     layout = _layout(system, controller)
     dtype = system.nominal.dtype
     parts = []
@@ -373,7 +395,15 @@ def initial_state(
         ("p0", p0, system.dof),
         ("zhat0", zhat0, layout.num_adaptive),
     ):
-        value = jnp.zeros(size, dtype) if value is None else jnp.asarray(value, dtype)
+        if value is None:
+            value = jnp.zeros(size, dtype)
+        else:
+            try:
+                value = jnp.asarray(value, dtype)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"`{name}` must be an array of {size} numbers, got {value!r}."
+                ) from None
         if value.shape != (size,):
             raise ValueError(f"`{name}` must have shape ({size},), got {value.shape}.")
         if is_concrete(value) and not bool(jnp.all(jnp.isfinite(value))):

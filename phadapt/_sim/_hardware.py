@@ -27,6 +27,25 @@ def _check_non_negative(name, value):
             raise ValueError(f"`{name}` must be finite and >= 0, got {value}.")
 
 
+def _as_float(name, value):
+    """`value` as a float array, or `ValueError` naming the argument (e.g. a string)."""
+    try:
+        return jnp.asarray(value, float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`{name}` must be a number or one per joint, got {value!r}."
+        ) from None
+
+
+def check_per_joint(name: str, value, dof: int) -> None:
+    """Refuse a per-joint amplitude that is neither a scalar nor one value per joint."""
+    if value is not None and np.shape(value) not in ((), (dof,)):
+        raise ValueError(
+            f"`{name}` must be a scalar or one value per joint ({dof},), got shape "
+            f"{np.shape(value)}."
+        )
+
+
 class Sensor(eqx.Module):
     """Joint encoders and the velocity the controller uses, for a sampled `Deployment`.
 
@@ -38,9 +57,10 @@ class Sensor(eqx.Module):
 
     **Arguments:**
 
-    - `q_noise`: standard deviation of additive Gaussian noise on each measured q [rad]
-      (default 0). The draws come from the simulation's `key`, a stream of their own per
-      member, so the same key gives the same noise at any batch size.
+    - `q_noise`: standard deviation of additive Gaussian noise on each measured q [rad],
+      a scalar or one value per joint (default 0). The draws come from the simulation's
+      `key`, a stream of their own per member, so the same key gives the same noise at any
+      batch size.
     - `encoder_counts`: counts per revolution (default ``None``: no quantisation); the
       measured q is rounded to the nearest multiple of ``2 pi / encoder_counts`` [rad]
       (after the noise).
@@ -55,8 +75,9 @@ class Sensor(eqx.Module):
     - `tau`: the filter's time constant [s] (default 0; must be > 0 for ``"filtered"``,
       unused otherwise).
 
-    **Raises:** `ValueError` for an unknown `velocity`, ``encoder_counts < 1``, a negative
-    or non-finite `q_noise` or `tau`, or a ``"filtered"`` velocity without ``tau > 0``.
+    **Raises:** `ValueError` for an unknown `velocity`, `encoder_counts` not an integer
+    >= 1, a negative or non-finite `q_noise` or `tau`, a `q_noise` that is neither a
+    scalar nor a vector, or a ``"filtered"`` velocity without ``tau > 0``.
     """
 
     q_noise: Float[Array, ""]
@@ -65,14 +86,24 @@ class Sensor(eqx.Module):
     velocity: str = eqx.field(static=True)
 
     def __init__(self, q_noise=0.0, encoder_counts=None, velocity="exact", tau=0.0):
-        self.q_noise = jnp.asarray(q_noise, float)
-        self.tau = jnp.asarray(tau, float)
+        self.q_noise = _as_float("q_noise", q_noise)
+        self.tau = _as_float("tau", tau)
+        if encoder_counts is not None and not (
+            np.ndim(encoder_counts) == 0
+            and np.issubdtype(np.asarray(encoder_counts).dtype, np.integer)
+        ):
+            raise ValueError(f"`encoder_counts` must be an integer, got {encoder_counts!r}.")
         self.encoder_counts = None if encoder_counts is None else int(encoder_counts)
         self.velocity = velocity
 
     def __check_init__(self):
         if self.velocity not in VELOCITIES:
             raise ValueError(f"`velocity` must be one of {VELOCITIES}, got {self.velocity!r}.")
+        if self.q_noise.ndim > 1:
+            raise ValueError(
+                f"`q_noise` must be a scalar or one value per joint, got shape "
+                f"{self.q_noise.shape}."
+            )
         if self.encoder_counts is not None and self.encoder_counts < 1:
             raise ValueError(f"`encoder_counts` must be >= 1, got {self.encoder_counts}.")
         _check_non_negative("q_noise", self.q_noise)
@@ -83,7 +114,7 @@ class Sensor(eqx.Module):
     @property
     def ideal(self) -> bool:
         exact = self.velocity == "exact" and self.encoder_counts is None
-        return exact and is_concrete(self.q_noise) and float(self.q_noise) == 0
+        return exact and is_concrete(self.q_noise) and not np.any(np.asarray(self.q_noise))
 
     def measure(self, q: Vector, noise: Vector | None) -> Vector:
         """The measured q from the true one and a standard normal draw `noise` (None: no
@@ -130,8 +161,8 @@ class Disturbance(eqx.Module):
       ``"constant"``).
 
     **Raises:** `ValueError` for an unknown `kind`, an `amplitude` that is neither a
-    scalar nor a vector, or a negative or non-finite `frequency` (``"sine"``,
-    ``"noise"``).
+    scalar nor a vector or is not finite, or a negative or non-finite `frequency`
+    (``"sine"``, ``"noise"``).
     """
 
     amplitude: Vector
@@ -140,14 +171,16 @@ class Disturbance(eqx.Module):
 
     def __init__(self, kind, amplitude, frequency=0.0):
         self.kind = kind
-        self.amplitude = jnp.asarray(amplitude, float)
-        self.frequency = jnp.asarray(frequency, float)
+        self.amplitude = _as_float("amplitude", amplitude)
+        self.frequency = _as_float("frequency", frequency)
 
     def __check_init__(self):
         if self.kind not in DISTURBANCES:
             raise ValueError(f"`kind` must be one of {DISTURBANCES}, got {self.kind!r}.")
         if self.amplitude.ndim > 1:
             raise ValueError("`amplitude` must be a scalar or one value per joint.")
+        if is_concrete(self.amplitude) and not np.all(np.isfinite(np.asarray(self.amplitude))):
+            raise ValueError(f"`amplitude` must be finite, got {self.amplitude}.")
         if self.kind != "constant":
             _check_non_negative("frequency", self.frequency)
 
@@ -183,7 +216,9 @@ class Actuator(eqx.Module):
     - `disturbance`: a `Disturbance` torque added to the plant's input (default ``None``:
       none).
 
-    **Raises:** `ValueError` if a concrete `torque_limit` is not positive.
+    **Raises:** `ValueError` if a concrete `torque_limit` is not positive, if
+    `torque_limit` is neither a scalar nor a vector of numbers, or if `disturbance` is
+    not a `Disturbance`.
     """
 
     torque_limit: Vector | None = None
@@ -192,8 +227,24 @@ class Actuator(eqx.Module):
     def __check_init__(self):
         if self.torque_limit is not None:
             limit = self.torque_limit
-            if is_concrete(limit) and not np.all(np.asarray(limit) > 0):
-                raise ValueError(f"`torque_limit` must be positive, got {limit}.")
+            if is_concrete(limit):
+                try:
+                    checked = np.asarray(limit, float)
+                except (TypeError, ValueError):
+                    raise ValueError(
+                        f"`torque_limit` must be a number or one per joint, got {limit!r}."
+                    ) from None
+                if checked.ndim > 1:
+                    raise ValueError(
+                        f"`torque_limit` must be a scalar or one value per joint, got shape "
+                        f"{checked.shape}."
+                    )
+                if not np.all(checked > 0):
+                    raise ValueError(f"`torque_limit` must be positive, got {limit}.")
+        if self.disturbance is not None and not isinstance(self.disturbance, Disturbance):
+            raise ValueError(
+                f"`disturbance` must be a Disturbance, got {type(self.disturbance).__name__}."
+            )
 
     @property
     def ideal(self) -> bool:

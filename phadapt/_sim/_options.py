@@ -66,6 +66,10 @@ class SolverOptions(eqx.Module):
       `Status.MAX_STEPS_REACHED`.
     - `adjoint`: how reverse mode differentiates the solve (default
       ``RecursiveCheckpointAdjoint``: exact gradients of the discrete solve).
+
+    **Raises:** `ValueError` for a `solver`, `stepsize_controller` or `adjoint` that is
+    not a diffrax one, a `max_steps` that is not a positive integer, a concrete `dt0`
+    that is not positive and finite, or constant steps without `dt0`.
     """
 
     solver: diffrax.AbstractSolver
@@ -75,6 +79,19 @@ class SolverOptions(eqx.Module):
     adjoint: diffrax.AbstractAdjoint
 
     def __check_init__(self):
+        for name, value, kind in (
+            ("solver", self.solver, diffrax.AbstractSolver),
+            (
+                "stepsize_controller",
+                self.stepsize_controller,
+                diffrax.AbstractStepSizeController,
+            ),
+            ("adjoint", self.adjoint, diffrax.AbstractAdjoint),
+        ):
+            if not isinstance(value, kind):
+                raise ValueError(
+                    f"`{name}` must be a diffrax.{kind.__name__}, got {type(value).__name__}."
+                )
         if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
             raise ValueError(f"`max_steps` must be a positive integer, got {self.max_steps!r}.")
         if self.dt0 is not None and is_concrete(self.dt0):
@@ -91,7 +108,10 @@ _UNSET: Any = object()
 
 
 def _positive(name: str, value) -> float:
-    value = float(value)
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number, got {value!r}.") from None
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"`{name}` must be positive and finite, got {value}.")
     return value
@@ -130,8 +150,8 @@ def solver_options(
 
     **Returns:** a `SolverOptions`.
 
-    **Raises:** `ValueError` for an unknown job or a tolerance, step or budget that is not
-    positive.
+    **Raises:** `ValueError` for an unknown job, a tolerance, step or budget that is not
+    positive, or a `solver` or `adjoint` that is not a diffrax one.
     """
     if job not in JOB_DEFAULTS:
         raise ValueError(f"`job` must be one of {sorted(JOB_DEFAULTS)}, got {job!r}.")
@@ -143,6 +163,8 @@ def solver_options(
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}.")
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if not isinstance(adjoint, diffrax.AbstractAdjoint):
+        raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
     if fixed_step is not None:
         step = jnp.asarray(_positive("fixed_step", fixed_step), float)
         return SolverOptions(solver, diffrax.ConstantStepSize(), step, max_steps, adjoint)

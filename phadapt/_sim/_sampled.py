@@ -38,7 +38,7 @@ from ._closed_loop import (
     lyapunov_and_rate,
     solution_from_states,
 )
-from ._hardware import Actuator, Sensor
+from ._hardware import Actuator, Sensor, check_per_joint
 from ._lanes import lane_batched
 
 #: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
@@ -87,10 +87,10 @@ class Deployment(eqx.Module):
     equally spaced from the start, a whole number of samples apart
     (``(t1 - t0) f_s / (num_save - 1)`` an integer).
 
-    **Raises:** `ValueError` for a non-positive or non-finite `sample_rate`, a negative
-    or non-integer `delay_samples`, ``substeps < 1``, a `sensor` or `actuator` of the
-    wrong type, a non-ideal sensor, actuator or delay without a `sample_rate`, or a
-    non-positive `blend_time`.
+    **Raises:** `ValueError` for a `sample_rate` that is not a positive finite number, a
+    negative or non-integer `delay_samples`, ``substeps < 1``, a `sensor` or `actuator` of
+    the wrong type, a non-ideal sensor, actuator or delay without a `sample_rate`, or a
+    `blend_time` that is not positive and finite.
     """
 
     sample_rate: float | None = eqx.field(static=True, default=None)
@@ -105,9 +105,14 @@ class Deployment(eqx.Module):
 
     def __check_init__(self):
         if self.sample_rate is not None and not (
-            np.isfinite(self.sample_rate) and self.sample_rate > 0
+            isinstance(self.sample_rate, int | float | np.integer | np.floating)
+            and not isinstance(self.sample_rate, bool)
+            and np.isfinite(self.sample_rate)
+            and self.sample_rate > 0
         ):
-            raise ValueError(f"`sample_rate` must be positive [Hz], got {self.sample_rate}.")
+            raise ValueError(
+                f"`sample_rate` must be a positive number [Hz], got {self.sample_rate!r}."
+            )
         if not (isinstance(self.delay_samples, int) and self.delay_samples >= 0):
             raise ValueError(
                 f"`delay_samples` must be an int >= 0, got {self.delay_samples!r}."
@@ -123,8 +128,29 @@ class Deployment(eqx.Module):
                 "Sensors, actuators and delays act on a sampled controller: give `sample_rate`."
             )
         if self.blend_time is not None and is_concrete(self.blend_time):
-            if not float(self.blend_time) > 0:
-                raise ValueError(f"`blend_time` must be positive, got {self.blend_time}.")
+            if not 0 < float(self.blend_time) < np.inf:
+                raise ValueError(
+                    f"`blend_time` must be positive and finite, got {self.blend_time}."
+                )
+
+    def check_joints(self, dof: int) -> None:
+        """Refuse per-joint values (the sensor's `q_noise`, the actuator's `torque_limit`,
+        the disturbance's `amplitude`) that are neither scalars nor one per joint of a
+        system with `dof` joints.
+
+        **Arguments:**
+
+        - `dof`: the system's joints.
+
+        **Returns:** `None`.
+
+        **Raises:** `ValueError` naming the value that does not fit.
+        """
+        check_per_joint("Sensor.q_noise", self.sensor.q_noise, dof)
+        check_per_joint("Actuator.torque_limit", self.actuator.torque_limit, dof)
+        disturbance = self.actuator.disturbance
+        if disturbance is not None:
+            check_per_joint("Disturbance.amplitude", disturbance.amplitude, dof)
 
     @property
     def sampled(self) -> bool:

@@ -1,9 +1,12 @@
 """Solving the closed loop: `solve` (pure, for vmap and grad), `solve_on_lanes` (its
 batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."""
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
@@ -12,6 +15,8 @@ from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
     Status,
+    _layout,
+    check_closed_loop,
     initial_state,
     observe_and_check,
     observe_saved,
@@ -36,7 +41,7 @@ def solve(
     from the flat state `x0` and save at `ts`.
 
     Pure and traceable: ``jax.vmap``, ``jax.grad`` and ``jax.jvp`` work through it. Failures
-    are reported in the solution's `status`, never raised.
+    of the solve are reported in the solution's `status`, never raised.
 
     **Arguments:**
 
@@ -46,6 +51,11 @@ def solve(
     - `options`: a `SolverOptions` (keyword only).
 
     **Returns:** a `ClosedLoopSolution`.
+
+    **Raises:** `ValueError` for inputs that do not fit (checked when traced, and the
+    order of `ts` when it is concrete): a controller built for a system of other sizes,
+    `x0` of the wrong shape, `ts` not a non-empty 1-D array or not increasing, `options`
+    not a `SolverOptions`.
     """
     return _solve(system, controller, x0, ts, options, vector_field, observe_and_check)
 
@@ -65,11 +75,32 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
     **Arguments:** as `solve`.
 
     **Returns:** a `ClosedLoopSolution`.
+
+    **Raises:** `ValueError` as `solve`.
     """
     return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
 
 
+def _check_solve_inputs(system, controller, x0, ts, options) -> None:
+    """`solve`'s inputs: types and shapes (static, so also under a trace), and the order
+    of concrete save times (diffrax's own check fails deep inside the compiled solve)."""
+    check_closed_loop(system, controller)
+    if not isinstance(options, SolverOptions):
+        raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
+    size = _layout(system, controller).size
+    if np.shape(x0) != (size,):
+        raise ValueError(
+            f"`x0` must be the flat state of `initial_state`, shape ({size},), got "
+            f"{np.shape(x0)}."
+        )
+    if np.ndim(ts) != 1 or np.shape(ts)[0] < 1:
+        raise ValueError(f"`ts` must be a non-empty 1-D array of times, got {np.shape(ts)}.")
+    if is_concrete(ts) and not np.all(np.diff(np.asarray(ts)) > 0):
+        raise ValueError(f"`ts` must be strictly increasing, got {np.asarray(ts)}.")
+
+
 def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
+    _check_solve_inputs(system, controller, x0, ts, options)
     sol = integrate(field, x0, ts, (system, controller), options)
     # A NaN or inf rate at the start makes diffrax reject every step and report
     # max_steps_reached after 0 steps; name the real cause. The start is observed in
@@ -102,13 +133,53 @@ def solve_deployed(
     return (solve_on_lanes if lanes else solve)(system, controller, x0, ts, options=options)
 
 
-def check_deployment(deployment, ts):
-    """`deployment` on the grid of the concrete save times `ts` (or None)."""
+def check_deployment(deployment, ts, system=None):
+    """`deployment` on the grid of the concrete save times `ts` (or None); with `system`,
+    its per-joint amplitudes (noise, torque limits, disturbance) checked against the
+    system's joints."""
     if deployment is None:
         return None
     if not isinstance(deployment, Deployment):
         raise ValueError(f"`deployment` must be a Deployment, got {type(deployment).__name__}.")
+    if system is not None:
+        deployment.check_joints(system.dof)
     return deployment.on_grid(ts)
+
+
+def _is_integer(value) -> bool:
+    """A Python or NumPy integer (not a bool, a float or a string)."""
+    return np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
+
+
+def check_save_grid(t0, t1, num_save) -> None:
+    """Refuse save times ``linspace(t0, t1, num_save)`` that are not a grid: `num_save` not
+    an integer >= 2, `t0` or `t1` not a finite number, or ``t1 <= t0`` (concrete values
+    only)."""
+    if not (_is_integer(num_save) and num_save >= 2):
+        raise ValueError(f"`num_save` must be an integer >= 2, got {num_save!r}.")
+    for name, value in (("t0", t0), ("t1", t1)):
+        if not is_concrete(value):
+            continue
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"`{name}` must be a number [s], got {value!r}.") from None
+        if not math.isfinite(number):
+            raise ValueError(f"`{name}` must be finite, got {number}.")
+    if is_concrete(t0, t1) and not float(t1) > float(t0):
+        raise ValueError(f"`t1` must be after the start t0={float(t0)}, got t1={float(t1)}.")
+
+
+def check_key(key) -> None:
+    """Refuse a `key` that is not a JAX random key (``jax.random.key`` or the raw
+    ``jax.random.PRNGKey``); None passes (the caller's default)."""
+    if key is None:
+        return
+    dtype, shape = getattr(key, "dtype", None), getattr(key, "shape", None)
+    typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+    raw = dtype == np.uint32 and shape is not None and len(shape) == 1
+    if not (typed or raw):
+        raise ValueError(f"`key` must be a jax.random.key, got {key!r}.")
 
 
 # Trace counting lets the tests prove that new gains or states do not recompile.
@@ -161,16 +232,21 @@ def simulate(
 
     **Returns:** a `ClosedLoopSolution`.
 
-    **Raises:** `ValueError` for inputs of the wrong shape or with NaN, `RuntimeError` for
-    a failed solve when ``throw=True``.
+    **Raises:** `ValueError` for inputs of the wrong type or shape or with NaN (a
+    controller built for a system of other sizes, `num_save` not an integer >= 2, ``t1 <=
+    t0``, `ts` not increasing, a `key` that is not a ``jax.random.key``, a `deployment`
+    whose per-joint values do not fit the system), `RuntimeError` for a failed solve when
+    ``throw=True``.
     """
     warn_if_float32("phadapt.simulate")
     x0 = initial_state(system, controller, q0, p0, zhat0)
     if ts is None:
-        if not int(num_save) >= 2:
-            raise ValueError(f"`num_save` must be at least 2, got {num_save}.")
+        check_save_grid(t0, t1, num_save)
         ts = jnp.linspace(t0, t1, int(num_save))
-    ts = jnp.asarray(ts, x0.dtype)
+    try:
+        ts = jnp.asarray(ts, x0.dtype)
+    except (TypeError, ValueError):
+        raise ValueError(f"`ts` must be an array of times, got {ts!r}.") from None
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise ValueError(f"`ts` must be a 1-D array of at least 2 times, got {ts.shape}.")
     if is_concrete(ts) and not bool(jnp.all(jnp.diff(ts) > 0)):
@@ -178,7 +254,8 @@ def simulate(
     options = solver_options("simulate") if options is None else options
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
-    deployment = check_deployment(deployment, ts)
+    deployment = check_deployment(deployment, ts, system)
+    check_key(key)
     key = jax.random.key(0) if key is None else key
     sol = _solve_jit(
         system, controller, x0, ts, options=options, deployment=deployment, key=key

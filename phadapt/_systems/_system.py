@@ -91,9 +91,11 @@ class MechanicalSystem(eqx.Module):
     uncertain parameters (nominal, estimated or real, depending on who calls).
 
     **Raises:** `ValueError` (at construction, with concrete values) for a function of the
-    wrong shape, a mass matrix that is not symmetric positive definite or damping that is
-    not positive semidefinite at sample points, a name both constant and uncertain, or NaN
-    parameter values; the message says what to change.
+    wrong shape (or not a function), a mass matrix that is not symmetric positive definite
+    or damping that is not positive semidefinite at sample points, a name both constant
+    and uncertain, `uncertain` or `constants` that are not mappings, an uncertain value
+    that is not a pair of numbers, or NaN parameter values; the message says what to
+    change.
     """
 
     mass_matrix: MassMatrixFn = eqx.field(static=True)
@@ -124,8 +126,13 @@ class MechanicalSystem(eqx.Module):
     ):
         if not callable(mass_matrix):
             raise ValueError("`mass_matrix` must be a function M(q, params) -> (k, k).")
-        if not isinstance(dof, int) or dof < 1:
+        if isinstance(dof, bool) or not isinstance(dof, int) or dof < 1:
             raise ValueError(f"`dof` must be a positive int, got {dof!r}.")
+        for name, value in (("uncertain", uncertain), ("constants", constants)):
+            if value is not None and not isinstance(value, Mapping):
+                raise ValueError(
+                    f"`{name}` must be a mapping {{name: ...}}, got {type(value).__name__}."
+                )
         constants = dict(constants or {})
         uncertain = dict(uncertain)
         clash = set(constants) & set(uncertain)
@@ -135,6 +142,19 @@ class MechanicalSystem(eqx.Module):
             if not (isinstance(pair, tuple | list) and len(pair) == 2):
                 raise ValueError(
                     f"`uncertain[{name!r}]` must be a (nominal, real) pair, got {pair!r}."
+                )
+            if np.ndim(pair[0]) or np.ndim(pair[1]):
+                raise ValueError(
+                    f"`uncertain[{name!r}]` must be a pair of numbers (one parameter), got "
+                    f"{pair!r}; give each component its own name."
+                )
+        for name, fn, signature in (
+            ("potential", potential, "V(q, params) -> ()"),
+            ("damping", damping, "D(q, q', params) -> (k, k)"),
+        ):
+            if fn is not None and not callable(fn):
+                raise ValueError(
+                    f"`{name}` must be a function {signature}, got {type(fn).__name__}."
                 )
         self.mass_matrix = mass_matrix
         self.potential = _zero_potential if potential is None else potential
@@ -160,9 +180,17 @@ class MechanicalSystem(eqx.Module):
         self.dof = dof
         self.parameter_names = tuple(uncertain)
         dtype = jnp.result_type(float)
-        self.nominal = jnp.asarray([v[0] for v in uncertain.values()], dtype).reshape(-1)
-        self.real = jnp.asarray([v[1] for v in uncertain.values()], dtype).reshape(-1)
-        self.constants = {k: jnp.asarray(v, dtype) for k, v in constants.items()}
+        try:
+            self.nominal = jnp.asarray([v[0] for v in uncertain.values()], dtype).reshape(-1)
+            self.real = jnp.asarray([v[1] for v in uncertain.values()], dtype).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"`uncertain` values must be (nominal, real) pairs of numbers, got {uncertain}."
+            ) from None
+        try:
+            self.constants = {k: jnp.asarray(v, dtype) for k, v in constants.items()}
+        except (TypeError, ValueError):
+            raise ValueError(f"`constants` values must be numbers, got {constants}.") from None
         if is_concrete(self.nominal, self.real, self.constants):
             _validate(self)
 

@@ -5,8 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._controllers import Gains
 from .._misc import host_checked_jit
-from ._gradient import TuningCost, solve_for_cost
+from ._gradient import TuningCost, check_states, solve_for_cost
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):
@@ -20,10 +21,20 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
 
     **Returns:** ``(ts, bands)``: the save times and a ``(3, len(ts))`` array of the 5th,
     50th and 95th percentiles.
+
+    **Raises:** `ValueError` for a `horizon` that is not positive and finite, a `num` that
+    is not an integer >= 2, `gains` that are not a `Gains`, or `x0s` that are not a batch
+    of initial states of this closed loop.
     """
+    cost = TuningCost(horizon=horizon)  # refuses a horizon that is not positive
+    if isinstance(num, bool) or not isinstance(num, int | np.integer) or num < 2:
+        raise ValueError(f"`num` must be an integer >= 2, got {num!r}.")
+    if not isinstance(gains, Gains):
+        raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")
+    check_states(system, controller, x0s)
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
     ts = jnp.linspace(0.0, horizon, num)
-    qbar = np.asarray(_error_norms(system, controller, x0s, ts, TuningCost(horizon=horizon)))
+    qbar = np.asarray(_error_norms(system, controller, x0s, ts, cost))
     return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)
 
 

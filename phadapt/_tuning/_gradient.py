@@ -22,7 +22,9 @@ from .._misc import host_checked_jit, jit
 from .._sim import (
     JOB_DEFAULTS,
     SolverOptions,
+    StateLayout,
     Status,
+    check_closed_loop,
     check_deployment,
     initial_state,
     solve_deployed,
@@ -102,6 +104,10 @@ class TuningCost:
     - `control_weight`: ``w_u`` (1e-4).
     - `q0_spread`: [rad] (0.5); `p0`: the initial momentum (0).
     - `rtol`, `atol`, `max_steps`: the solve (defaults of ``JOB_DEFAULTS["tuning"]``).
+
+    **Raises:** `ValueError` for a `horizon`, `rtol` or `atol` that is not a positive
+    finite number, a `control_weight` or `q0_spread` that is negative or not finite, a
+    `p0` that is not finite, or a `max_steps` that is not a positive integer.
     """
 
     horizon: float = 20.0
@@ -111,6 +117,32 @@ class TuningCost:
     rtol: float = _TUNING.rtol
     atol: float = _TUNING.atol
     max_steps: int = _TUNING.max_steps
+
+    def __post_init__(self):
+        for name, least, strict in (
+            ("horizon", 0.0, True),
+            ("rtol", 0.0, True),
+            ("atol", 0.0, True),
+            ("control_weight", 0.0, False),
+            ("q0_spread", 0.0, False),
+            ("p0", -math.inf, False),
+        ):
+            value = getattr(self, name)
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"`{name}` must be a number, got {value!r}.") from None
+            above = number > least if strict else number >= least
+            if not (math.isfinite(number) and above):
+                bound = (
+                    "positive and finite"
+                    if strict
+                    else "finite" + (" and >= 0" if least == 0 else "")
+                )
+                raise ValueError(f"`{name}` must be {bound}, got {value!r}.")
+        steps = self.max_steps
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+            raise ValueError(f"`max_steps` must be a positive integer, got {steps!r}.")
 
     def options(self) -> SolverOptions:
         """The cost's `SolverOptions`: the tuning defaults with this cost's tolerances."""
@@ -151,7 +183,15 @@ def sample_initial_states(
     - `n`: the number of states; `key`: a ``jax.random.key``.
 
     **Returns:** an array ``(n, state)``, one flat state (`initial_state`) per row.
+
+    **Raises:** `ValueError` for a `cost` that is not a `TuningCost`, an `n` that is not an
+    integer >= 0, or a controller built for a system of other sizes.
     """
+    check_closed_loop(system, controller)
+    if not isinstance(cost, TuningCost):
+        raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ValueError(f"`n` must be an integer >= 0, got {n!r}.")
     qbar0 = jax.random.uniform(
         key, (n, system.dof), minval=-cost.q0_spread, maxval=cost.q0_spread, dtype=float
     )
@@ -170,7 +210,28 @@ def solve_for_cost(system, controller, x0, ts, cost: TuningCost):
     return solve_on_lanes(system, controller, x0, ts, options=cost.options())
 
 
+def initial_state_size(system, controller) -> int:
+    """The length of the flat state of `initial_state` for this closed loop."""
+    return StateLayout(system.dof, controller.num_adaptive_states(system)).size
+
+
+def check_states(system, controller, x0s) -> None:
+    """Refuse `x0s` that are not a non-empty batch of flat initial states of this closed
+    loop (shapes only: safe under a trace)."""
+    check_closed_loop(system, controller)
+    size = initial_state_size(system, controller)
+    shape = np.shape(x0s)
+    if len(shape) != 2 or shape[0] < 1 or shape[1] != size:
+        raise ValueError(
+            f"`x0s` must be a batch of flat initial states, shape (n, {size}) with n >= 1 "
+            f"(`sample_initial_states`), got {shape}."
+        )
+
+
 def _member_costs(params, system, controller, x0s, cost: TuningCost, deployment=None):
+    check_states(system, controller, x0s)
+    if not isinstance(params, PositiveGains):
+        raise ValueError(f"`params` must be a PositiveGains, got {type(params).__name__}.")
     controller = eqx.tree_at(lambda c: c.gains, controller, params.to_gains())
     ts = jnp.array([0.0, cost.horizon])
 
@@ -211,6 +272,9 @@ def batch_cost(
       ``None`` for the continuous loop.
 
     **Returns:** ``(J, statuses)``.
+
+    **Raises:** `ValueError` for `params` that are not a `PositiveGains`, or `x0s` that
+    are not a non-empty batch of initial states of this closed loop.
     """
     costs, status = _member_costs(params, system, controller, x0s, cost, deployment)
     return jnp.mean(costs), status
@@ -226,6 +290,8 @@ def batch_cost_and_grad(
     **Arguments:** as `batch_cost`.
 
     **Returns:** ``(J, statuses, dJ/dparams)``, the gradient a `PositiveGains`.
+
+    **Raises:** `ValueError` as `batch_cost`.
     """
 
     def loss(p):
@@ -433,13 +499,33 @@ def tune(
     (None where a member failed) and the counts ``failed_initial``, ``failed_final`` of
     failed held-out members.
 
-    **Raises:** `ValueError` for bad arguments or a checkpoint that is corrupt or from
-    another configuration; `RuntimeError` when a training solve fails or the gains leave
-    the finite range (the message names the cause: step budget, overflow, learning rate).
+    **Raises:** `ValueError` for bad arguments (counts that are not integers, a learning
+    rate that is not positive, a `cost` that is not a `TuningCost`, a `seed` that is not
+    an integer, an `optimizer` that is not an optax transformation, a `callback` that is
+    not callable, a controller built for a system of other sizes) or a checkpoint that is
+    corrupt or from another configuration; `RuntimeError` when a training solve fails or
+    the gains leave the finite range (the message names the cause: step budget,
+    overflow, learning rate).
     """
     _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
+    check_closed_loop(system, controller)
     cost = TuningCost() if cost is None else cost
-    deployment = check_deployment(deployment, [0.0, cost.horizon])
+    if not isinstance(cost, TuningCost):
+        raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"`seed` must be an integer, got {seed!r}.")
+    if optimizer is not None and not (
+        callable(getattr(optimizer, "init", None))
+        and callable(getattr(optimizer, "update", None))
+    ):
+        raise ValueError(
+            f"`optimizer` must be an optax GradientTransformation, got {type(optimizer).__name__}."
+        )
+    if callback is not None and not callable(callback):
+        raise ValueError(
+            f"`callback` must be callable(step, J), got {type(callback).__name__}."
+        )
+    deployment = check_deployment(deployment, [0.0, cost.horizon], system)
     trained_by = (
         {"name": "adam", "learning_rate": float(learning_rate)}
         if optimizer is None
@@ -518,7 +604,10 @@ def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, chec
     ):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
             raise ValueError(f"`{name}` must be an integer >= {least}, got {value!r}.")
-    lr = float(learning_rate)
+    try:
+        lr = float(learning_rate)
+    except (TypeError, ValueError):
+        raise ValueError(f"`learning_rate` must be a number, got {learning_rate!r}.") from None
     if not (math.isfinite(lr) and lr > 0):
         raise ValueError(f"`learning_rate` must be positive and finite, got {learning_rate}.")
 

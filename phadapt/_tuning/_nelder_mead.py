@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from ._gradient import PositiveGains, batch_cost
+from ._gradient import PositiveGains, batch_cost, check_states
 
 
 def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_evals: int):
@@ -24,7 +24,18 @@ def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_
 
     **Returns:** ``(params, history)``: `history` has one ``(evaluations, seconds, best J)``
     row per cost evaluation, for plotting against the gradient method.
+
+    **Raises:** `ValueError` for `params0` that are not a `PositiveGains`, a `max_evals`
+    that is not a positive integer, or `x0s` that are not a batch of initial states of
+    this closed loop (`batch_cost`).
     """
+    if not isinstance(params0, PositiveGains):
+        raise ValueError(f"`params0` must be a PositiveGains, got {type(params0).__name__}.")
+    if isinstance(max_evals, bool) or not (
+        isinstance(max_evals, int | np.integer) and max_evals >= 1
+    ):
+        raise ValueError(f"`max_evals` must be a positive integer, got {max_evals!r}.")
+    check_states(system, controller, x0s)
     flat0, unravel = jax.flatten_util.ravel_pytree(params0)
     history, best, start = [], np.inf, time.perf_counter()
 

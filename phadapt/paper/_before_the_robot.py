@@ -82,12 +82,20 @@ def drift_study(
     (``||qbar||`` [rad]), ``"estimate_error_at"`` (at ``t1/10``, ``t1/2`` and ``t1``),
     ``"estimate_error_max"`` (after ``t1/10``), ``"qbar_rms_last_20pct"`` (RMS of
     ``||qbar||`` over the last 20 % of the horizon) and ``"estimates_final"``.
+
+    **Raises:** `ValueError` for a scenario with an unknown reference, and as `simulate`
+    and `Deployment`.
     """
     system = planar_2r()
     gains = paper_gains()
     key = jax.random.key(seed)
     out = {}
     for name, (ref, q_noise, velocity, dist) in (scenarios or DRIFT_SCENARIOS).items():
+        if ref not in _REFERENCES:
+            raise ValueError(
+                f"Scenario {name!r}: the reference must be one of {sorted(_REFERENCES)}, "
+                f"got {ref!r}."
+            )
         deployment = Deployment(
             sample_rate,
             sensor=Sensor(q_noise, velocity=velocity, tau=0.005),

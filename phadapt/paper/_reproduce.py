@@ -1,5 +1,6 @@
 """Reproduce the paper's Sec. IV example: Figures 2-4 and a numeric summary."""
 
+import os
 import pathlib
 
 import numpy as np
@@ -14,8 +15,8 @@ from .._controllers import (
     paper_trajectory,
 )
 from .._io import save_figure, write_json
-from .._sim import ClosedLoopSolution, simulate
 from .._misc import one_shot_compiles
+from .._sim import ClosedLoopSolution, simulate
 from .._systems import planar_2r
 from ..plot import plot_estimates, plot_tracking_errors
 
@@ -80,7 +81,11 @@ def reproduce(
     - `run_id`: written into ``summary.json`` when given (`phadapt._io.RunFolder`).
 
     **Returns:** the summary dict (`summarize`).
+
+    **Raises:** `ValueError` for an empty `out`, and as `simulate` and `Gains.diagonal`.
     """
+    if not isinstance(out, str | os.PathLike) or not os.fspath(out):
+        raise ValueError(f"`out` must name a folder, got {out!r}.")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = planar_2r()

@@ -39,10 +39,17 @@ def plot_estimates(sol: ClosedLoopSolution, real, title: str = "Parameter estima
     - `ax`: an existing matplotlib axes to draw into (default: a new figure).
 
     **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
+
+    **Raises:** `ValueError` if `real` is not one value per estimated parameter.
     """
+    real = np.asarray(real)
+    if real.shape != (len(sol.parameter_names),):
+        raise ValueError(
+            f"`real` must hold one value per parameter {list(sol.parameter_names)}, got "
+            f"shape {real.shape} (pass `system.real`)."
+        )
     fig, ax = figure(ax)
     ts, est = np.asarray(sol.ts), np.asarray(sol.estimates)
-    real = np.asarray(real)
     for i, name in enumerate(sol.parameter_names):
         (line,) = ax.plot(ts, est[:, i], label=rf"$\hat{{{name[0]}}}_{{{name[1:]}}}$")
         ax.axhline(real[i], color=line.get_color(), ls="--", lw=0.8)
