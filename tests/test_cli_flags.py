@@ -357,8 +357,9 @@ def test_model_selects_the_system_of_compare(tmp_path, nominal_run):
     comparison = phadapt.compare(chosen.system, chosen.trajectory, chosen.gains, **grid)
     (vertical,) = comparison.rows()
     assert np.isfinite(vertical["settling_time_median"])
+    # To rounding: the command compiles its one chunk per law for one evaluation.
     for name in ("ise_median", "peak_torque_max", "qbar_final_median", "settling_time_median"):
-        assert row[name] == vertical[name], name
+        assert row[name] == pytest.approx(vertical[name], rel=1e-12), name
     # The default planar arm on the same members (montecarlo --nominal) does not carry
     # its weight: other errors, smaller torques.
     planar = nominal_run[0]

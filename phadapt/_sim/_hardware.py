@@ -38,8 +38,9 @@ def _as_float(name, value):
 
 
 def check_per_joint(name: str, value, dof: int) -> None:
-    """Refuse a per-joint amplitude that is neither a scalar nor one value per joint."""
-    if value is not None and np.shape(value) not in ((), (dof,)):
+    """Refuse a per-joint amplitude that is neither a scalar (or one value, ``(1,)``, which
+    broadcasts as the command line's ``--torque-limit 6`` does) nor one value per joint."""
+    if value is not None and np.shape(value) not in ((), (1,), (dof,)):
         raise ValueError(
             f"`{name}` must be a scalar or one value per joint ({dof},), got shape "
             f"{np.shape(value)}."
