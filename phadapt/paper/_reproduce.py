@@ -92,8 +92,8 @@ def reproduce(
     trajectory = paper_trajectory()
     gains = Gains.diagonal(kp, kd, ka)
     kwargs = dict(q0=q0, p0=p0, t1=t1, num_save=num_save)
-    # Each law is solved once: compiled for one evaluation, which costs less than the
-    # optimised compile saves (the same numbers to rounding).
+    # Each law is solved once: compiled for one evaluation (LLVM unoptimised), the compile
+    # saves more than the slower run costs; the same numbers to rounding.
     with one_shot_compiles():
         nominal = simulate(system, NominalTracking(system, trajectory, gains), **kwargs)
         adaptive = simulate(system, AdaptivePH(system, trajectory, gains), **kwargs)
