@@ -48,6 +48,7 @@ SAMPLED = phadapt.Deployment  # built inside the tests: no arrays at import
         (dict(num_save="3"), r"`num_save` must be an integer >= 2, got '3'"),
         (dict(q0="ab"), r"`q0` must be an array of 2 numbers, got 'ab'"),
         (dict(ts="abc"), r"`ts` must be an array of times, got 'abc'"),
+        (dict(throw="no"), r"`throw` must be True or False, got 'no'"),  # was truthy
     ],
 )
 def test_simulate_names_the_bad_argument(loop, kwargs, message):
@@ -145,6 +146,10 @@ def test_adaptations_refuse_values_that_break_the_law(paper):
         ),
         (lambda: phadapt.SigmaModification("a"), r"`sigma` must be finite and >= 0, got 'a'"),
         (lambda: phadapt.DeadZone(np.inf), r"`width` must be finite and >= 0, got inf"),
+        (  # was "needs lower <= upper"
+            lambda: phadapt.Projection(jnp.array([0.0, np.nan]), jnp.ones(2)),
+            r"Projection bounds must not be NaN",
+        ),
         (
             lambda: phadapt.SigmaModification(0.1, prior=jnp.full(4, np.nan)),
             r"`prior` must be a finite vector",
@@ -514,3 +519,11 @@ def test_edge_values_that_are_valid_are_still_accepted():
     robots.Payload("panda_link8", 0.0, inertia=np.zeros(6))
     robots.Payload("panda_link8", np.float32(1.5), com=np.array([0.0, 0.0, 0.05]))
     robots.identifiability(np.zeros((3, 4)), ["a", "b", "c", "d"], rtol=0.0)
+
+
+def test_a_fractional_joint_count_is_refused():
+    """``case("panda", joints=2.5)`` raised a TypeError deep in the catalog."""
+    with pytest.raises(ValueError, match=r"`k` \(the joints kept moving\) must be an integer"):
+        robots.robot_spec("panda", 2.5)
+    with pytest.raises(ValueError, match=r"panda has 7 joints; cannot keep 9"):
+        robots.robot_spec("panda", 9)

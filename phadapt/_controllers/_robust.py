@@ -115,8 +115,8 @@ class Projection(AbstractAdaptation):
       per uncertain parameter, in the parameter's unit; ``-inf`` for none).
     - `upper`: the upper bounds, same shape (``inf`` for none).
 
-    **Raises:** `ValueError` if `lower` and `upper` are not 1-D of the same shape, or if
-    ``lower > upper`` somewhere. When the law is built (or at use, if its gains were
+    **Raises:** `ValueError` if `lower` and `upper` are not 1-D of the same shape, hold
+    NaN, or if ``lower > upper`` somewhere. When the law is built (or at use, if its gains were
     traced then), `ValueError` if the law's ``Ka`` is not diagonal.
     """
 
@@ -135,10 +135,12 @@ class Projection(AbstractAdaptation):
                 "`lower` and `upper` must be 1-D, one value per uncertain parameter, "
                 f"got shapes {self.lower.shape} and {self.upper.shape}."
             )
-        if is_concrete(self.lower) and not bool(jnp.all(self.lower <= self.upper)):
-            raise ValueError(
-                f"Projection needs lower <= upper, got {self.lower}, {self.upper}."
-            )
+        if is_concrete(self.lower, self.upper):
+            lower, upper = np.asarray(self.lower), np.asarray(self.upper)
+            if np.isnan(lower).any() or np.isnan(upper).any():
+                raise ValueError(f"Projection bounds must not be NaN, got {lower}, {upper}.")
+            if not np.all(lower <= upper):
+                raise ValueError(f"Projection needs lower <= upper, got {lower}, {upper}.")
 
     @classmethod
     def relative(cls, nominal, low: float = 0.1, high: float = 10.0) -> "Projection":

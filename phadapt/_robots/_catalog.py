@@ -117,8 +117,10 @@ class RobotSpec:
 
         **Returns:** a `RobotSpec` (this one when ``k == dof``).
 
-        **Raises:** `ValueError` if `k` is out of range.
+        **Raises:** `ValueError` if `k` is not an integer or is out of range.
         """
+        if isinstance(k, bool) or not isinstance(k, int | np.integer):
+            raise ValueError(f"`k` (the joints kept moving) must be an integer, got {k!r}.")
         if not 1 <= k <= self.dof:
             raise ValueError(f"{self.name} has {self.dof} joints; cannot keep {k}.")
         if k == self.dof:

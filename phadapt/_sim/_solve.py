@@ -235,9 +235,11 @@ def simulate(
     **Raises:** `ValueError` for inputs of the wrong type or shape or with NaN (a
     controller built for a system of other sizes, `num_save` not an integer >= 2, ``t1 <=
     t0``, `ts` not increasing, a `key` that is not a ``jax.random.key``, a `deployment`
-    whose per-joint values do not fit the system), `RuntimeError` for a failed solve when
-    ``throw=True``.
+    whose per-joint values do not fit the system, `throw` not a bool), `RuntimeError` for
+    a failed solve when ``throw=True``.
     """
+    if not isinstance(throw, bool | np.bool_):
+        raise ValueError(f"`throw` must be True or False, got {throw!r}.")
     warn_if_float32("phadapt.simulate")
     x0 = initial_state(system, controller, q0, p0, zhat0)
     if ts is None:
