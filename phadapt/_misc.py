@@ -6,6 +6,22 @@ import functools
 import threading
 
 import jax
+import numpy as np
+
+
+def is_integer(value) -> bool:
+    """A Python or NumPy integer (or a 0-d integer array): not a bool, a float or a
+    string. For host values, never tracers."""
+    return np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
+
+
+def as_numbers(value, dtype=float, *, message: str, xp=np):
+    """``xp.asarray(value, dtype)``, or `ValueError(message)` for what is not numbers (a
+    string, a ragged list) instead of NumPy's or JAX's own message."""
+    try:
+        return xp.asarray(value, dtype)
+    except (TypeError, ValueError):
+        raise ValueError(message) from None
 
 
 def is_concrete(*xs) -> bool:

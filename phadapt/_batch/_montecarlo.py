@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._controllers import AbstractController
+from .._misc import as_numbers, is_integer
 from .._sim import (
     ClosedLoopSolution,
     Deployment,
@@ -105,7 +106,7 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         )
     check_closed_loop(system, controller)
     for name, value in (("n", n), ("chunk", chunk)):
-        if isinstance(value, bool) or not (isinstance(value, int | np.integer) and value >= 1):
+        if not (is_integer(value) and value >= 1):
             raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
     if ts.ndim != 1 or ts.shape[0] < 2 or not np.all(np.diff(ts) > 0) or ts[0] != 0:
         raise ValueError(
@@ -131,7 +132,7 @@ def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
             f"({len(sampler.radii)} radii x {sampler.num_directions} directions): the rest "
             "would repeat its last radius."
         )
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+    if not is_integer(seed):
         raise ValueError(f"`seed` must be an integer, got {seed!r}.")
     check_key(key)
     if isinstance(trajectories, str) or not hasattr(trajectories, "__iter__"):
@@ -251,10 +252,7 @@ def monte_carlo(
         check_save_grid(0.0, t1, num_save)
         ts = np.linspace(0.0, float(t1), int(num_save))
     else:
-        try:
-            ts = np.asarray(ts, float)
-        except (TypeError, ValueError):
-            raise ValueError(f"`ts` must be an array of times, got {ts!r}.") from None
+        ts = as_numbers(ts, message=f"`ts` must be an array of times, got {ts!r}.")
     check_inputs(system, controller, n, chunk, ts, settle_tol)
     check_memory(system, n, ts.shape[0])
     if batching not in ("per-member", "shared-step"):

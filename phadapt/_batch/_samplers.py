@@ -9,7 +9,7 @@ import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, Int, ParamVector, Vector
-from .._misc import is_concrete
+from .._misc import is_concrete, is_integer
 from .._systems import MechanicalSystem
 
 
@@ -165,9 +165,7 @@ class RadialSampler(eqx.Module):
     velocity: str = eqx.field(static=True)
 
     def __check_init__(self):
-        if isinstance(self.num_directions, bool) or not (
-            isinstance(self.num_directions, int | np.integer) and self.num_directions >= 1
-        ):
+        if not (is_integer(self.num_directions) and self.num_directions >= 1):
             raise ValueError(
                 f"`num_directions` must be a positive integer, got {self.num_directions!r}."
             )

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .._io import json_number, write_atomic, write_json
+from .._misc import is_integer
 from .._sim import Status
 from ._metrics import Metrics
 
@@ -85,9 +86,7 @@ def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
 
     **Raises:** `ValueError` if `max_listed` is not an integer >= 0.
     """
-    if isinstance(max_listed, bool) or not (
-        isinstance(max_listed, int | np.integer) and max_listed >= 0
-    ):
+    if not (is_integer(max_listed) and max_listed >= 0):
         raise ValueError(f"`max_listed` must be an integer >= 0, got {max_listed!r}.")
     ok = result.succeeded
     counts = {s.name: int(np.sum(result.status == s)) for s in Status if s != Status.SUCCESS}

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Array, Float
-from .._misc import is_concrete
+from .._misc import as_numbers, is_concrete
 
 
 class Gains(eqx.Module):
@@ -100,8 +100,5 @@ def _check_concrete(name: str, g: np.ndarray) -> None:
 
 
 def _as_matrix(name, g, dtype):
-    try:
-        g = jnp.asarray(g, dtype)
-    except (TypeError, ValueError):
-        raise ValueError(f"Gain `{name}` must be numbers, got {g!r}.") from None
+    g = as_numbers(g, dtype, message=f"Gain `{name}` must be numbers, got {g!r}.", xp=jnp)
     return jnp.diag(g) if g.ndim == 1 else g

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Matrix, ParamVector, Vector
-from .._misc import is_concrete
+from .._misc import as_numbers, is_concrete
 
 
 def _as_number(value) -> float:
@@ -40,10 +40,8 @@ def _as_prior(prior):
     """A prior as a float array (a list would fail inside the traced law), or None."""
     if prior is None:
         return None
-    try:
-        return jnp.asarray(prior, jnp.result_type(float))
-    except (TypeError, ValueError):
-        raise ValueError(f"`prior` must be numbers, got {prior!r}.") from None
+    message = f"`prior` must be numbers, got {prior!r}."
+    return as_numbers(prior, jnp.result_type(float), message=message, xp=jnp)
 
 
 class AbstractAdaptation(eqx.Module):

@@ -23,6 +23,7 @@ import importlib.metadata
 
 import numpy as np
 
+from .._misc import is_integer
 from ._build import RobotModel, load_robot
 from ._parameters import Payload
 
@@ -119,7 +120,7 @@ class RobotSpec:
 
         **Raises:** `ValueError` if `k` is not an integer or is out of range.
         """
-        if isinstance(k, bool) or not isinstance(k, int | np.integer):
+        if not is_integer(k):
             raise ValueError(f"`k` (the joints kept moving) must be an integer, got {k!r}.")
         if not 1 <= k <= self.dof:
             raise ValueError(f"{self.name} has {self.dof} joints; cannot keep {k}.")

@@ -10,7 +10,7 @@ import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Bool, Float, Int, Vector
-from .._misc import is_concrete
+from .._misc import as_numbers, is_concrete
 from .._systems import MechanicalSystem, smallest_eigenvalue
 
 #: Integrals accumulated inside the ODE: int ||qbar||^2, int ||ybar||^2, int ||u||^2.
@@ -398,12 +398,8 @@ def initial_state(
         if value is None:
             value = jnp.zeros(size, dtype)
         else:
-            try:
-                value = jnp.asarray(value, dtype)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"`{name}` must be an array of {size} numbers, got {value!r}."
-                ) from None
+            message = f"`{name}` must be an array of {size} numbers, got {value!r}."
+            value = as_numbers(value, dtype, message=message, xp=jnp)
         if value.shape != (size,):
             raise ValueError(f"`{name}` must have shape ({size},), got {value.shape}.")
         if is_concrete(value) and not bool(jnp.all(jnp.isfinite(value))):

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Array, Float, Vector
-from .._misc import is_concrete
+from .._misc import as_numbers, is_concrete
 
 #: Velocity estimates the controller can use.
 VELOCITIES = ("exact", "difference", "filtered")
@@ -29,12 +29,8 @@ def _check_non_negative(name, value):
 
 def _as_float(name, value):
     """`value` as a float array, or `ValueError` naming the argument (e.g. a string)."""
-    try:
-        return jnp.asarray(value, float)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"`{name}` must be a number or one per joint, got {value!r}."
-        ) from None
+    message = f"`{name}` must be a number or one per joint, got {value!r}."
+    return as_numbers(value, message=message, xp=jnp)
 
 
 def check_per_joint(name: str, value, dof: int) -> None:
@@ -229,12 +225,8 @@ class Actuator(eqx.Module):
         if self.torque_limit is not None:
             limit = self.torque_limit
             if is_concrete(limit):
-                try:
-                    checked = np.asarray(limit, float)
-                except (TypeError, ValueError):
-                    raise ValueError(
-                        f"`torque_limit` must be a number or one per joint, got {limit!r}."
-                    ) from None
+                message = f"`torque_limit` must be a number or one per joint, got {limit!r}."
+                checked = as_numbers(limit, message=message)
                 if checked.ndim > 1:
                     raise ValueError(
                         f"`torque_limit` must be a scalar or one value per joint, got shape "

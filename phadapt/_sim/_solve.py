@@ -10,7 +10,7 @@ import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
-from .._misc import host_checked_jit, is_concrete, warn_if_float32
+from .._misc import as_numbers, host_checked_jit, is_concrete, is_integer, warn_if_float32
 from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
@@ -146,16 +146,11 @@ def check_deployment(deployment, ts, system=None):
     return deployment.on_grid(ts)
 
 
-def _is_integer(value) -> bool:
-    """A Python or NumPy integer (not a bool, a float or a string)."""
-    return np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
-
-
 def check_save_grid(t0, t1, num_save) -> None:
     """Refuse save times ``linspace(t0, t1, num_save)`` that are not a grid: `num_save` not
     an integer >= 2, `t0` or `t1` not a finite number, or ``t1 <= t0`` (concrete values
     only)."""
-    if not (_is_integer(num_save) and num_save >= 2):
+    if not (is_integer(num_save) and num_save >= 2):
         raise ValueError(f"`num_save` must be an integer >= 2, got {num_save!r}.")
     for name, value in (("t0", t0), ("t1", t1)):
         if not is_concrete(value):
@@ -245,10 +240,9 @@ def simulate(
     if ts is None:
         check_save_grid(t0, t1, num_save)
         ts = jnp.linspace(t0, t1, int(num_save))
-    try:
-        ts = jnp.asarray(ts, x0.dtype)
-    except (TypeError, ValueError):
-        raise ValueError(f"`ts` must be an array of times, got {ts!r}.") from None
+    ts = as_numbers(
+        ts, x0.dtype, message=f"`ts` must be an array of times, got {ts!r}.", xp=jnp
+    )
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise ValueError(f"`ts` must be a 1-D array of at least 2 times, got {ts.shape}.")
     if is_concrete(ts) and not bool(jnp.all(jnp.diff(ts) > 0)):

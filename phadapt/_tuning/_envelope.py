@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._controllers import Gains
-from .._misc import host_checked_jit
+from .._misc import host_checked_jit, is_integer
 from ._gradient import TuningCost, check_states, solve_for_cost
 
 
@@ -27,7 +27,7 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     of initial states of this closed loop.
     """
     cost = TuningCost(horizon=horizon)  # refuses a horizon that is not positive
-    if isinstance(num, bool) or not isinstance(num, int | np.integer) or num < 2:
+    if not is_integer(num) or num < 2:
         raise ValueError(f"`num` must be an integer >= 2, got {num!r}.")
     if not isinstance(gains, Gains):
         raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")

@@ -18,7 +18,7 @@ import optax
 from .._controllers import AbstractController, Gains
 from .._custom_types import Array, Float
 from .._io import json_safe, write_atomic
-from .._misc import host_checked_jit, jit
+from .._misc import host_checked_jit, is_integer, jit
 from .._sim import (
     JOB_DEFAULTS,
     SolverOptions,
@@ -141,7 +141,7 @@ class TuningCost:
                 )
                 raise ValueError(f"`{name}` must be {bound}, got {value!r}.")
         steps = self.max_steps
-        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+        if not is_integer(steps) or steps < 1:
             raise ValueError(f"`max_steps` must be a positive integer, got {steps!r}.")
 
     def options(self) -> SolverOptions:
@@ -190,7 +190,7 @@ def sample_initial_states(
     check_closed_loop(system, controller)
     if not isinstance(cost, TuningCost):
         raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+    if not is_integer(n) or n < 0:
         raise ValueError(f"`n` must be an integer >= 0, got {n!r}.")
     qbar0 = jax.random.uniform(
         key, (n, system.dof), minval=-cost.q0_spread, maxval=cost.q0_spread, dtype=float
@@ -512,7 +512,7 @@ def tune(
     cost = TuningCost() if cost is None else cost
     if not isinstance(cost, TuningCost):
         raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+    if not is_integer(seed):
         raise ValueError(f"`seed` must be an integer, got {seed!r}.")
     if optimizer is not None and not (
         callable(getattr(optimizer, "init", None))
@@ -602,7 +602,7 @@ def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, chec
         ("heldout_batch", heldout_batch, 1),
         ("checkpoint_every", checkpoint_every, 1),
     ):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+        if not is_integer(value) or value < least:
             raise ValueError(f"`{name}` must be an integer >= {least}, got {value!r}.")
     try:
         lr = float(learning_rate)

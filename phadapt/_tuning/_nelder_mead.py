@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
+from .._misc import is_integer
 from ._gradient import PositiveGains, batch_cost, check_states
 
 
@@ -31,9 +32,7 @@ def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_
     """
     if not isinstance(params0, PositiveGains):
         raise ValueError(f"`params0` must be a PositiveGains, got {type(params0).__name__}.")
-    if isinstance(max_evals, bool) or not (
-        isinstance(max_evals, int | np.integer) and max_evals >= 1
-    ):
+    if not (is_integer(max_evals) and max_evals >= 1):
         raise ValueError(f"`max_evals` must be a positive integer, got {max_evals!r}.")
     check_states(system, controller, x0s)
     flat0, unravel = jax.flatten_util.ravel_pytree(params0)
