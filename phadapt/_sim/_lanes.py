@@ -713,8 +713,10 @@ def lane_vmap(
         if len(widths) != 1:
             raise ValueError(f"batched leaves must share one last-axis size, got {widths}")
         (n,) = widths
+        # The members' own types (weak types, shard_map's manual axes kept), so that a
+        # jitted `fn` traced for one member reuses that trace here.
         structs = [
-            jax.ShapeDtypeStruct(leaf.shape[:-1] if lane else leaf.shape, leaf.dtype)
+            jax.typeof(leaf).update(shape=leaf.shape[:-1] if lane else leaf.shape)
             for leaf, lane in zip(leaves, axes, strict=True)
         ]
         out_tree = []
@@ -834,6 +836,7 @@ def _differentiable_on_lanes(fn, treedef, static, num):
     reuse one trace, and vmap's batching of it, instead of unrolling it on lanes again.
     """
 
+    @jax.jit
     def call(*flat):
         return fn(*eqx.combine(jax.tree.unflatten(treedef, flat), static))
 
