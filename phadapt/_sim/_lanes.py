@@ -765,27 +765,42 @@ def lane_vmap_or_vmap(fn: Callable, in_axes: Sequence[int | None]) -> Callable:
     return batched
 
 
-def _vmapped_on_lanes(call: Callable) -> Callable:
-    """``call(*arrays)``, whose vmap rule is `lane_vmap_or_vmap` with batch axes last."""
+def _vmapped_on_lanes(call: Callable, per_member: tuple[int, ...] = ()) -> Callable:
+    """``call(*arrays)``, whose vmap rule is `lane_vmap_or_vmap` with batch axes last.
+
+    The batched function is jitted and kept per pattern of batched arguments, so that
+    every use with one pattern (a solver's stages, its initial rate) shares one lane
+    evaluation or one batching of the jaxpr. The arguments at `per_member` are batched
+    even where the call shares them (broadcast), so that calls that differ only there
+    (a shared start time against each member's own time) share that pattern too.
+    """
 
     @jax.custom_batching.custom_vmap
     def batchable(*flat):
         return call(*flat)
 
+    by_pattern = {}
+
     @batchable.def_vmap
     def rule(axis_size, in_batched, *flat):
-        del axis_size
-        last = [
-            jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(flat, in_batched, strict=True)
-        ]
-        outs = lane_vmap_or_vmap(call, [-1 if b else None for b in in_batched])(*last)
-        outs = jax.tree.map(lambda y: jnp.moveaxis(y, -1, 0), outs)
+        in_batched, flat = list(in_batched), list(flat)
+        for i in per_member:
+            if not in_batched[i]:
+                flat[i] = jnp.broadcast_to(flat[i], (axis_size, *jnp.shape(flat[i])))
+                in_batched[i] = True
+        pattern = tuple(in_batched)
+        batched = by_pattern.get(pattern)
+        if batched is None:
+            batched = jax.jit(lane_vmap_or_vmap(call, [-1 if b else None for b in pattern]))
+            by_pattern[pattern] = batched
+        last = [jnp.moveaxis(x, 0, -1) if b else x for x, b in zip(flat, pattern, strict=True)]
+        outs = jax.tree.map(lambda y: jnp.moveaxis(y, -1, 0), batched(*last))
         return outs, jax.tree.map(lambda _: True, outs)
 
     return batchable
 
 
-def lane_batched(fn: Callable) -> Callable:
+def lane_batched(fn: Callable, *, per_member: Sequence[int] = ()) -> Callable:
     """`fn` unchanged, except that under ``jax.vmap`` it is evaluated by `lane_vmap`.
 
     For code that is vmapped from outside (``jax.vmap`` of a solve over members): the
@@ -795,6 +810,11 @@ def lane_batched(fn: Callable) -> Callable:
     is itself evaluated on lanes (``custom_vmap`` alone has no reverse mode). Forward
     mode (``jax.jvp`` through the wrapped function) is not available, as for any
     ``custom_vjp``; `phadapt.solve` therefore keeps the plain functions.
+
+    The array leaves of the arguments at positions `per_member` are evaluated as
+    per-member values under vmap even where a call shares them (say the time of a
+    right-hand side, shared at the solver's start, each member's own in its steps):
+    one batched trace then serves both.
     """
 
     cache = BoundedCache(_CACHE_SIZE)
@@ -805,7 +825,12 @@ def lane_batched(fn: Callable) -> Callable:
         key = _static_key(treedef, static)
         differentiable = cache.get(key) if key is not None else None
         if differentiable is None:
-            differentiable = _differentiable_on_lanes(fn, treedef, static, len(leaves))
+            counts = [len(jax.tree.leaves(arg)) for arg in dynamic]
+            starts = np.cumsum([0, *counts])
+            forced = tuple(
+                int(i) for p in per_member for i in range(starts[p], starts[p] + counts[p])
+            )
+            differentiable = _differentiable_on_lanes(fn, treedef, static, len(leaves), forced)
             if key is not None:
                 cache[key] = differentiable
         return differentiable(*leaves)
@@ -828,7 +853,7 @@ def _static_key(treedef, static):
     return key
 
 
-def _differentiable_on_lanes(fn, treedef, static, num):
+def _differentiable_on_lanes(fn, treedef, static, num, per_member=()):
     """`fn` on the flat array leaves: lane-batched under vmap, with its reverse mode.
 
     Wrapped in ``jax.jit`` and kept per call structure, so that the solver's repeated
@@ -844,7 +869,8 @@ def _differentiable_on_lanes(fn, treedef, static, num):
         flat, cotangent = flat_and_cotangent[:num], flat_and_cotangent[num]
         return jax.vjp(call, *flat)[1](cotangent)
 
-    forward, backward = _vmapped_on_lanes(call), _vmapped_on_lanes(pullback)
+    forward = _vmapped_on_lanes(call, per_member)
+    backward = _vmapped_on_lanes(pullback, per_member)
 
     @jax.custom_vjp
     def differentiable(*flat):

@@ -62,7 +62,7 @@ def solve(
 
 #: The right-hand side and the observation evaluated on batch-last lanes when vmapped
 #: over members (`phadapt._sim._lanes.lane_batched`).
-_lane_vector_field = lane_batched(vector_field)
+_lane_vector_field = lane_batched(vector_field, per_member=(0,))
 _lane_observe = lane_batched(observe_and_check)
 
 
