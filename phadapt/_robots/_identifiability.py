@@ -23,7 +23,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
 from .._systems import MechanicalSystem, inverse_dynamics
 
@@ -137,6 +136,8 @@ def identifiability(
         raise ValueError(f"`rtol` must be a finite number >= 0, got {rtol!r}.")
     if method not in ("ordered", "pivoted"):
         raise ValueError(f"`method` must be 'ordered' or 'pivoted', got {method!r}.")
+    import scipy.linalg  # here, not at import: `import phadapt` need not load scipy
+
     norms = np.linalg.norm(y, axis=0)
     active = norms > 0
     scaled = y / np.where(active, norms, 1.0)

@@ -6,7 +6,6 @@ import jax
 import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 
 from .._misc import is_integer
 from ._gradient import PositiveGains, batch_cost, check_states
@@ -47,6 +46,8 @@ def nelder_mead_tune(params0: PositiveGains, system, controller, x0s, cost, max_
         best = min(best, value)
         history.append((len(history) + 1, time.perf_counter() - start, best))
         return value
+
+    import scipy.optimize  # here, not at import: `import phadapt` need not load scipy
 
     result = scipy.optimize.minimize(
         objective,
