@@ -8,6 +8,19 @@ import threading
 import jax
 import numpy as np
 
+#: Sub-jaxpr parameters of call-like primitives (walkers of a jaxpr follow them inline).
+CALL_JAXPR_PARAM = {
+    "pjit": "jaxpr",
+    "jit": "jaxpr",
+    "closed_call": "call_jaxpr",
+    "core_call": "call_jaxpr",
+    "checkpoint": "jaxpr",
+    "remat": "jaxpr",
+    "custom_jvp_call": "call_jaxpr",
+    "custom_vjp_call": "call_jaxpr",
+    "custom_vjp_call_jaxpr": "fun_jaxpr",
+}
+
 
 def is_integer(value) -> bool:
     """A Python or NumPy integer (or a 0-d integer array): not a bool, a float or a

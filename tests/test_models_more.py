@@ -265,6 +265,50 @@ def test_chain_satisfies_a4_and_refuses_an_uncertain_length():
         phadapt.check_affine(bad)
 
 
+def test_a4_by_structure_proves_affine_terms_only():
+    """`affine_by_structure` follows each operation on the parameters as a polynomial
+    degree: it proves A.4 for the built-in models (and the Hessians agree), proves
+    nothing for terms that are not affine (the Hessians then refuse them), nor for an
+    affine term written through a product of parameters (the Hessians then pass it)."""
+    from phadapt._systems._affine import _degrees, affine_by_structure, check_by_hessians
+
+    def degree(f):
+        closed = jax.make_jaxpr(f)(jnp.zeros(2), jnp.zeros(2))
+        return _degrees(closed.jaxpr, [0, 1])[0]
+
+    assert degree(lambda q, t: jnp.cos(q) @ t + jnp.sin(q[0]) * t[1] / jnp.cos(q[1])) == 1
+    assert degree(lambda q, t: jnp.where(q[0] > 0, t[0], 2.0 * t[1] + 1.0)) == 1
+    assert degree(lambda q, t: jax.jit(lambda a: jnp.stack([a, a]) * q)(t).sum()) == 1
+    assert degree(lambda q, t: t[0] * t[1]) == 2
+    assert degree(lambda q, t: t[0] ** 2 + t[1]) == 2
+    for nonlinear in (
+        lambda q, t: 1.0 / t[0],
+        lambda q, t: jnp.sin(t[0]),
+        lambda q, t: jnp.abs(t[0]),
+        lambda q, t: jnp.where(t[0] > 0, q[0], 1.0),
+        lambda q, t: jax.lax.fori_loop(0, 2, lambda i, a: a + t[0], 0.0),
+    ):
+        assert degree(nonlinear) == np.inf
+    for system in (
+        phadapt.planar_2r(),
+        phadapt.vertical_2r(),
+        phadapt.pendulum(),
+        phadapt.planar_chain(3, gravity=G),
+    ):
+        assert affine_by_structure(system)
+        check_by_hessians(system)
+    uncertain = {"m1": (1.2, 1.0), "m2": (1.2, 1.0), "r2": (0.9, 1.0)}
+    bad = phadapt.planar_chain(2, uncertain=uncertain, constants={"d1": 1.0, "d2": 1.0})
+    assert not affine_by_structure(bad)
+    written_as_product = phadapt.MechanicalSystem(
+        lambda q, p: jnp.reshape((p["a"] + 1.0) ** 2 - p["a"] ** 2 + 1.0, (1, 1)),
+        dof=1,
+        uncertain={"a": (1.0, 1.2)},
+    )
+    assert not affine_by_structure(written_as_product)
+    phadapt.check_affine(written_as_product)
+
+
 def test_pendulum_by_hand():
     system = phadapt.pendulum()
     trajectory = phadapt.Sinusoid([0.5], [1.3])
@@ -337,9 +381,9 @@ def test_affine_check_runs_once_per_system(monkeypatch):
     import phadapt._systems._affine as affine
 
     calls = []
-    original = affine.sample_points
+    original = affine.affine_by_structure
     monkeypatch.setattr(
-        affine, "sample_points", lambda *a, **k: calls.append(1) or original(*a, **k)
+        affine, "affine_by_structure", lambda *a, **k: calls.append(1) or original(*a, **k)
     )
     monkeypatch.setattr(affine, "_PASSED", type(affine._PASSED)(64))
     system = phadapt.planar_2r()

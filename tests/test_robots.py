@@ -14,6 +14,7 @@ pin = pytest.importorskip("pinocchio", reason="the robot tests compare against P
 from helpers import robot_path  # noqa: E402
 
 import phadapt  # noqa: E402
+from phadapt._systems._affine import affine_by_structure, check_by_hessians  # noqa: E402
 from phadapt.robots import (  # noqa: E402
     Friction,
     Payload,
@@ -300,7 +301,10 @@ def test_affine_check_on_panda_payload():
         },
     ).system
     assert system.num_parameters == 22
-    phadapt.check_affine(system)
+    # Proved by the structure of the recursion (link and payload inertias, friction)...
+    assert affine_by_structure(system)
+    # ...and the Hessians at sample points agree.
+    check_by_hessians(system)
 
 
 def test_affine_check_catches_nonlinearity():

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .._misc import BoundedCache
+from .._misc import CALL_JAXPR_PARAM, BoundedCache
 
 
 class NotLaneable(Exception):
@@ -118,18 +118,6 @@ _TRANSCENDENTAL = frozenset(
     "log1p expm1 pow cbrt logistic erf erfc erf_inv lgamma digamma".split()
 )
 
-#: Sub-jaxpr parameters of call-like primitives, evaluated inline.
-_CALL_JAXPR_PARAM = {
-    "pjit": "jaxpr",
-    "jit": "jaxpr",
-    "closed_call": "call_jaxpr",
-    "core_call": "call_jaxpr",
-    "checkpoint": "jaxpr",
-    "remat": "jaxpr",
-    "custom_jvp_call": "call_jaxpr",
-    "custom_vjp_call": "call_jaxpr",
-    "custom_vjp_call_jaxpr": "fun_jaxpr",
-}
 
 _REDUCTION_TO_BINARY = {
     "reduce_sum": "add",
@@ -258,8 +246,8 @@ class _Lanes:
         out_shapes = [tuple(v.aval.shape) for v in eqn.outvars]
         if name in _ELEMENTWISE:
             return self.elementwise(name, eqn.primitive, params, inputs, dtypes)
-        if name in _CALL_JAXPR_PARAM:
-            sub = params[_CALL_JAXPR_PARAM[name]]
+        if name in CALL_JAXPR_PARAM:
+            sub = params[CALL_JAXPR_PARAM[name]]
             if isinstance(sub, jex.core.ClosedJaxpr):
                 consts = [self.from_constant(c) for c in sub.consts]
                 sub = sub.jaxpr
@@ -666,8 +654,8 @@ def _check_per_member_primitives(jaxpr, lanes_in) -> list[bool]:
         if not any(reads):
             continue
         name = eqn.primitive.name
-        if name in _CALL_JAXPR_PARAM:
-            sub = eqn.params[_CALL_JAXPR_PARAM[name]]
+        if name in CALL_JAXPR_PARAM:
+            sub = eqn.params[CALL_JAXPR_PARAM[name]]
             sub = sub.jaxpr if isinstance(sub, jex.core.ClosedJaxpr) else sub
             outs = _check_per_member_primitives(sub, reads)
         elif name in _ELEMENTWISE or name in _RULES:
