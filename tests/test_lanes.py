@@ -258,3 +258,30 @@ def test_reverse_mode_through_lanes_equals_plain_solve():
     for a, b in zip(got, want, strict=True):
         assert float(jnp.max(jnp.abs(b))) > 1e-8
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_a_chunk_traces_the_closed_loop_once_per_use(monkeypatch):
+    """A Monte Carlo chunk traces the closed loop's Python code once for the right-hand
+    side and once for the observation: the lane attempt, the vmap fallback and the
+    solver's start (a shared t0) reuse those traces, and a second run reuses the chunk."""
+    from phadapt._sim import _closed_loop
+    from phadapt._systems._models import PAPER_CONSTANTS, PAPER_PARAMETERS, planar_2r_damping
+
+    traces = []
+    rates = _closed_loop._rates
+    monkeypatch.setattr(_closed_loop, "_rates", lambda *a: traces.append(1) or rates(*a))
+    mass = phadapt.planar_2r().mass_matrix
+    system = phadapt.MechanicalSystem(
+        mass_matrix=lambda q, params: mass(q, params),  # a new function: nothing cached
+        damping=planar_2r_damping,
+        dof=2,
+        uncertain=PAPER_PARAMETERS,
+        constants=PAPER_CONSTANTS,
+    )
+    law = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+    # The users' promotion rules: diffrax evaluates a term's vector field under "standard"
+    # promotion, so the suite's "strict" gives the solver's start a trace of its own.
+    with jax.numpy_dtype_promotion("standard"):
+        for _ in range(2):
+            phadapt.monte_carlo(system, law, 4, t1=0.5, num_save=3, progress=False)
+            assert len(traces) == 2
