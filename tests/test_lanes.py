@@ -15,6 +15,13 @@ from phadapt._sim._shared_step import _member_vector_field
 
 N = 5
 RNG = np.random.default_rng(11)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+    """Every test draws the same inputs, whichever tests ran before it in its worker."""
+    global RNG
+    RNG = np.random.default_rng(11)
 #: solver, step control, dt0, max_steps, adjoint of the solve comparisons
 _SOLVE_OPTIONS = SolverOptions(
     diffrax.Tsit5(),
