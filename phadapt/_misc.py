@@ -3,6 +3,7 @@
 import collections
 import contextlib
 import functools
+import os
 import threading
 
 import jax
@@ -169,16 +170,26 @@ _one_shot = threading.local()
 
 
 @contextlib.contextmanager
+def thread_setting(state: threading.local, name: str, value):
+    """Within this context, ``state.name`` is `value` in this thread (restored after, or
+    unset again if it was unset)."""
+    unset = object()
+    before = getattr(state, name, unset)
+    setattr(state, name, value)
+    try:
+        yield
+    finally:
+        if before is unset:
+            delattr(state, name)
+        else:
+            setattr(state, name, before)
+
+
 def one_shot_compiles():
     """Within this context, this thread's calls of phadapt's `jit` functions compile for
     one evaluation (`one_shot_compiler_options`): for checks, whose compile is their whole
     cost. The programs are cached apart from the optimised ones."""
-    before = getattr(_one_shot, "active", False)
-    _one_shot.active = True
-    try:
-        yield
-    finally:
-        _one_shot.active = before
+    return thread_setting(_one_shot, "active", True)
 
 
 def in_one_shot(fn):
@@ -197,8 +208,6 @@ def in_one_shot(fn):
 def one_shot_compiler_options() -> dict:
     """`compiler_options` plus, on CPU, LLVM at optimisation level 0, unless `XLA_FLAGS`
     names the level or the installed XLA refuses the option."""
-    import os
-
     options = compiler_options()
     if jax.default_backend() != "cpu" or "xla_backend_optimization_level" in os.environ.get(
         "XLA_FLAGS", ""

@@ -15,7 +15,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._misc import host_checked_jit
+from .._misc import host_checked_jit, thread_setting
 from .._sim import NOISE_STREAM, SolverOptions, initial_state, solve_batch, solve_deployed
 from ._metrics import Metrics, member_metrics
 from ._samplers import Sample, member_inputs
@@ -136,20 +136,10 @@ class Stopped(Exception):
 _thread_state = threading.local()
 
 
-@contextlib.contextmanager
-def _thread_setting(name: str, event: threading.Event):
-    before = getattr(_thread_state, name, None)
-    setattr(_thread_state, name, event)
-    try:
-        yield
-    finally:
-        setattr(_thread_state, name, before)
-
-
 def stop_when(event: threading.Event):
     """Within this context, this thread's `run_chunks` raise `Stopped` before dispatching
     a chunk once `event` is set (the chunk in flight finishes, its checkpoint is written)."""
-    return _thread_setting("stop", event)
+    return thread_setting(_thread_state, "stop", event)
 
 
 @contextlib.contextmanager
@@ -158,7 +148,7 @@ def signal_traced(event: threading.Event):
     and in any case when the context ends (tracing holds the GIL: another thread that
     waits for `event` does not slow this trace down)."""
     try:
-        with _thread_setting("traced", event):
+        with thread_setting(_thread_state, "traced", event):
             yield
     finally:
         event.set()
