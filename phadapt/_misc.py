@@ -192,6 +192,11 @@ def one_shot_compiles():
     return thread_setting(_one_shot, "active", True)
 
 
+def in_one_shot_compiles() -> bool:
+    """Whether this thread is within `one_shot_compiles`."""
+    return getattr(_one_shot, "active", False)
+
+
 def in_one_shot(fn):
     """`fn` running under `one_shot_compiles` in whichever thread calls it (a worker
     thread does not inherit the caller's)."""
@@ -249,7 +254,7 @@ class _Jit:
         top_level = _at_top_level()
         # Nested: the enclosing program's options; at the top level, phadapt's (for one
         # evaluation under `one_shot_compiles`).
-        kind = 0 if not top_level else 2 if getattr(_one_shot, "active", False) else 1
+        kind = 0 if not top_level else 2 if in_one_shot_compiles() else 1
         built = self._built.get(kind)
         if built is None:
             with self._lock:  # one build each: two would be two trace caches, two compiles

@@ -49,3 +49,51 @@ def test_small_solves_and_products(k):
     np.testing.assert_allclose(quadratic(b, a, c), b @ a @ c, rtol=1e-12)
     sym = 0.5 * (a + a.T) - 2.0 * jnp.eye(k)
     np.testing.assert_allclose(smallest_eigenvalue(sym), np.linalg.eigvalsh(sym)[0], rtol=1e-12)
+
+
+def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper, monkeypatch):
+    """`UnrolledERK` reaches diffrax in `solve_on_lanes` under vmap (a Monte Carlo chunk,
+    the tuning cost), and diffrax's own Tsit5 in a single `solve`, in the shared-step
+    solve and in programs compiled to run once (`one_shot_compiles`)."""
+    import jax
+
+    import phadapt
+    from phadapt._misc import one_shot_compiles
+    from phadapt._sim import UnrolledERK, solve_batch, solve_on_lanes
+
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    x0 = phadapt.initial_state(system, controller, jnp.array([0.1, -0.2]), jnp.zeros(2))
+    x0s, ts = jnp.stack([x0, x0]), jnp.linspace(0.0, 1.0, 3)
+    thetas = jnp.stack([jnp.asarray(system.real)] * 2)
+    options = phadapt.solver_options("batch")
+    original, seen = diffrax.diffeqsolve, []
+
+    def spy(terms, solver, *args, **kwargs):
+        seen.append(type(solver))
+        return original(terms, solver, *args, **kwargs)
+
+    monkeypatch.setattr(diffrax, "diffeqsolve", spy)
+
+    def solver_of(fn, *args):
+        seen.clear()
+        jax.make_jaxpr(lambda *a: fn(*a))(*args)  # a new function: traced anew
+        assert len(seen) == 1
+        return seen[0]
+
+    def one(x):
+        return phadapt.solve(system, controller, x, ts, options=options).q
+
+    def lanes(xs):
+        return jax.vmap(lambda x: solve_on_lanes(system, controller, x, ts, options=options).q)(
+            xs
+        )
+
+    def shared(xs):
+        return solve_batch(system, controller, xs, ts, thetas, options=options).q
+
+    assert solver_of(one, x0) is diffrax.Tsit5
+    assert solver_of(lanes, x0s) is UnrolledERK
+    assert solver_of(shared, x0s) is diffrax.Tsit5
+    with one_shot_compiles():
+        assert solver_of(lanes, x0s) is diffrax.Tsit5

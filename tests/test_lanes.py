@@ -22,6 +22,8 @@ def _fresh_rng():
     """Every test draws the same inputs, whichever tests ran before it in its worker."""
     global RNG
     RNG = np.random.default_rng(11)
+
+
 #: solver, step control, dt0, max_steps, adjoint of the solve comparisons
 _SOLVE_OPTIONS = SolverOptions(
     diffrax.Tsit5(),

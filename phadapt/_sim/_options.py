@@ -58,7 +58,8 @@ class SolverOptions(eqx.Module):
 
     **Arguments:**
 
-    - `solver`: a diffrax solver (Tsit5 by default; Tsit5 and Dopri5 steps are unrolled).
+    - `solver`: a diffrax solver (Tsit5 by default; Tsit5 and Dopri5 steps are unrolled
+      in a vmapped Monte Carlo or tuning solve).
     - `stepsize_controller`: ``diffrax.PIDController(rtol, atol)`` or
       ``diffrax.ConstantStepSize()``.
     - `dt0`: the first step (``None``: diffrax picks it; required for constant steps).

@@ -115,6 +115,8 @@ def solve_batch(
         )
     args = (system, controller, real_params.T)
     stepsize_controller = shared_stepsize_controller(options.stepsize_controller)
+    # diffrax's own stage loop (not `UnrolledERK`): with no vmap masks it runs as fast
+    # and compiles one copy of the right-hand side instead of seven.
     sol = integrate(_batch_vector_field, x0s.T, ts, args, options, stepsize_controller)
     num_steps = jnp.asarray(sol.stats["num_accepted_steps"])
     obs = _batch_observations(system, controller, ts, sol.ys, real_params.T)

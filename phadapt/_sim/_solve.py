@@ -10,7 +10,14 @@ import numpy as np
 
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
-from .._misc import as_numbers, host_checked_jit, is_concrete, is_integer, warn_if_float32
+from .._misc import (
+    as_numbers,
+    host_checked_jit,
+    in_one_shot_compiles,
+    is_concrete,
+    is_integer,
+    warn_if_float32,
+)
 from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
@@ -57,7 +64,7 @@ def solve(
     `x0` of the wrong shape, `ts` not a non-empty 1-D array or not increasing, `options`
     not a `SolverOptions`.
     """
-    return _solve(system, controller, x0, ts, options, vector_field, observe_and_check)
+    return _solve(system, controller, x0, ts, options, vector_field, observe_and_check, False)
 
 
 #: The right-hand side and the observation evaluated on batch-last lanes when vmapped
@@ -78,7 +85,12 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
 
     **Raises:** `ValueError` as `solve`.
     """
-    return _solve(system, controller, x0, ts, options, _lane_vector_field, _lane_observe)
+    # Unrolled stages pay in a vmapped solve that runs long, not in one compiled to run
+    # once (a comparison's single chunk), where compiling them is most of the cost.
+    unroll = not in_one_shot_compiles()
+    return _solve(
+        system, controller, x0, ts, options, _lane_vector_field, _lane_observe, unroll
+    )
 
 
 def _check_solve_inputs(system, controller, x0, ts, options) -> None:
@@ -99,9 +111,9 @@ def _check_solve_inputs(system, controller, x0, ts, options) -> None:
         raise ValueError(f"`ts` must be strictly increasing, got {np.asarray(ts)}.")
 
 
-def _solve(system, controller, x0, ts, options: SolverOptions, field, observation):
+def _solve(system, controller, x0, ts, options: SolverOptions, field, observation, unroll):
     _check_solve_inputs(system, controller, x0, ts, options)
-    sol = integrate(field, x0, ts, (system, controller), options)
+    sol = integrate(field, x0, ts, (system, controller), options, unroll=unroll)
     # A NaN or inf rate at the start makes diffrax reject every step and report
     # max_steps_reached after 0 steps; name the real cause. The start is observed in
     # the padding of the saved times' last group, with no extra copy of the field.

@@ -4,7 +4,10 @@ diffrax runs the stages of an ERK step in an inner ``while_loop`` over a stage b
 under ``vmap`` on CPU that bookkeeping costs more than the closed loop's own right-hand
 side (benchmarks/README.md). `UnrolledERK` wraps a user's FSAL ERK solver (Tsit5, Dopri5)
 and takes the same step with the stages written out: same tableau, FSAL, error estimate
-and dense output, so the solution is the solver's own to rounding. `ClassicalRK4` is the
+and dense output, so the solution is the solver's own to rounding. It pays only in a
+vmapped solve compiled to run long (a Monte Carlo chunk, the tuning cost): each stage is
+one more inlined copy of the right-hand side to compile, and without the vmap's masks
+diffrax's loop costs no more at run time (`integrate`'s `unroll`). `ClassicalRK4` is the
 fixed-step method of the hand-written numba baseline.
 """
 
@@ -121,13 +124,16 @@ def fast_solver(solver: diffrax.AbstractSolver, field=None, t0=None, y0=None, ar
     return UnrolledERK(solver)
 
 
-def integrate(field, y0, ts, args, options, stepsize_controller=None):
+def integrate(field, y0, ts, args, options, stepsize_controller=None, *, unroll=False):
     """``diffeqsolve`` of ``y' = field(t, y, args)`` over ``[ts[0], ts[-1]]``, saved at
     `ts`, with `options` (a `SolverOptions`; `stepsize_controller` replaces its own).
-    Failures are returned in ``result``, never raised."""
+    With `unroll`, the solver's stages are unrolled where `fast_solver` finds it pays:
+    for solves that are vmapped and compiled to run many steps. Failures are returned in
+    ``result``, never raised."""
+    solver = fast_solver(options.solver, field, ts[0], y0, args) if unroll else options.solver
     return diffrax.diffeqsolve(
         diffrax.ODETerm(field),
-        fast_solver(options.solver, field, ts[0], y0, args),
+        solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=options.dt0,
