@@ -97,3 +97,34 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
     assert solver_of(shared, x0s) is diffrax.Tsit5
     with one_shot_compiles():
         assert solver_of(lanes, x0s) is diffrax.Tsit5
+
+
+def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(paper, monkeypatch):
+    """Per member, a run of at least `UNROLL_MIN_MEMBER_SECONDS` solves with
+    `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same numbers to
+    rounding."""
+    import phadapt
+    from phadapt._batch import _montecarlo
+    from phadapt._sim import UnrolledERK
+
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    original, seen = diffrax.diffeqsolve, []
+
+    def spy(terms, solver, *args, **kwargs):
+        seen.append(type(solver))
+        return original(terms, solver, *args, **kwargs)
+
+    monkeypatch.setattr(diffrax, "diffeqsolve", spy)
+    runs = {}
+    # 4 members over 2 s are 8 member-seconds: below the threshold, then at it.
+    for threshold, expected in ((9.0, diffrax.Tsit5), (8.0, UnrolledERK)):
+        monkeypatch.setattr(_montecarlo, "UNROLL_MIN_MEMBER_SECONDS", threshold)
+        seen.clear()
+        runs[expected] = phadapt.monte_carlo(
+            system, controller, 4, t1=2.0, num_save=5, progress=False
+        )
+        assert set(seen) == {expected}
+    rolled, unrolled = runs[diffrax.Tsit5], runs[UnrolledERK]
+    np.testing.assert_allclose(unrolled.ise, rolled.ise, rtol=1e-10)
+    np.testing.assert_array_equal(unrolled.num_steps, rolled.num_steps)

@@ -16,7 +16,14 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._misc import host_checked_jit, thread_setting
-from .._sim import NOISE_STREAM, SolverOptions, initial_state, solve_batch, solve_deployed
+from .._sim import (
+    NOISE_STREAM,
+    SolverOptions,
+    initial_state,
+    solve_batch,
+    solve_deployed,
+    unrolled_stages,
+)
 from ._metrics import Metrics, member_metrics
 from ._samplers import Sample, member_inputs
 
@@ -68,15 +75,16 @@ def _shared_step_members(
     return (metrics, sols) if full else metrics
 
 
-def _chunk(dynamic, static, indices, mesh, full, batching="per-member"):
+def _chunk(dynamic, static, indices, mesh, full, batching="per-member", unroll=True):
     """Vmap `_member` over `indices` (or one shared-step solve of them), the batch axis
-    split over `mesh` by shard_map."""
+    split over `mesh` by shard_map; `unroll`: the solver's stages (`unrolled_stages`)."""
 
     def local(dynamic_, indices_):
         args = eqx.combine(dynamic_, static)
         if batching == "shared-step":
             return _shared_step_members(*args[:4], indices_, *args[4:], full)
-        return jax.vmap(lambda i: _member(*args[:4], i, *args[4:], full))(indices_)
+        with unrolled_stages(unroll):
+            return jax.vmap(lambda i: _member(*args[:4], i, *args[4:], full))(indices_)
 
     sharded = jax.shard_map(
         local,
@@ -171,11 +179,13 @@ def run_chunks(
     batching="per-member",
     saved=None,
     on_chunk=None,
+    unroll=True,
 ):
     """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
     one is copied to the host, so host work overlaps the solve. `saved` maps a chunk's
     first position to its output from an earlier run (not solved again); `on_chunk(start,
-    output)` is called with each newly solved chunk as soon as it is on the host."""
+    output)` is called with each newly solved chunk as soon as it is on the host;
+    `unroll` as in `_chunk`."""
     from tqdm.auto import tqdm
 
     saved = {} if saved is None else saved
@@ -216,7 +226,7 @@ def run_chunks(
                 # The first call traces and compiles (seconds to minutes, for a robot arm):
                 # say so rather than sit at 0 %.
                 bar.set_postfix_str("tracing and compiling")
-            out = _chunk_jit(dynamic, static, batch, mesh, full, batching)
+            out = _chunk_jit(dynamic, static, batch, mesh, full, batching, unroll)
             if pending is not None:
                 finish(*pending)
             pending = (start, out, len(part))

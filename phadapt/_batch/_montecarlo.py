@@ -38,6 +38,12 @@ from ._metrics import Metrics
 from ._samplers import RadialSampler, Sampler, UniformSampler
 from ._summary import save_results, summarize
 
+#: Members x simulated seconds from which a run unrolls the solver's stages: unrolled, the
+#: paper's 2R loop runs ~13 % faster per member but compiles ~2 s longer (and loads from
+#: the compilation cache ~0.3 s longer), which ~8192 members over 40 s pay back
+#: (benchmarks/README.md, "Unrolled stages where they pay").
+UNROLL_MIN_MEMBER_SECONDS = 8192 * 40.0
+
 
 class MonteCarloResult(eqx.Module):
     """Per-member results of `monte_carlo` (numpy arrays, leading axis: member index).
@@ -217,7 +223,10 @@ def monte_carlo(
       becomes non-finite is flagged on its own, but the members of a shard share the step
       count: one very stiff member slows its shard, and reaching `max_steps` fails the
       whole shard. `num_steps` is the shared count; kept `trajectories` come from their
-      own solve (equal within tolerance).
+      own solve (equal within tolerance). Per member, a run of at least 8192 members
+      x 40 s (counted as members x simulated seconds) unrolls the solver's stages,
+      which runs faster and compiles longer; smaller runs keep diffrax's stage loop
+      (the results differ by rounding).
     - `deployment`: a `Deployment` (sampled-data control, sensors, actuators, trajectory
       initialization from each member's initial state); ``None``: the continuous loop.
       Member ``i``'s noise comes from ``fold_in(fold_in(key, i), NOISE_STREAM)``, so it
@@ -290,12 +299,15 @@ def monte_carlo(
         batching,
         saved=saved,
         on_chunk=None if store is None else store.save,
+        unroll=n * float(ts[-1] - ts[0]) >= UNROLL_MIN_MEMBER_SECONDS,
     )
     wall = time.perf_counter() - start
     sols = None
     if keep.size:
         tsize = chunk_size(keep.size, keep.size, mesh.size)
-        _, sols = run_chunks(dynamic, static, keep, tsize, mesh, True, False, batching)
+        _, sols = run_chunks(
+            dynamic, static, keep, tsize, mesh, True, False, batching, unroll=False
+        )
     info = {
         "n": int(n),
         "controller": type(controller).__name__,

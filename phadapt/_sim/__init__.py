@@ -51,6 +51,7 @@ from ._solve import (
     solve as solve,
     solve_deployed as solve_deployed,
     solve_on_lanes as solve_on_lanes,
+    unrolled_stages as unrolled_stages,
 )
 from ._solvers import (
     ClassicalRK4 as ClassicalRK4,

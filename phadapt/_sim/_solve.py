@@ -2,6 +2,7 @@
 batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."""
 
 import math
+import threading
 
 import equinox as eqx
 import jax
@@ -16,6 +17,7 @@ from .._misc import (
     in_one_shot_compiles,
     is_concrete,
     is_integer,
+    thread_setting,
     warn_if_float32,
 )
 from .._systems import MechanicalSystem
@@ -67,6 +69,17 @@ def solve(
     return _solve(system, controller, x0, ts, options, vector_field, observe_and_check, False)
 
 
+_stages = threading.local()
+
+
+def unrolled_stages(unroll: bool):
+    """Within this context, this thread's traces of `solve_on_lanes` unroll the solver's
+    stages (`UnrolledERK`) or not. Unrolled, the vmapped solve runs faster but compiles a
+    copy of the right-hand side per stage: it pays for long runs (the Monte Carlo engine
+    decides by the run's size). Outside the context they are unrolled."""
+    return thread_setting(_stages, "unroll", bool(unroll))
+
+
 #: The right-hand side and the observation evaluated on batch-last lanes when vmapped
 #: over members (`phadapt._sim._lanes.lane_batched`).
 _lane_vector_field = lane_batched(vector_field, per_member=(0,))
@@ -87,7 +100,7 @@ def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> Clo
     """
     # Unrolled stages pay in a vmapped solve that runs long, not in one compiled to run
     # once (a comparison's single chunk), where compiling them is most of the cost.
-    unroll = not in_one_shot_compiles()
+    unroll = getattr(_stages, "unroll", True) and not in_one_shot_compiles()
     return _solve(
         system, controller, x0, ts, options, _lane_vector_field, _lane_observe, unroll
     )
