@@ -134,13 +134,31 @@ def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
     def continuous():
         return phadapt.monte_carlo(system, controller, n, options=options(), **common)
 
+    def continuous_unrolled():
+        # The same run with the solver's stages unrolled, as a run past the Monte Carlo's
+        # size threshold solves (its fastest continuous solve; like for like).
+        from phadapt._batch import _montecarlo
+
+        threshold = _montecarlo.UNROLL_MIN_MEMBER_SECONDS
+        _montecarlo.UNROLL_MIN_MEMBER_SECONDS = 0.0
+        try:
+            return continuous()
+        finally:
+            _montecarlo.UNROLL_MIN_MEMBER_SECONDS = threshold
+
     def numba_run():
         return numba_rk4.sampled_batch(
             x0[:n], 0.0, h, samples, every, th_nom, theta[:n], kp, kd, ka
         )
 
     row = {"n": n, "sample_rate_hz": SAMPLE_RATE, "t1": t1}
-    for name, fn in (("sampled", sampled), ("continuous", continuous), ("numba", numba_run)):
+    runs = (
+        ("sampled", sampled),
+        ("continuous", continuous),
+        ("continuous_unrolled", continuous_unrolled),
+        ("numba", numba_run),
+    )
+    for name, fn in runs:
         start = time.perf_counter()
         fn()
         first = time.perf_counter() - start
@@ -151,9 +169,13 @@ def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
         row.pop("sampled_out").estimates_final - (th_nom + row.pop("numba_out")[:, -1, 4:])
     )
     row.pop("continuous_out")
+    row.pop("continuous_unrolled_out")
     row["max_estimate_gap_vs_numba"] = float(np.max(gap))
     row["vs_continuous"] = (
         row["sampled"]["per_trajectory_s"] / row["continuous"]["per_trajectory_s"]
+    )
+    row["vs_continuous_unrolled"] = (
+        row["sampled"]["per_trajectory_s"] / row["continuous_unrolled"]["per_trajectory_s"]
     )
     row["vs_numba"] = row["sampled"]["per_trajectory_s"] / row["numba"]["per_trajectory_s"]
     return row
