@@ -514,11 +514,14 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
     np.testing.assert_array_equal(resumed.ise, reference.ise)
 
 
-def test_the_comparison_starts_once_the_main_run_has_traced():
-    """`signal_traced` sets its event while the main thread traces its first chunk (not
-    before the trace, and not only when the run ends); `_Alongside` starts its work only
-    then, and a comparison stopped before it started returns at once, never running."""
+def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
+    """`signal_traced` sets its event once the main thread has traced and lowered its
+    first chunk (not during the trace, and not only when the run ends); `_Alongside`
+    starts its work only then, and a comparison stopped before it started returns at
+    once, never running."""
     import threading
+
+    import jax
 
     import phadapt._batch._engine as engine
     from phadapt.cli._montecarlo import _Alongside
@@ -536,15 +539,29 @@ def test_the_comparison_starts_once_the_main_run_has_traced():
         seen.append(("traced", event.is_set()))
         return out
 
+    def lowered(name, duration, **kwargs):  # called after the engine's own listener
+        if name == engine.LOWERED_EVENT and threading.current_thread() is main:
+            seen.append(("lowered", event.is_set()))
+
+    main = threading.current_thread()
     started = []
     alongside = _Alongside(event, lambda: started.append(len(seen)) or "done")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(engine, "_chunk_jit", engine.host_checked_jit(chunk))
-        with engine.signal_traced(event):
-            phadapt.monte_carlo(system, law, 2, t1=0.2, num_save=3, progress=False)
-            assert event.is_set()
-    assert seen == [("tracing", False), ("traced", True)]
-    assert alongside.result() == "done" and started == [2]
+    jax.monitoring.register_event_duration_secs_listener(lowered)
+    try:
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(engine, "_chunk_jit", engine.host_checked_jit(chunk))
+            with engine.signal_traced(event):
+                phadapt.monte_carlo(system, law, 2, t1=0.2, num_save=3, progress=False)
+                assert event.is_set()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(lowered)
+    # Programs lowered while the chunk traces do not count; the chunk's own lowering,
+    # right after its trace, sets the event.
+    events = seen[seen.index(("tracing", False)) :]
+    traced = events.index(("traced", False))
+    assert all(entry == ("lowered", False) for entry in events[1:traced])
+    assert events[traced + 1] == ("lowered", True)
+    assert alongside.result() == "done" and started[0] >= 2
 
     never = []
     stopped = _Alongside(threading.Event(), lambda: never.append(1))

@@ -95,9 +95,27 @@ def _chunk(dynamic, static, indices, mesh, full, batching="per-member", unroll=T
     )
     out = sharded(dynamic, indices)
     traced = getattr(_thread_state, "traced", None)
-    if traced is not None:  # this runs while tracing: the chunk's trace is done
-        traced.set()
+    if traced is not None:  # this runs while tracing: the lowering comes next
+        _thread_state.lowering = traced
     return out
+
+
+#: The event JAX records in the thread that lowered a program to MLIR, once it has.
+LOWERED_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+
+
+def _on_duration(event: str, duration: float, **kwargs) -> None:
+    """Sets this thread's pending `signal_traced` event once its chunk is lowered: the
+    lowering, like the trace, holds the GIL; XLA's compile after it does not."""
+    if event != LOWERED_EVENT:
+        return
+    pending = getattr(_thread_state, "lowering", None)
+    if pending is not None:
+        _thread_state.lowering = None
+        pending.set()
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 # One compiled entry point per chunk shape; trace counting lets the tests prove it.
@@ -152,13 +170,15 @@ def stop_when(event: threading.Event):
 
 @contextlib.contextmanager
 def signal_traced(event: threading.Event):
-    """Within this context, `event` is set as soon as this thread has traced a chunk,
-    and in any case when the context ends (tracing holds the GIL: another thread that
-    waits for `event` does not slow this trace down)."""
+    """Within this context, `event` is set as soon as this thread has traced and lowered
+    a chunk, and in any case when the context ends (tracing and lowering hold the GIL:
+    another thread that waits for `event` does not slow them down, and its own trace
+    overlaps this chunk's XLA compile instead)."""
     try:
         with thread_setting(_thread_state, "traced", event):
             yield
     finally:
+        _thread_state.lowering = None
         event.set()
 
 

@@ -235,10 +235,10 @@ class _Alongside:
     """``fn(*args, **kwargs)`` in a thread that starts once `after` is set; `result`
     waits for it and re-raises what it raised, `stop` makes it stop between two chunks
     and waits. The comparison runs alongside the main Monte Carlo: it starts once the
-    main one has traced (two traces at once share the GIL and both finish late), then
-    its trace and compile overlap the main one's compile, and its chunks interleave with
-    the main run's on the devices. Its checkpoints are its own (written atomically), and
-    it has stopped before the command ends, however it ends."""
+    main one has traced and lowered its chunk (two traces at once share the GIL and both
+    finish late), then its trace and compile overlap the main one's compile, and its
+    chunks interleave with the main run's on the devices. Its checkpoints are its own
+    (written atomically), and it has stopped before the command ends, however it ends."""
 
     def __init__(self, after: threading.Event, fn, *args, **kwargs):
         from .._batch._engine import Stopped, stop_when
