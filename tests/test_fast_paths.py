@@ -51,7 +51,20 @@ def test_small_solves_and_products(k):
     np.testing.assert_allclose(smallest_eigenvalue(sym), np.linalg.eigvalsh(sym)[0], rtol=1e-12)
 
 
-def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper, monkeypatch):
+@pytest.fixture
+def solvers_seen(monkeypatch):
+    """The solver types that reach ``diffrax.diffeqsolve`` while the test traces."""
+    original, seen = diffrax.diffeqsolve, []
+
+    def spy(terms, solver, *args, **kwargs):
+        seen.append(type(solver))
+        return original(terms, solver, *args, **kwargs)
+
+    monkeypatch.setattr(diffrax, "diffeqsolve", spy)
+    return seen
+
+
+def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper, solvers_seen):
     """`UnrolledERK` reaches diffrax in `solve_on_lanes` under vmap (a Monte Carlo chunk,
     the tuning cost), and diffrax's own Tsit5 in a single `solve`, in the shared-step
     solve and in programs compiled to run once (`one_shot_compiles`)."""
@@ -67,13 +80,7 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
     x0s, ts = jnp.stack([x0, x0]), jnp.linspace(0.0, 1.0, 3)
     thetas = jnp.stack([jnp.asarray(system.real)] * 2)
     options = phadapt.solver_options("batch")
-    original, seen = diffrax.diffeqsolve, []
-
-    def spy(terms, solver, *args, **kwargs):
-        seen.append(type(solver))
-        return original(terms, solver, *args, **kwargs)
-
-    monkeypatch.setattr(diffrax, "diffeqsolve", spy)
+    seen = solvers_seen
 
     def solver_of(fn, *args):
         seen.clear()
@@ -99,7 +106,9 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
         assert solver_of(lanes, x0s) is diffrax.Tsit5
 
 
-def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(paper, monkeypatch):
+def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
+    paper, solvers_seen, monkeypatch
+):
     """Per member, a run of at least `UNROLL_MIN_MEMBER_SECONDS` solves with
     `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same numbers to
     rounding."""
@@ -109,13 +118,7 @@ def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(paper, monkeypa
 
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)
-    original, seen = diffrax.diffeqsolve, []
-
-    def spy(terms, solver, *args, **kwargs):
-        seen.append(type(solver))
-        return original(terms, solver, *args, **kwargs)
-
-    monkeypatch.setattr(diffrax, "diffeqsolve", spy)
+    seen = solvers_seen
     runs = {}
     # 4 members over 2 s are 8 member-seconds: below the threshold, then at it.
     for threshold, expected in ((9.0, diffrax.Tsit5), (8.0, UnrolledERK)):
