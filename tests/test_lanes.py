@@ -161,6 +161,70 @@ def test_sin_and_cos_on_lanes_are_within_an_ulp():
     np.testing.assert_array_equal(cos, jnp.cos(special))
 
 
+def test_a_known_sine_turned_by_a_small_shift_is_within_two_ulp():
+    """`_shifted_sin_and_cos` (``sin(a + d)`` from ``sin a``, ``cos a`` and a small ``d``)
+    against the angle-addition formulas in long double: within 2 ulp where the result is
+    larger than the shift bound, within 1e-17 absolute elsewhere (the sine of ``a`` carries
+    an ulp of its own); a lane past the bound, or NaN, sends every lane to `_sin_and_cos`
+    of the sum, bit for bit."""
+    from phadapt._sim._lanes import _SMALL_SHIFT, _shifted_sin_and_cos, _sin_and_cos, _sincos
+
+    if np.finfo(np.longdouble).eps >= np.finfo(np.float64).eps:
+        pytest.skip("the reference needs a long double wider than float64")
+    rng = np.random.default_rng(5)
+    a = np.concatenate(
+        [rng.uniform(-1.0, 1.0, 20000), rng.uniform(-50.0, 50.0, 20000)]
+        + [np.arange(1, 2000) * (np.pi / 2)]
+    )
+    d = rng.uniform(-1.0, 1.0, a.size) * _SMALL_SHIFT * rng.choice([1.0, 1e-3, 1e-9], a.size)
+    sin_a, cos_a = jax.jit(_sincos)(jnp.asarray(a))
+    turn = jax.jit(_shifted_sin_and_cos)
+    sin, cos = map(np.asarray, turn(sin_a, cos_a, jnp.asarray(d), jnp.asarray(a + d)))
+    wide_a, wide_d = np.longdouble(a), np.longdouble(d)
+    want_sin = np.sin(wide_a) * np.cos(wide_d) + np.cos(wide_a) * np.sin(wide_d)
+    want_cos = np.cos(wide_a) * np.cos(wide_d) - np.sin(wide_a) * np.sin(wide_d)
+    for got, want in ((sin, want_sin), (cos, want_cos)):
+        error = np.abs(np.longdouble(got) - want).astype(float)
+        size = np.abs(want).astype(float)
+        large = size > _SMALL_SHIFT
+        assert np.all(error[large] <= 2 * np.spacing(size[large]))
+        assert np.all(error[~large] <= 1e-17)
+    for bad in (2 * _SMALL_SHIFT, np.nan):
+        shifts = jnp.asarray(d[:8]).at[3].set(bad)
+        x = jnp.asarray(a[:8]) + shifts
+        got = turn(sin_a[:8], cos_a[:8], shifts, x)
+        for g, w in zip(got, jax.jit(_sin_and_cos)(x), strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
+def test_lanes_turn_a_known_sine_for_a_shifted_angle(monkeypatch):
+    """Where the sine of ``a`` is known, ``sin(a + d)`` and ``cos(a - d)`` come from it
+    (`_shifted_sin_and_cos`; an RK4 stage's ``M(q + dt k)`` after ``M(q)``), ``sin(2 a)``
+    does not; the values equal ``jax.vmap``'s to rounding."""
+    from phadapt._sim import _lanes
+
+    calls = []
+    original = _lanes._shifted_sin_and_cos
+    monkeypatch.setattr(
+        _lanes, "_shifted_sin_and_cos", lambda *a: calls.append(1) or original(*a)
+    )
+
+    def fn(x):
+        a, d = x[0], 1e-3 * x[1]
+        return jnp.stack(
+            [jnp.sin(a), jnp.sin(a + d), jnp.cos(a + d), jnp.cos(d + a), jnp.cos(a - d)]
+            + [jnp.sin(2.0 * a), jnp.sin(x[1] + x[0])]
+        )
+
+    xs = jnp.asarray(RNG.normal(size=(2, N)))
+    np.testing.assert_allclose(
+        lane_vmap(fn, (-1,))(xs), _vmapped(fn, (-1,))(xs), rtol=1e-15, atol=1e-16
+    )
+    # a + d, d + a and a - d; not x1 + x0 (its offset is no lane scaled down by a
+    # constant, as an RK4 stage's is) nor 2 a (no sum)
+    assert len(calls) == 3
+
+
 @pytest.mark.parametrize(
     "fn",
     [

@@ -224,3 +224,35 @@ def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
     noisy = jax.jit(final)(1e-3)
     np.testing.assert_allclose(noisy, final(1e-3), rtol=1e-13, atol=1e-15)
     assert np.max(np.abs(noisy - static)) > 1e-6
+
+
+@pytest.mark.parametrize("sample_rate", [1000.0, 40.0])
+def test_the_loop_on_lanes_equals_the_plain_loop_member_by_member(paper, sample_rate):
+    """`solve_sampled` on batch-last lanes under vmap (what `monte_carlo` runs: the RK4
+    stages' sines turned from the sample's own at 1 kHz; at 40 Hz the last stage's shift
+    passes the bound at most samples, so the conditional falls back there) against the
+    plain loop of each member."""
+    from phadapt._sim import solve_sampled
+
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    ts = jnp.linspace(0.0, 1.0, 11)
+    deployment = Deployment(sample_rate).on_grid(ts)
+    rng = np.random.default_rng(7)
+    q0s = jnp.asarray(rng.uniform(-1.5, 1.5, (6, 2)))
+    thetas = jnp.asarray(system.real * rng.uniform(0.5, 2.0, (6, system.real.size)))
+    key = jax.random.key(0)
+
+    def member(q0, theta, lanes):
+        plant = system.with_real(theta)
+        x0 = phadapt.initial_state(plant, controller, q0)
+        sol = solve_sampled(
+            plant, controller, x0, ts, deployment=deployment, key=key, lanes=lanes
+        )
+        return sol.q, sol.estimates
+
+    on_lanes = jax.jit(jax.vmap(lambda q0, th: member(q0, th, True)))(q0s, thetas)
+    plain = [member(q0, th, False) for q0, th in zip(q0s, thetas, strict=True)]
+    for i, (q, estimates) in enumerate(plain):
+        np.testing.assert_allclose(on_lanes[0][i], q, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(on_lanes[1][i], estimates, rtol=1e-11, atol=1e-12)

@@ -21,6 +21,9 @@ functions are unchanged (they stay plain JAX on small arrays).
 Transcendental lanes are computed once and stored (`_materialise`), and on CPU ``sin``
 and ``cos`` of the same float64 lane come together from one argument reduction as
 arithmetic XLA vectorises (`_sincos`, within 1 ulp): XLA:CPU's own do not vectorise.
+Where the sine and cosine of ``a`` are known, those of ``a + d`` for a small ``d`` (an
+RK4 stage's angle) come from them by the angle-addition formulas
+(`_shifted_sin_and_cos`, within 2 ulp).
 
 Primitives outside the supported set (control flow, LAPACK, gathers with traced
 indices) raise `NotLaneable`; callers then fall back to ``jax.vmap``. So do functions
@@ -164,6 +167,8 @@ class _Lanes:
         self.n = n
         self.budget = max_scalar_ops
         self.memo = {}
+        self.sums = {}  # id of a lane sum -> (primitive name, its two operands)
+        self.scales = {}  # id of a lane times a constant -> |the constant|
 
     # ---- one scalar operation --------------------------------------------------
     def to_jax(self, element, dtype, lane: bool):
@@ -213,7 +218,11 @@ class _Lanes:
         if key is not None and lane and name in _SINCOS and operands[0].dtype == np.float64:
             # sin and cos of one lane share their argument reduction (`_sincos`); the
             # partner is kept for when the function asks for it (autodiff always does).
-            pair = _sin_and_cos(operands[0])
+            shift = self.known_shift(args[0], key[1])
+            if shift is None:
+                pair = _sin_and_cos(operands[0])
+            else:
+                pair = _shifted_sin_and_cos(*shift, operands[0])
             for partner, value in zip(("sin", "cos"), pair, strict=True):
                 self.memo[(partner,) + key[1:]] = (value, args)
             return self.memo[key][0]
@@ -222,7 +231,38 @@ class _Lanes:
             out = _materialise(out)
         if key is not None:
             self.memo[key] = (out, args)  # args keep the ids in the key alive
+            if name in _SUMS and lane:
+                self.sums[id(out)] = (name, args)
+            elif name == "mul" and lane and sum(map(_is_constant, args)) == 1:
+                factor = next(a for a in args if _is_constant(a))
+                self.scales[id(out)] = float(np.abs(factor))
         return out
+
+    def known_shift(self, element, params):
+        """``(sin a, cos a, d)`` where `element` is the lane sum ``a + d`` (or ``a - e``,
+        then ``d = -e``) and the sine and cosine of ``a`` are already known, else None.
+
+        A sampled plant's RK4 stages evaluate ``M(q + dt k)`` after ``M(q)``: the
+        sine of each stage's angle is then the known one turned by a small ``d``. Only
+        an offset that is a lane times a constant of at most `_SMALL_SHIFT` qualifies.
+        """
+        record = self.sums.get(id(element))
+        if record is None:
+            return None
+        name, (x, y) = record
+        candidates = [(x, y, -1.0)] if name == "sub" else [(x, y, 1.0), (y, x, 1.0)]
+        for base, offset, sign in candidates:
+            # Only an offset scaled down by a constant (a step size) is tried: another
+            # sum (``q1 + q2``) would only add the run-time check of its size.
+            if _is_constant(base) or self.scales.get(id(offset), np.inf) > _SMALL_SHIFT:
+                continue
+            sin = self.memo.get(("sin", params, (_operand_key(base),)))
+            cos = self.memo.get(("cos", params, (_operand_key(base),)))
+            if sin is None or cos is None:
+                continue
+            d = self.to_jax(offset, offset.dtype, True)
+            return sin[0], cos[0], d if sign > 0 else -d
+        return None
 
     def elementwise(self, name, primitive, params, arrays, dtypes):
         arrays = np.broadcast_arrays(*arrays)
@@ -374,6 +414,7 @@ _BINARY = {
 
 
 _SINCOS = ("sin", "cos")
+_SUMS = frozenset({"add", "add_any", "sub"})
 
 # fdlibm's kernels (FreeBSD msun k_sin.c, k_cos.c) and its two-constant reduction by
 # pi/2 (e_rem_pio2.c, the medium case): |error| < 1 ulp of the result for |x| <
@@ -442,6 +483,42 @@ def _sin_and_cos(lane: jax.Array) -> tuple[jax.Array, jax.Array]:
         return lax.cond(jnp.all(jnp.abs(v) < _SINCOS_LIMIT), _sincos, xla, v)
 
     return lax.platform_dependent(lane, cpu=on_cpu, default=xla)
+
+
+#: Below it, `_shifted_sin_and_cos` turns a known sine and cosine by ``d``.
+_SMALL_SHIFT = 2.0**-5
+
+
+def _shifted_sin_and_cos(sin_a, cos_a, d, x):
+    """``(sin x, cos x)`` for ``x = a + d`` from ``sin a``, ``cos a`` and a small ``d``.
+
+    The angle-addition formulas with ``sin d`` and ``cos d - 1`` by their Taylor series
+    (``|d| < _SMALL_SHIFT``: the remainders are below 3e-22): about half the
+    arithmetic of `_sincos`, within 2 ulp of the sine of the exact sum (1e-17 absolute
+    next to its zeros, where ``sin a`` carries an ulp of its own). A lane of
+    larger ``|d|`` (or NaN) sends all lanes to `_sin_and_cos` of ``x``. On CPU only, as
+    `_sin_and_cos`; elsewhere ``lax.sin`` and ``lax.cos`` of ``x``.
+    """
+
+    def turned(sin_a, cos_a, d, _):
+        z = d * d
+        sin_d = d + d * z * (-1 / 6 + z * (1 / 120 + z * (-1 / 5040 + z * (1 / 362880))))
+        cos_d_minus_1 = z * (-1 / 2 + z * (1 / 24 + z * (-1 / 720 + z * (1 / 40320))))
+        return (
+            sin_a + (sin_a * cos_d_minus_1 + cos_a * sin_d),
+            cos_a + (cos_a * cos_d_minus_1 - sin_a * sin_d),
+        )
+
+    def direct(sin_a, cos_a, d, x):
+        return _sin_and_cos(x)
+
+    def on_cpu(sin_a, cos_a, d, x):
+        small = jnp.all(jnp.abs(d) < _SMALL_SHIFT)
+        return lax.cond(small, turned, direct, sin_a, cos_a, d, x)
+
+    return lax.platform_dependent(
+        sin_a, cos_a, d, x, cpu=on_cpu, default=lambda s, c, d, v: (lax.sin(v), lax.cos(v))
+    )
 
 
 def _materialise(lane: jax.Array) -> jax.Array:
