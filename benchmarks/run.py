@@ -121,7 +121,8 @@ def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
     """Per trajectory at ``N = n``: phadapt's sampled-data loop (`Deployment` at 1 kHz,
     ideal sensors, one RK4 plant step per sample, ``lax.scan`` on lanes), the continuous
     per-member solve (Tsit5 + PID) and numba's sampled twin (`numba_rk4.sampled_batch`),
-    with their final-state gap (the two sampled loops compute the same thing)."""
+    with their final-state gap (the two sampled loops compute the same thing); the
+    minimum over `repeats` interleaved rounds of one call each."""
     th_nom, _, kp, kd, ka = numba_rk4.paper_arguments()
     h, samples = 1.0 / SAMPLE_RATE, int(round(t1 * SAMPLE_RATE))
     every = samples // (NUM_SAVE - 1)
@@ -158,13 +159,24 @@ def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
         ("continuous_unrolled", continuous_unrolled),
         ("numba", numba_run),
     )
+    firsts = {}
     for name, fn in runs:
         start = time.perf_counter()
         fn()
-        first = time.perf_counter() - start
-        seconds, out = best_of(fn, repeats)
-        row[name] = {"per_trajectory_s": seconds / n, "compile_s": max(first - seconds, 0.0)}
-        row[name + "_out"] = out
+        firsts[name] = time.perf_counter() - start
+    # Rounds of one call each, interleaved, so that a change of the host's load moves
+    # the four alike and their ratios less than back-to-back repeats would.
+    best = dict.fromkeys(firsts, float("inf"))
+    for _ in range(repeats):
+        for name, fn in runs:
+            seconds, row[name + "_out"] = best_of(fn, 1)
+            best[name] = min(best[name], seconds)
+    for name, seconds in best.items():
+        row[name] = {
+            "per_trajectory_s": seconds / n,
+            "compile_s": max(firsts[name] - seconds, 0.0),
+        }
+    row["rounds"] = repeats
     gap = np.abs(
         row.pop("sampled_out").estimates_final - (th_nom + row.pop("numba_out")[:, -1, 4:])
     )
@@ -867,7 +879,7 @@ def main(argv=None):
     if args.sampled:
         system, controller = paper_case()
         x0, theta = members(system, controller, args.sampled)
-        row = bench_sampled(system, controller, x0, theta, args.sampled, 2, args.t1)
+        row = bench_sampled(system, controller, x0, theta, args.sampled, 4, args.t1)
         row["environment"] = environment()
         (out / "sampled.json").write_text(json.dumps(row, indent=1, default=str))
         print(json.dumps({k: v for k, v in row.items() if k != "environment"}, indent=1))
