@@ -77,3 +77,13 @@ def robot_path(relative: str) -> str:
     from phadapt._robots import robot_path as library_robot_path
 
     return library_robot_path(relative)
+
+
+def check_jit(fn):
+    """``jax.jit(fn)`` compiled for a few evaluations (LLVM unoptimised, as phadapt's
+    own checks): a test's compile is most of its time, and the values are the same."""
+    import jax
+
+    from phadapt._misc import one_shot_compiler_options
+
+    return jax.jit(fn, compiler_options=one_shot_compiler_options())

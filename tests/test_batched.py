@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import check_jit
 
 import phadapt
 from phadapt import ClassicalRK4, SolverOptions, solve_batch
@@ -69,7 +70,7 @@ def test_vmapped_solve_agrees_within_tolerance(case):
         options = SolverOptions(diffrax.Tsit5(), pid, jnp.asarray(0.01), 20_000, ADJOINT)
         return phadapt.solve(system.with_real(theta), controller, x0, TS, options=options)
 
-    ref = jax.jit(jax.vmap(per_member))(x0s, thetas)
+    ref = check_jit(jax.vmap(per_member))(x0s, thetas)
     sol = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), pid, 0.01)
     for name in ("q", "p", "zhat"):
         np.testing.assert_allclose(getattr(sol, name), getattr(ref, name), rtol=0, atol=5e-5)
@@ -131,9 +132,9 @@ def test_gradient_matches_central_differences(case):
         return jnp.mean(sol.ise[:, -1] + 0.1 * sol.control_effort[:, -1] * 1e-3)
 
     kp00 = controller.gains.kp[0, 0]
-    grad = jax.jit(jax.grad(cost))(kp00)
+    grad = check_jit(jax.grad(cost))(kp00)
     eps = 1e-4 * kp00
-    f = jax.jit(cost)
+    f = check_jit(cost)
     fd = (f(kp00 + eps) - f(kp00 - eps)) / (2 * eps)
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
     assert abs(float(grad)) > 1e-6

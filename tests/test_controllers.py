@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mass_2r
+from helpers import check_jit, mass_2r
 from scipy.linalg import expm
 
 import phadapt
@@ -96,7 +96,7 @@ def test_slotine_li_converges_with_exact_parameters(exact):
         return rate, controller.dissipation(system, t, q, y)
 
     integrals = jnp.stack([sol.ise, sol.ybar_l2_squared, sol.control_effort], axis=1)
-    rate, diss = jax.jit(jax.vmap(rate_and_dissipation))(
+    rate, diss = check_jit(jax.vmap(rate_and_dissipation))(
         sol.ts, sol.q, sol.p, sol.zhat, integrals
     )
     assert float(jnp.max(diss)) > 1.0

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import check_jit
 
 import phadapt
 from phadapt._robots._parameters import transform_matrix
@@ -39,7 +40,7 @@ def test_planar_2r_all_identifiable_eq31_regressor():
     )
     ts = jnp.linspace(0.0, 2 * np.pi, 80)
     q, y, _ = jax.vmap(trajectory.derivatives)(ts)
-    delta = jax.jit(
+    delta = check_jit(
         jax.vmap(lambda t, q, y: phadapt.regressor(system, trajectory, gains, t, q, y))
     )(ts, q, y)
     for method in ("ordered", "pivoted"):

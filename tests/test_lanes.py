@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import check_jit
 from jax import lax
 
 import phadapt
@@ -76,8 +77,12 @@ def test_closed_loop_right_hand_side_equals_vmap(name):
         np.asarray(system.real)[:, None] * (1 + 0.2 * RNG.uniform(-1, 1, (system.real.size, N)))
     )
     in_axes = (None, -1, -1, None, None)
-    got = jax.jit(lane_vmap(_member_vector_field, in_axes))(0.7, xs, thetas, system, controller)
-    want = jax.jit(_vmapped(_member_vector_field, in_axes))(0.7, xs, thetas, system, controller)
+    got = check_jit(lane_vmap(_member_vector_field, in_axes))(
+        0.7, xs, thetas, system, controller
+    )
+    want = check_jit(_vmapped(_member_vector_field, in_axes))(
+        0.7, xs, thetas, system, controller
+    )
     assert got.shape == want.shape == (n, N)
     np.testing.assert_allclose(
         got, want, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(want)))
@@ -109,8 +114,8 @@ def test_structural_primitives_equal_vmap():
     xs = jnp.asarray(RNG.normal(size=(8, N)))
     a = jnp.asarray(RNG.normal(size=(2, 2)))
     in_axes = (-1, None, None)
-    got = jax.jit(lane_vmap(_many_primitives, in_axes))(xs, a, 0.3)
-    want = jax.jit(_vmapped(_many_primitives, in_axes))(xs, a, 0.3)
+    got = check_jit(lane_vmap(_many_primitives, in_axes))(xs, a, 0.3)
+    want = check_jit(_vmapped(_many_primitives, in_axes))(xs, a, 0.3)
     for key in want:
         np.testing.assert_allclose(got[key], want[key], rtol=1e-13, atol=1e-13, err_msg=key)
 
@@ -249,7 +254,7 @@ def test_a_non_finite_member_stays_in_its_own_lane():
     xs = jnp.asarray(RNG.normal(size=(11, N)) * 0.5)
     bad = xs.at[1, 0].set(jnp.nan)  # member 0's q2: the lane that feeds cos(q2)
     thetas = jnp.tile(system.real[:, None], (1, N))
-    fn = jax.jit(lane_vmap(_member_vector_field, (None, -1, -1, None, None)))
+    fn = check_jit(lane_vmap(_member_vector_field, (None, -1, -1, None, None)))
     clean, dirty = (
         fn(0.2, xs, thetas, system, controller),
         fn(0.2, bad, thetas, system, controller),
@@ -278,8 +283,8 @@ def test_observation_on_lanes_equals_vmap():
     xs = jnp.asarray(RNG.normal(size=(11, N)) * 0.5)
     thetas = jnp.tile(system.real[:, None], (1, N)) * 1.1
     in_axes = (-1, -1, -1, None, None)
-    got = jax.jit(lane_vmap(_member_observation, in_axes))(ts, xs, thetas, system, controller)
-    want = jax.jit(_vmapped(_member_observation, in_axes))(ts, xs, thetas, system, controller)
+    got = check_jit(lane_vmap(_member_observation, in_axes))(ts, xs, thetas, system, controller)
+    want = check_jit(_vmapped(_member_observation, in_axes))(ts, xs, thetas, system, controller)
     for name in ("qbar", "ybar", "u", "estimates", "lyapunov", "lyapunov_rate", "lambda_min"):
         np.testing.assert_allclose(
             getattr(got, name), getattr(want, name), rtol=1e-12, atol=1e-12, err_msg=name
@@ -299,7 +304,7 @@ def test_solve_on_lanes_under_vmap_equals_solve():
             x0 = phadapt.initial_state(plant, controller, q0)
             return fn(plant, controller, x0, ts, options=_SOLVE_OPTIONS)
 
-        return jax.jit(jax.vmap(run))(q0s, thetas)
+        return check_jit(jax.vmap(run))(q0s, thetas)
 
     got, want = member(solve_on_lanes), member(solve)
     np.testing.assert_array_equal(got.num_steps, want.num_steps)
@@ -326,8 +331,8 @@ def test_reverse_mode_through_lanes_equals_plain_solve():
         return jnp.mean(jax.vmap(one)(q0s))
 
     gains = (controller.gains.kp, controller.gains.ka)
-    got = jax.jit(jax.grad(lambda *g: cost(solve_on_lanes, *g), argnums=(0, 1)))(*gains)
-    want = jax.jit(jax.grad(lambda *g: cost(solve, *g), argnums=(0, 1)))(*gains)
+    got = check_jit(jax.grad(lambda *g: cost(solve_on_lanes, *g), argnums=(0, 1)))(*gains)
+    want = check_jit(jax.grad(lambda *g: cost(solve, *g), argnums=(0, 1)))(*gains)
     for a, b in zip(got, want, strict=True):
         assert float(jnp.max(jnp.abs(b))) > 1e-8
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)

@@ -13,7 +13,7 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 EXECUTED = ROOT / "build" / "docs-notebooks"
 
 
-def test_all_six_notebooks_exist():
+def test_all_seven_notebooks_exist():
     names = [p.stem for p in NOTEBOOKS]
     assert names == [
         "01_quickstart",

@@ -11,7 +11,7 @@ import pytest
 
 pin = pytest.importorskip("pinocchio", reason="the robot tests compare against Pinocchio")
 
-from helpers import robot_path  # noqa: E402
+from helpers import check_jit, robot_path  # noqa: E402
 
 import phadapt  # noqa: E402
 from phadapt._systems._affine import affine_by_structure, check_by_hessians  # noqa: E402
@@ -117,7 +117,7 @@ def _batched_dynamics(system):
         c = phadapt.coriolis(system, theta, q, v, v)
         return {"M": mass, "g": g, "c": c, "tau": mass @ a + c + g}
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+    return check_jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
 
 
 @pytest.fixture(scope="module", params=sorted(ROBOTS))
@@ -174,7 +174,7 @@ def test_inertial_torque_against_pinocchio(robot):
     system = model.system
     k = system.dof
     assert system.inertial_torque is not None
-    torque = jax.jit(system.inertial_torque)
+    torque = check_jit(system.inertial_torque)
     rng = np.random.default_rng(31)
     h = 1e-6
     for theta, reference in ((system.nominal, bare), (system.real, loaded)):
@@ -474,7 +474,7 @@ def test_recursive_closed_loop_equals_generic():
     for law in (phadapt.SlotineLi, phadapt.AdaptivePH):
         loops = [law(s, trajectory, gains) for s in pair]
         controls = [
-            jax.jit(lambda t, q, y, z, s=s, c=c: c.control(s, t, q, y, z))
+            check_jit(lambda t, q, y, z, s=s, c=c: c.control(s, t, q, y, z))
             for s, c in zip(pair, loops, strict=True)
         ]
         for _ in range(3):
@@ -489,11 +489,11 @@ def test_recursive_closed_loop_equals_generic():
             )
     x0 = initial_state(fast, loops[0], trajectory(0.0) + 0.01, None, None)
     fields = [
-        jax.jit(lambda t, x, s=s, c=c: vector_field(t, x, (s, c)))
+        check_jit(lambda t, x, s=s, c=c: vector_field(t, x, (s, c)))
         for s, c in zip(pair, loops, strict=True)
     ]
     regressors = [
-        jax.jit(lambda t, q, y, s=s: regressor(s, trajectory, gains, t, q, y)) for s in pair
+        check_jit(lambda t, q, y, s=s: regressor(s, trajectory, gains, t, q, y)) for s in pair
     ]
     for _ in range(5):
         x = x0 + 0.3 * jnp.asarray(rng.normal(size=x0.shape))
@@ -521,26 +521,26 @@ def test_written_out_derivatives_against_pinocchio_and_autodiff(robot):
     params = system.params(system.real)
     bodies = model.body_parameters(params)
 
-    @jax.jit
+    @check_jit
     def form_gradients(q, x, y):
         def form(r, a, b):
             return a @ kin.mass_matrix(chain, r, bodies) @ b
 
         return jax.grad(form)(q, x, y), jax.grad(form)(q, x, x)
 
-    @jax.jit
+    @check_jit
     def christoffel_covector(q, x, v, a):
         # x^T C(q, v) v = x^T M'[v] v - 1/2 v^T M'[x] v (Christoffel, as Pinocchio's rnea)
         rates = ((x, v, v), (v, x, -0.5 * v))
         return kin.inertia_covector(chain, q, products=((x, a),), rates=rates, gravity=x)
 
-    @jax.jit
+    @check_jit
     def covectors(q, x, y, v, a, g):
         products, rates = ((x, a),), ((x, v, y), (y, x, g))
         given = system.inertia_covector(q, products, rates, g, params)
         return given, inertia_covector_autodiff(system, q, products, rates, g, params)
 
-    @jax.jit
+    @check_jit
     def transposes(q, c0):
         rotations, positions = kin.body_poses(chain, q)
         (transposed,) = jax.linear_transpose(
@@ -657,7 +657,7 @@ def test_written_out_lyapunov_rate_on_a_robot():
     controller = phadapt.AdaptivePH(system, case.trajectory, case.gains)
     x0 = initial_state(system, controller, case.trajectory(0.0) + 0.05, None, None)
 
-    @jax.jit
+    @check_jit
     def both(t, x):
         xdot = vector_field(t, x, (system, controller))
         reference = jax.jvp(

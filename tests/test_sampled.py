@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import check_jit
 from scipy.linalg import expm
 
 import phadapt
@@ -251,7 +252,7 @@ def test_the_loop_on_lanes_equals_the_plain_loop_member_by_member(paper, sample_
         )
         return sol.q, sol.estimates
 
-    on_lanes = jax.jit(jax.vmap(lambda q0, th: member(q0, th, True)))(q0s, thetas)
+    on_lanes = check_jit(jax.vmap(lambda q0, th: member(q0, th, True)))(q0s, thetas)
     plain = [member(q0, th, False) for q0, th in zip(q0s, thetas, strict=True)]
     for i, (q, estimates) in enumerate(plain):
         np.testing.assert_allclose(on_lanes[0][i], q, rtol=1e-11, atol=1e-12)
