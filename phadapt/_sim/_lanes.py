@@ -167,8 +167,7 @@ class _Lanes:
         self.n = n
         self.budget = max_scalar_ops
         self.memo = {}
-        self.sums = {}  # id of a lane sum -> (primitive name, its two operands)
-        self.scales = {}  # id of a lane times a constant -> |the constant|
+        self.made = {}  # id of a lane -> (primitive name, operands) it was made by
 
     # ---- one scalar operation --------------------------------------------------
     def to_jax(self, element, dtype, lane: bool):
@@ -231,11 +230,8 @@ class _Lanes:
             out = _materialise(out)
         if key is not None:
             self.memo[key] = (out, args)  # args keep the ids in the key alive
-            if name in _SUMS and lane:
-                self.sums[id(out)] = (name, args)
-            elif name == "mul" and lane and sum(map(_is_constant, args)) == 1:
-                factor = next(a for a in args if _is_constant(a))
-                self.scales[id(out)] = float(np.abs(factor))
+            if lane and name in _SUMS | {"mul"}:
+                self.made[id(out)] = (name, args)
         return out
 
     def known_shift(self, element, params):
@@ -246,15 +242,14 @@ class _Lanes:
         sine of each stage's angle is then the known one turned by a small ``d``. Only
         an offset that is a lane times a constant of at most `_SMALL_SHIFT` qualifies.
         """
-        record = self.sums.get(id(element))
-        if record is None:
+        name, (x, y) = self.made.get(id(element), (None, (None, None)))
+        if name not in _SUMS:
             return None
-        name, (x, y) = record
         candidates = [(x, y, -1.0)] if name == "sub" else [(x, y, 1.0), (y, x, 1.0)]
         for base, offset, sign in candidates:
             # Only an offset scaled down by a constant (a step size) is tried: another
             # sum (``q1 + q2``) would only add the run-time check of its size.
-            if _is_constant(base) or self.scales.get(id(offset), np.inf) > _SMALL_SHIFT:
+            if _is_constant(base) or self.scale(offset) > _SMALL_SHIFT:
                 continue
             sin = self.memo.get(("sin", params, (_operand_key(base),)))
             cos = self.memo.get(("cos", params, (_operand_key(base),)))
@@ -263,6 +258,14 @@ class _Lanes:
             d = self.to_jax(offset, offset.dtype, True)
             return sin[0], cos[0], d if sign > 0 else -d
         return None
+
+    def scale(self, element) -> float:
+        """``|c|`` where `element` is a lane times the constant ``c``, else infinity."""
+        name, args = self.made.get(id(element), (None, ()))
+        constants = [a for a in args if _is_constant(a)]
+        if name != "mul" or len(constants) != 1:
+            return np.inf
+        return float(np.abs(constants[0]))
 
     def elementwise(self, name, primitive, params, arrays, dtypes):
         arrays = np.broadcast_arrays(*arrays)
