@@ -15,7 +15,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._misc import host_checked_jit, thread_setting
+from .._misc import host_checked_jit, in_one_shot, jit, thread_setting
 from .._sim import (
     NOISE_STREAM,
     SolverOptions,
@@ -48,21 +48,17 @@ def member_noise_key(key, index):
     return jax.random.fold_in(jax.random.fold_in(key, index), NOISE_STREAM)
 
 
-def _member(system, controller, sampler, key, index, ts, options, tol, deployment, full):
-    sample, safe, finite = member_inputs(sampler, key, index, system, controller)
-    noise = member_noise_key(key, index)
+def _member(system, controller, drawn, ts, options, tol, deployment, full):
+    sample, safe, finite, noise = drawn
     sol = member_solution(system, controller, safe, ts, options, deployment, noise)
     metrics = member_metrics(sol, sample, safe, finite, tol)
     return (metrics, sol) if full else metrics
 
 
-def _shared_step_members(
-    system, controller, sampler, key, indices, ts, options, tol, deployment, full
-):
-    """The members of `indices` as one shared-step, batch-last solve (`solve_batch`)."""
-    sample, safe, finite = jax.vmap(
-        lambda i: member_inputs(sampler, key, i, system, controller)
-    )(indices)
+def _shared_step_members(system, controller, drawn, ts, options, tol, deployment, full):
+    """The members of `drawn` as one shared-step, batch-last solve (`solve_batch`)."""
+    del deployment
+    sample, safe, finite, _ = drawn
 
     def x0(s):
         return initial_state(system.with_real(s.theta), controller, s.q0, s.p0)
@@ -75,16 +71,39 @@ def _shared_step_members(
     return (metrics, sols) if full else metrics
 
 
-def _chunk(dynamic, static, indices, mesh, full, batching="per-member", unroll=True):
-    """Vmap `_member` over `indices` (or one shared-step solve of them), the batch axis
-    split over `mesh` by shard_map; `unroll`: the solver's stages (`unrolled_stages`)."""
+def _draws(dynamic, static, indices, mesh):
+    """Each member's `member_inputs` and noise key (`member_noise_key`), the batch axis
+    split over `mesh`.
 
-    def local(dynamic_, indices_):
-        args = eqx.combine(dynamic_, static)
+    A program of its own, compiled without LLVM's optimisation (`one_shot_compiles`):
+    inside the chunk, XLA compiled the random-bit generator with the solve at full
+    optimisation, a sizeable part of the chunk's compile, for draws that cost a few
+    microseconds per member either way. The values are the same to the bit."""
+    system, controller, sampler, key = eqx.combine(dynamic, static)[:4]
+
+    def local(indices_):
+        def one(i):
+            sample, safe, finite = member_inputs(sampler, key, i, system, controller)
+            return sample, safe, finite, member_noise_key(key, i)
+
+        return jax.vmap(one)(indices_)
+
+    return jax.shard_map(
+        local, mesh=mesh, in_specs=PartitionSpec(_AXIS), out_specs=PartitionSpec(_AXIS)
+    )(indices)
+
+
+def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=True):
+    """Vmap `_member` over the members `drawn` by `_draws` (or one shared-step solve of
+    them), the batch axis split over `mesh` by shard_map; `unroll`: the solver's stages
+    (`unrolled_stages`)."""
+
+    def local(dynamic_, drawn_):
+        system, controller, _, _, *rest = eqx.combine(dynamic_, static)
         if batching == "shared-step":
-            return _shared_step_members(*args[:4], indices_, *args[4:], full)
+            return _shared_step_members(system, controller, drawn_, *rest, full)
         with unrolled_stages(unroll):
-            return jax.vmap(lambda i: _member(*args[:4], i, *args[4:], full))(indices_)
+            return jax.vmap(lambda d: _member(system, controller, d, *rest, full))(drawn_)
 
     sharded = jax.shard_map(
         local,
@@ -93,7 +112,7 @@ def _chunk(dynamic, static, indices, mesh, full, batching="per-member", unroll=T
         out_specs=PartitionSpec(_AXIS),
         check_vma=False,
     )
-    out = sharded(dynamic, indices)
+    out = sharded(dynamic, drawn)
     traced = getattr(_thread_state, "traced", None)
     if traced is not None:  # this runs while tracing: the lowering comes next
         _thread_state.lowering = traced
@@ -121,6 +140,7 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 # One compiled entry point per chunk shape; trace counting lets the tests prove it.
 _traced_chunk = eqx.debug.assert_max_traces(_chunk, max_traces=None)
 _chunk_jit = host_checked_jit(_traced_chunk)
+_draws_jit = in_one_shot(jit(_draws))
 
 
 def mesh_of(devices) -> Mesh:
@@ -246,7 +266,8 @@ def run_chunks(
                 # The first call traces and compiles (seconds to minutes, for a robot arm):
                 # say so rather than sit at 0 %.
                 bar.set_postfix_str("tracing and compiling")
-            out = _chunk_jit(dynamic, static, batch, mesh, full, batching, unroll)
+            drawn = _draws_jit(dynamic, static, batch, mesh)
+            out = _chunk_jit(dynamic, static, drawn, mesh, full, batching, unroll)
             if pending is not None:
                 finish(*pending)
             pending = (start, out, len(part))
