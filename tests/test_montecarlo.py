@@ -79,6 +79,50 @@ def test_samples_follow_the_distribution(batch):
         assert np.all(np.abs(ybar0) <= SPREADS["velocity_spread"] + 1e-12)
 
 
+def test_members_are_their_own_draws_made_outside_the_chunk(batch, adaptive, monkeypatch):
+    """Member ``i``'s inputs are the sampler's draw from ``fold_in(key, i)``, and the
+    chunk's program generates no random bits itself (they are `_draws`')."""
+    import jax
+    import jax.extend as jex
+
+    from phadapt._batch import _engine
+
+    system = phadapt.planar_2r()
+    sampler = phadapt.UniformSampler(**SPREADS, velocity="ybar")
+    key = jax.random.key(7)
+    for i in range(N):
+        own = sampler(jax.random.fold_in(key, i), jnp.asarray(i), system, adaptive)
+        # To rounding: compiled apart, the scaling of a draw may round differently.
+        np.testing.assert_allclose(batch.q0[i], own.q0, rtol=1e-15)
+        np.testing.assert_allclose(batch.p0[i], own.p0, rtol=1e-15)
+        np.testing.assert_allclose(batch.params_real[i], own.theta, rtol=1e-15)
+
+    calls = []
+    original = _engine._chunk_jit
+
+    def spy(*args):
+        calls.append(args)
+        return original(*args)
+
+    monkeypatch.setattr(_engine, "_chunk_jit", spy)
+    run(adaptive, n=2, chunk=2)
+    dynamic, static, drawn, mesh, *rest = calls[0]
+    jaxpr = jax.make_jaxpr(lambda d, w: _engine._chunk(d, static, w, mesh, *rest))(
+        dynamic, drawn
+    )
+    primitives = set()
+
+    def collect(j):
+        for eqn in j.eqns:
+            primitives.add(eqn.primitive.name)
+            for sub in jex.core.jaxprs_in_params(eqn.params):
+                collect(sub)
+
+    collect(jaxpr.jaxpr)
+    assert "add" in primitives  # the walk reached the solve
+    assert not primitives & {"threefry2x32", "random_bits", "random_fold_in", "random_split"}
+
+
 def test_batch_equals_loop_of_simulations(batch, adaptive):
     """Every member against its own `phadapt.simulate` with the same solver settings."""
     system = phadapt.planar_2r()
