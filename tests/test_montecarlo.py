@@ -189,6 +189,18 @@ def test_chunked_equals_unchunked_and_compiles_once(batch, adaptive):
     np.testing.assert_allclose(longer.ise[:N], batch.ise, rtol=1e-12)
 
 
+def test_another_sampler_reuses_the_compiled_chunk(batch, adaptive):
+    """The chunk takes the members' draws, not the sampler: a run of the same shape with
+    another kind of sampler traces only its draws."""
+    before = eqx.debug.get_num_traces(_traced_chunk)
+    radial = run(
+        adaptive, chunk=N, sampler=phadapt.paper.RadialSampler(jnp.asarray([0.2, 0.4]), 4, "p")
+    )
+    assert eqx.debug.get_num_traces(_traced_chunk) == before
+    np.testing.assert_allclose(np.linalg.norm(radial.q0, axis=1), [0.2] * 4 + [0.4] * 4)
+    assert np.all(radial.succeeded) and not np.allclose(radial.ise, batch.ise)
+
+
 def test_four_devices_equal_one(batch, tmp_path):
     script = textwrap.dedent(
         f"""

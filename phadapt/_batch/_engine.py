@@ -93,10 +93,17 @@ def _draws(dynamic, static, indices, mesh):
     )(indices)
 
 
+def _without_draws(args):
+    """The batch's arguments with the sampler and key left out (the chunk takes their
+    draws instead): another sampler then reuses the compiled chunk."""
+    return (*args[:2], None, None, *args[4:])
+
+
 def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=True):
     """Vmap `_member` over the members `drawn` by `_draws` (or one shared-step solve of
     them), the batch axis split over `mesh` by shard_map; `unroll`: the solver's stages
-    (`unrolled_stages`)."""
+    (`unrolled_stages`). The sampler and key in `dynamic` and `static` are None
+    (`_without_draws`)."""
 
     def local(dynamic_, drawn_):
         system, controller, _, _, *rest = eqx.combine(dynamic_, static)
@@ -230,6 +237,7 @@ def run_chunks(
 
     saved = {} if saved is None else saved
     pending, assembled = None, {}
+    solve_args = _without_draws(dynamic), _without_draws(static)
 
     def store(start, part):
         # Into one preallocated array per output (filled chunk by chunk), not a list of
@@ -267,7 +275,7 @@ def run_chunks(
                 # say so rather than sit at 0 %.
                 bar.set_postfix_str("tracing and compiling")
             drawn = _draws_jit(dynamic, static, batch, mesh)
-            out = _chunk_jit(dynamic, static, drawn, mesh, full, batching, unroll)
+            out = _chunk_jit(*solve_args, drawn, mesh, full, batching, unroll)
             if pending is not None:
                 finish(*pending)
             pending = (start, out, len(part))
