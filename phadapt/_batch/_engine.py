@@ -78,7 +78,7 @@ def _draws(dynamic, static, indices, mesh):
     A program of its own, compiled without LLVM's optimisation (`one_shot_compiles`):
     inside the chunk, XLA compiled the random-bit generator with the solve at full
     optimisation, a sizeable part of the chunk's compile, for draws that cost a few
-    microseconds per member either way. The values are the same to the bit."""
+    microseconds per member either way. The values are the sampler's, to rounding."""
     system, controller, sampler, key = eqx.combine(dynamic, static)[:4]
 
     def local(indices_):
