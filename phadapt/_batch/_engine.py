@@ -73,13 +73,14 @@ def _shared_step_members(system, controller, drawn, ts, options, tol, deployment
 
 def _draws(dynamic, static, indices, mesh):
     """Each member's `member_inputs` and noise key (`member_noise_key`), the batch axis
-    split over `mesh`.
+    split over `mesh`; `dynamic` and `static` hold the system, controller, sampler and
+    key alone (`_draw_args`), so the solver options or a deployment do not recompile it.
 
     A program of its own, compiled without LLVM's optimisation (`one_shot_compiles`):
     inside the chunk, XLA compiled the random-bit generator with the solve at full
     optimisation, a sizeable part of the chunk's compile, for draws that cost a few
     microseconds per member either way. The values are the sampler's, to rounding."""
-    system, controller, sampler, key = eqx.combine(dynamic, static)[:4]
+    system, controller, sampler, key = eqx.combine(dynamic, static)
 
     def local(indices_):
         def one(i):
@@ -91,6 +92,11 @@ def _draws(dynamic, static, indices, mesh):
     return jax.shard_map(
         local, mesh=mesh, in_specs=PartitionSpec(_AXIS), out_specs=PartitionSpec(_AXIS)
     )(indices)
+
+
+def _draw_args(args):
+    """What `_draws` reads of the batch's arguments: system, controller, sampler, key."""
+    return args[:4]
 
 
 def _without_draws(args):
@@ -237,6 +243,7 @@ def run_chunks(
 
     saved = {} if saved is None else saved
     pending, assembled = None, {}
+    draw_args = _draw_args(dynamic), _draw_args(static)
     solve_args = _without_draws(dynamic), _without_draws(static)
 
     def store(start, part):
@@ -274,7 +281,7 @@ def run_chunks(
                 # The first call traces and compiles (seconds to minutes, for a robot arm):
                 # say so rather than sit at 0 %.
                 bar.set_postfix_str("tracing and compiling")
-            drawn = _draws_jit(dynamic, static, batch, mesh)
+            drawn = _draws_jit(*draw_args, batch, mesh)
             out = _chunk_jit(*solve_args, drawn, mesh, full, batching, unroll)
             if pending is not None:
                 finish(*pending)
