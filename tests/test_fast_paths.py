@@ -109,9 +109,10 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
 def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     paper, solvers_seen, monkeypatch
 ):
-    """Per member, a run of at least `UNROLL_MIN_MEMBER_SECONDS` solves with
-    `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same numbers to
-    rounding."""
+    """Where members are solved by the vmapped solve (here: diffrax picks the first step,
+    which `solve_own_steps` does not), a run of at least `UNROLL_MIN_MEMBER_SECONDS`
+    solves with `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same
+    numbers to rounding."""
     import phadapt
     from phadapt._batch import _montecarlo
     from phadapt._sim import UnrolledERK
@@ -120,12 +121,13 @@ def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     controller = phadapt.AdaptivePH(system, trajectory, gains)
     seen = solvers_seen
     runs = {}
+    probed = phadapt.solver_options("batch", dt0=None)
     # 4 members over 2 s are 8 member-seconds: below the threshold, then at it.
     for threshold, expected in ((9.0, diffrax.Tsit5), (8.0, UnrolledERK)):
         monkeypatch.setattr(_montecarlo, "UNROLL_MIN_MEMBER_SECONDS", threshold)
         seen.clear()
         runs[expected] = phadapt.monte_carlo(
-            system, controller, 4, t1=2.0, num_save=5, progress=False
+            system, controller, 4, t1=2.0, num_save=5, progress=False, options=probed
         )
         assert set(seen) == {expected}
     rolled, unrolled = runs[diffrax.Tsit5], runs[UnrolledERK]

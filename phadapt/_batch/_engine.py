@@ -18,10 +18,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .._misc import host_checked_jit, in_one_shot, jit, thread_setting
 from .._sim import (
     NOISE_STREAM,
+    NotLaneable,
     SolverOptions,
     initial_state,
+    own_steps_apply,
     solve_batch,
     solve_deployed,
+    solve_own_steps,
     unrolled_stages,
 )
 from ._metrics import Metrics, member_metrics
@@ -55,8 +58,11 @@ def _member(system, controller, drawn, ts, options, tol, deployment, full):
     return (metrics, sol) if full else metrics
 
 
-def _shared_step_members(system, controller, drawn, ts, options, tol, deployment, full):
-    """The members of `drawn` as one shared-step, batch-last solve (`solve_batch`)."""
+def _shared_step_members(
+    system, controller, drawn, ts, options, tol, deployment, full, solve=solve_batch
+):
+    """The members of `drawn` as one shared-step, batch-last solve (`solve_batch`), or
+    with each member's own steps (`solve_own_steps`)."""
     del deployment
     sample, safe, finite, _ = drawn
 
@@ -64,7 +70,7 @@ def _shared_step_members(system, controller, drawn, ts, options, tol, deployment
         return initial_state(system.with_real(s.theta), controller, s.q0, s.p0)
 
     x0s = jax.vmap(x0)(safe)
-    sols = solve_batch(system, controller, x0s, ts, safe.theta, options=options)
+    sols = solve(system, controller, x0s, ts, safe.theta, options=options)
     metrics = jax.vmap(member_metrics, in_axes=(0, 0, 0, 0, None))(
         sols, sample, safe, finite, tol
     )
@@ -106,15 +112,24 @@ def _without_draws(args):
 
 
 def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=True):
-    """Vmap `_member` over the members `drawn` by `_draws` (or one shared-step solve of
-    them), the batch axis split over `mesh` by shard_map; `unroll`: the solver's stages
-    (`unrolled_stages`). The sampler and key in `dynamic` and `static` are None
+    """Solve the members `drawn` by `_draws`, the batch axis split over `mesh` by
+    shard_map: with each member's own steps on lanes (`solve_own_steps`) where it
+    applies, else `_member` vmapped (`unroll`: its solver's stages, `unrolled_stages`),
+    or as one shared-step solve. The sampler and key in `dynamic` and `static` are None
     (`_without_draws`)."""
 
     def local(dynamic_, drawn_):
         system, controller, _, _, *rest = eqx.combine(dynamic_, static)
         if batching == "shared-step":
             return _shared_step_members(system, controller, drawn_, *rest, full)
+        ts, options, _, deployment = rest
+        if deployment is None and own_steps_apply(options):
+            try:
+                return _shared_step_members(
+                    system, controller, drawn_, *rest, full, solve=solve_own_steps
+                )
+            except NotLaneable:
+                pass  # a right-hand side that needs vmap: the vmapped solve below
         with unrolled_stages(unroll):
             return jax.vmap(lambda d: _member(system, controller, d, *rest, full))(drawn_)
 

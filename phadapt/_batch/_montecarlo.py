@@ -215,7 +215,12 @@ def monte_carlo(
     - `devices`: devices to split each chunk over (default: all, ``jax.devices()``;
       across hosts after ``jax.distributed.initialize()``).
     - `progress`: show a tqdm bar over chunks.
-    - `batching`: ``"per-member"`` (default): each member its own adaptive solve, vmapped;
+    - `batching`: ``"per-member"`` (default): each member its own adaptive solve. Where
+      the closed loop's right-hand side runs on lanes and the options allow
+      (`phadapt._sim.own_steps_apply`: an explicit Runge-Kutta solver, a PID controller,
+      a given `dt0`; the defaults do), the members of a device's share take their own
+      steps together in one batch-last loop (`solve_own_steps`): the steps and numbers
+      of the vmapped solve to rounding, faster; otherwise the solve is vmapped.
       ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
       state and the step set by the worst finite member's error
       (`phadapt.solve_batch`, the right-hand side unrolled on batch-last lanes; faster on
@@ -223,10 +228,10 @@ def monte_carlo(
       becomes non-finite is flagged on its own, but the members of a shard share the step
       count: one very stiff member slows its shard, and reaching `max_steps` fails the
       whole shard. `num_steps` is the shared count; kept `trajectories` come from their
-      own solve (equal within tolerance). Per member, a run of at least 8192 members
-      x 40 s (counted as members x simulated seconds) unrolls the solver's stages,
-      which runs faster and compiles longer; smaller runs keep diffrax's stage loop
-      (the results differ by rounding).
+      own solve (equal within tolerance). Where per-member solves are vmapped, a run
+      of at least 8192 members x 40 s (counted as members x simulated seconds) unrolls
+      the solver's stages, which runs faster and compiles longer; smaller runs keep
+      diffrax's stage loop (the results differ by rounding).
     - `deployment`: a `Deployment` (sampled-data control, sensors, actuators, trajectory
       initialization from each member's initial state); ``None``: the continuous loop.
       Member ``i``'s noise comes from ``fold_in(fold_in(key, i), NOISE_STREAM)``, so it

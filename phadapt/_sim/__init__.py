@@ -32,6 +32,10 @@ from ._options import (
     SolverOptions as SolverOptions,
     solver_options as solver_options,
 )
+from ._own_steps import (
+    own_steps_apply as own_steps_apply,
+    solve_own_steps as solve_own_steps,
+)
 from ._sampled import (
     NOISE_STREAM as NOISE_STREAM,
     Deployment as Deployment,
