@@ -108,6 +108,9 @@ def solve_own_steps(
             "dtmin or dtmax, and a first step dt0 (see own_steps_apply)."
         )
     solver, pid = options.solver, options.stepsize_controller
+    if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
+        # Forward only: the stage loop needs no checkpoints (nor their closure conversion).
+        solver = eqx.tree_at(lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None)
     x0s = jnp.asarray(x0s)
     real_params = jnp.asarray(real_params, x0s.dtype)
     num_members, size = x0s.shape
@@ -116,9 +119,9 @@ def solve_own_steps(
     terms = diffrax.ODETerm(_field)
     error_order = solver.error_order(terms)
     t0, t1 = ts[0], ts[-1]
-    t1_clip_floor = t1
-    for _ in range(100):  # as diffeqsolve: a step within 100 ulp of t1 ends at t1
-        t1_clip_floor = eqxi.prevbefore(t1_clip_floor)
+    # As diffeqsolve, a step within 100 ulp of t1 ends at t1; in a loop, where unrolled
+    # the 100 `nextafter` of one scalar were ~1500 instructions of the compiled chunk.
+    t1_clip_floor = jax.lax.fori_loop(0, 100, lambda _, t: eqxi.prevbefore(t), t1)
 
     y0 = x0s.T
     tprev = jnp.full((num_members,), t0, dtype)
