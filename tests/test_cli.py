@@ -43,8 +43,8 @@ def test_bad_arguments_give_one_line(tmp_path):
 
 def test_command_line_keeps_compiled_programs(tmp_path):
     """The persistent compilation cache: a run leaves its compiled solves in the cache
-    folder (reproduce's two, a Monte Carlo chunk), and a second run from them writes the
-    same summary."""
+    folder (reproduce's one program of both laws, a Monte Carlo chunk), and a second run
+    from them writes the same summary."""
     env = {**os.environ, "PHADAPT_CACHE_DIR": str(tmp_path / "cache")}
     summaries = []
     for run in ("first", "second"):
@@ -63,7 +63,7 @@ def test_command_line_keeps_compiled_programs(tmp_path):
         cached = [entry.name for entry in (tmp_path / "cache").iterdir()]
         # The solves themselves, not only small helpers: a program holding a host
         # callback (an equinox check under jit) would never be stored.
-        assert sum(name.startswith("jit_solve_deployed") for name in cached) == 2, cached
+        assert sum(name.startswith("jit__solve_each") for name in cached) == 1, cached
     assert summaries[0] == summaries[1]
     args = ["montecarlo", "--out", str(tmp_path / "mc"), "--n", "2", "--chunk", "2"]
     args += ["--t1", "0.5", "--num-save", "6", "--compare-n", "0", "--no-progress"]

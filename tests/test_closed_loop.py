@@ -197,3 +197,37 @@ def test_written_out_lyapunov_rate_equals_its_jvp():
             value, rate = reference(t, x)
             assert abs(float(obs.lyapunov - value)) <= 1e-13 * abs(float(value))
             assert abs(float(obs.lyapunov_rate - rate)) <= 1e-12 * abs(float(rate))
+
+
+def test_simulate_each_solves_the_laws_in_one_compiled_program(paper):
+    """`simulate_each` (what `phadapt reproduce` runs) gives each law's `simulate` to
+    rounding, from one XLA compile holding both solves."""
+    from phadapt._sim import simulate_each
+
+    system, gains, trajectory = paper
+    laws = (
+        phadapt.NominalTracking(system, trajectory, gains),
+        phadapt.AdaptivePH(system, trajectory, gains),
+    )
+    kwargs = dict(q0=[0.1, -0.2], t1=3.0, num_save=37)  # a save count no other test uses
+    compiled = []
+
+    def listen(event, duration, fun_name=None, **_):
+        if event.endswith("backend_compile_duration") and fun_name and "solve" in fun_name:
+            compiled.append(fun_name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        together = simulate_each(system, laws, **kwargs)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiled == ["jit(_solve_each)"]
+    for law, sol in zip(laws, together, strict=True):
+        ref = phadapt.simulate(system, law, **kwargs)
+        np.testing.assert_array_equal(sol.num_steps, ref.num_steps)
+        for name in ("q", "p", "zhat", "u", "lyapunov", "ise"):
+            np.testing.assert_allclose(
+                getattr(sol, name), getattr(ref, name), rtol=1e-12, atol=1e-14, err_msg=name
+            )
+    with pytest.raises(ValueError, match="at least one controller"):
+        simulate_each(system, (), **kwargs)

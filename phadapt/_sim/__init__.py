@@ -52,6 +52,7 @@ from ._solve import (
     check_key as check_key,
     check_save_grid as check_save_grid,
     simulate as simulate,
+    simulate_each as simulate_each,
     solve as solve,
     solve_deployed as solve_deployed,
     solve_on_lanes as solve_on_lanes,

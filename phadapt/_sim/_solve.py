@@ -3,6 +3,7 @@ batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."
 
 import math
 import threading
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -261,6 +262,21 @@ def simulate(
     if not isinstance(throw, bool | np.bool_):
         raise ValueError(f"`throw` must be True or False, got {throw!r}.")
     warn_if_float32("phadapt.simulate")
+    x0, ts, options, deployment, key = _simulate_inputs(
+        system, controller, q0, p0, zhat0, t0, t1, ts, num_save, options, deployment, key
+    )
+    sol = _solve_jit(
+        system, controller, x0, ts, options=options, deployment=deployment, key=key
+    )
+    if throw:
+        _raise_if_failed(sol)
+    return sol
+
+
+def _simulate_inputs(
+    system, controller, q0, p0, zhat0, t0, t1, ts, num_save, options, deployment, key
+):
+    """`simulate`'s inputs checked and completed: ``(x0, ts, options, deployment, key)``."""
     x0 = initial_state(system, controller, q0, p0, zhat0)
     if ts is None:
         check_save_grid(t0, t1, num_save)
@@ -278,13 +294,72 @@ def simulate(
     deployment = check_deployment(deployment, ts, system)
     check_key(key)
     key = jax.random.key(0) if key is None else key
-    sol = _solve_jit(
-        system, controller, x0, ts, options=options, deployment=deployment, key=key
-    )
-    if throw and is_concrete(sol.status) and int(sol.status) != Status.SUCCESS:
+    return x0, ts, options, deployment, key
+
+
+def _raise_if_failed(sol) -> None:
+    if is_concrete(sol.status) and int(sol.status) != Status.SUCCESS:
         status = Status(int(sol.status))
         raise RuntimeError(
             f"The closed-loop solve failed: {status.name} after {int(sol.num_steps)} "
             f"steps: {status.advice()}. Pass throw=False to get the partial solution."
         )
-    return sol
+
+
+def _solve_each(system, controllers, x0s, ts, *, options, deployment, key):
+    return tuple(
+        solve_deployed(system, c, x0, ts, options=options, deployment=deployment, key=key)
+        for c, x0 in zip(controllers, x0s, strict=True)
+    )
+
+
+_solve_each_jit = host_checked_jit(_solve_each)
+
+
+def simulate_each(
+    system: MechanicalSystem,
+    controllers: Sequence[AbstractController],
+    *,
+    q0=None,
+    p0=None,
+    t0: ScalarLike = 0.0,
+    t1: ScalarLike = 40.0,
+    ts=None,
+    num_save: int = 801,
+    options: SolverOptions | None = None,
+    deployment: Deployment | None = None,
+    key=None,
+    throw: bool = True,
+) -> tuple[ClosedLoopSolution, ...]:
+    """`simulate` of each of `controllers` on `system` from the same initial state, the
+    solves compiled together as one program (one compile for all the laws, as
+    `phadapt reproduce` runs the nominal (30) and adaptive (33)-(34) laws).
+
+    **Arguments:** as `simulate`, with `controllers` a non-empty sequence of controllers
+    built for `system` (each starts with a zero estimate error).
+
+    **Returns:** one `ClosedLoopSolution` per controller, in order.
+
+    **Raises:** as `simulate`; `ValueError` for an empty `controllers`.
+    """
+    if not isinstance(throw, bool | np.bool_):
+        raise ValueError(f"`throw` must be True or False, got {throw!r}.")
+    controllers = tuple(controllers)
+    if not controllers:
+        raise ValueError("`controllers` must hold at least one controller.")
+    warn_if_float32("phadapt.simulate_each")
+    inputs = [
+        _simulate_inputs(
+            system, c, q0, p0, None, t0, t1, ts, num_save, options, deployment, key
+        )
+        for c in controllers
+    ]
+    _, ts, options, deployment, key = inputs[0]
+    x0s = tuple(x0 for x0, *_ in inputs)
+    sols = _solve_each_jit(
+        system, controllers, x0s, ts, options=options, deployment=deployment, key=key
+    )
+    if throw:
+        for sol in sols:
+            _raise_if_failed(sol)
+    return sols

@@ -16,7 +16,7 @@ from .._controllers import (
 )
 from .._io import save_figure, write_json
 from .._misc import one_shot_compiles
-from .._sim import ClosedLoopSolution, simulate
+from .._sim import ClosedLoopSolution, simulate_each
 from .._systems import planar_2r
 from ..plot import plot_estimates, plot_tracking_errors
 
@@ -92,11 +92,11 @@ def reproduce(
     trajectory = paper_trajectory()
     gains = Gains.diagonal(kp, kd, ka)
     kwargs = dict(q0=q0, p0=p0, t1=t1, num_save=num_save)
-    # Each law is solved once: compiled for one evaluation (LLVM unoptimised), the compile
-    # saves more than the slower run costs; the same numbers to rounding.
+    # Both laws in one program, compiled once for one evaluation (LLVM unoptimised): the
+    # compile saves more than the slower run costs; the same numbers to rounding.
+    laws = NominalTracking(system, trajectory, gains), AdaptivePH(system, trajectory, gains)
     with one_shot_compiles():
-        nominal = simulate(system, NominalTracking(system, trajectory, gains), **kwargs)
-        adaptive = simulate(system, AdaptivePH(system, trajectory, gains), **kwargs)
+        nominal, adaptive = simulate_each(system, laws, **kwargs)
     save_figure(
         plot_tracking_errors(nominal, "Fig. 2: tracking errors without adaptation"),
         out / "fig2.png",
