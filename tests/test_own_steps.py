@@ -159,3 +159,19 @@ def test_a_monte_carlo_takes_own_steps_where_the_lanes_apply(paper, monkeypatch)
         np.testing.assert_allclose(
             getattr(own, name), getattr(vmapped, name), rtol=1e-11, atol=1e-13, err_msg=name
         )
+
+
+def test_members_in_groups_take_the_same_steps(case, monkeypatch):
+    """Five members in loops of two (three groups, the last padded): the same steps and
+    numbers as the vmapped solve, each member in its own place."""
+    from phadapt._sim import _own_steps
+
+    monkeypatch.setattr(_own_steps, "MEMBERS_PER_LOOP", 2)
+    ref, sol = _vmapped(case, BATCH), _own(case, BATCH)
+    assert sol.q.shape == ref.q.shape
+    np.testing.assert_array_equal(sol.num_steps, ref.num_steps)
+    np.testing.assert_array_equal(sol.status, 0)
+    for name in ("q", "zhat", "ise", "u"):
+        np.testing.assert_allclose(
+            getattr(sol, name), getattr(ref, name), rtol=1e-11, atol=1e-12, err_msg=name
+        )

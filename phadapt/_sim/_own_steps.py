@@ -85,6 +85,14 @@ def _member_interpolation(interpolation_cls):
     return lane_vmap_or_vmap(evaluate, (-1, -1, -1, -1))
 
 
+#: Members per loop: a device's share of a chunk runs its members in groups of this many,
+#: one group after another (`lax.map`). A group's working set (its stages, state and
+#: save buffer rows) stays in cache, and each group waits only for its own slowest
+#: member: 2R, chunk 1024 on 2 devices, groups of 256 ran ~15 % faster than one loop of
+#: 512 (benchmarks/README.md, "Own steps").
+MEMBERS_PER_LOOP = 256
+
+
 def solve_own_steps(
     system: MechanicalSystem,
     controller: AbstractController,
@@ -94,8 +102,9 @@ def solve_own_steps(
     *,
     options: SolverOptions,
 ) -> ClosedLoopSolution:
-    """Solve the closed loops of ``N`` members, each with its own adaptive steps, in one
-    batch-last loop: the steps of ``jax.vmap(solve)`` over the members, to rounding.
+    """Solve the closed loops of ``N`` members, each with its own adaptive steps, in
+    batch-last loops of up to `MEMBERS_PER_LOOP` members: the steps of
+    ``jax.vmap(solve)`` over the members, to rounding.
 
     **Arguments:** as `solve_batch`; `options` must pass `own_steps_apply`.
 
@@ -107,6 +116,30 @@ def solve_own_steps(
             "solve_own_steps needs an explicit Runge-Kutta solver, a PIDController without "
             "dtmin or dtmax, and a first step dt0 (see own_steps_apply)."
         )
+    x0s = jnp.asarray(x0s)
+    real_params = jnp.asarray(real_params, x0s.dtype)
+    num_members = x0s.shape[0]
+    group = min(MEMBERS_PER_LOOP, num_members)
+    count = -(-num_members // group)
+    if count == 1:
+        return _solve_loop(system, controller, x0s, ts, real_params, options)
+    # Padded with copies of the first member, which never outlast a group's slowest.
+    pad = count * group - num_members
+    x0s, real_params = (
+        jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad, *a.shape[1:]))])
+        for a in (x0s, real_params)
+    )
+    sols = jax.lax.map(
+        lambda pair: _solve_loop(system, controller, pair[0], ts, pair[1], options),
+        (x0s.reshape(count, group, -1), real_params.reshape(count, group, -1)),
+    )
+    return jax.tree.map(
+        lambda leaf: leaf.reshape(count * group, *leaf.shape[2:])[:num_members], sols
+    )
+
+
+def _solve_loop(system, controller, x0s, ts, real_params, options) -> ClosedLoopSolution:
+    """`solve_own_steps` of the members ``x0s`` in one loop."""
     solver, pid = options.solver, options.stepsize_controller
     if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
         # Forward only: the stage loop needs no checkpoints (nor their closure conversion).
