@@ -219,8 +219,9 @@ def monte_carlo(
       the closed loop's right-hand side runs on lanes and the options allow
       (`phadapt._sim.own_steps_apply`: an explicit Runge-Kutta solver, a PID controller,
       a given `dt0`; the defaults do), the members of a device's share take their own
-      steps together in one batch-last loop (`solve_own_steps`): the steps and numbers
-      of the vmapped solve to rounding, faster; otherwise the solve is vmapped.
+      steps together in batch-last loops of up to 256 members (`solve_own_steps`): the
+      steps and numbers of the vmapped solve to rounding, faster; otherwise the solve
+      is vmapped.
       ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
       state and the step set by the worst finite member's error
       (`phadapt.solve_batch`, the right-hand side unrolled on batch-last lanes; faster on
