@@ -1,4 +1,4 @@
-"""Per-member adaptive steps, taken together on batch-last lanes (one loop, no vmap).
+"""Per-member adaptive steps, taken together on batch-last lanes (a loop, no vmap).
 
 ``jax.vmap(phadapt.solve)`` gives every member its own step size, but under vmap
 diffrax's loop bookkeeping (step-size control, accept/reject, the saving loop) runs
@@ -9,7 +9,8 @@ per member, the step-size controller's own ``adapt_step_size`` vmapped over the 
 (so each member's error norm, acceptance and next step are its own), and the solver's
 own dense output at the save times each member's step crosses. Only the loop around
 them is written here: members that are done stop changing, and the loop ends when the
-last one is. Results equal the vmapped solve's to rounding.
+last one is; a device's share runs as groups of `MEMBERS_PER_LOOP` members, one loop
+after another. Results equal the vmapped solve's to rounding.
 """
 
 import diffrax
