@@ -58,11 +58,11 @@ def _member(system, controller, drawn, ts, options, tol, deployment, full):
     return (metrics, sol) if full else metrics
 
 
-def _shared_step_members(
+def _batch_last_members(
     system, controller, drawn, ts, options, tol, deployment, full, solve=solve_batch
 ):
-    """The members of `drawn` as one shared-step, batch-last solve (`solve_batch`), or
-    with each member's own steps (`solve_own_steps`)."""
+    """The members of `drawn` in one batch-last solve: `solve_batch` (one shared step)
+    or `solve_own_steps` (each member's own steps)."""
     del deployment
     sample, safe, finite, _ = drawn
 
@@ -121,11 +121,11 @@ def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=Tru
     def local(dynamic_, drawn_):
         system, controller, _, _, *rest = eqx.combine(dynamic_, static)
         if batching == "shared-step":
-            return _shared_step_members(system, controller, drawn_, *rest, full)
+            return _batch_last_members(system, controller, drawn_, *rest, full)
         ts, options, _, deployment = rest
         if deployment is None and own_steps_apply(options):
             try:
-                return _shared_step_members(
+                return _batch_last_members(
                     system, controller, drawn_, *rest, full, solve=solve_own_steps
                 )
             except NotLaneable:

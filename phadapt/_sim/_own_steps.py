@@ -145,8 +145,6 @@ def _solve_loop(system, controller, x0s, ts, real_params, options) -> ClosedLoop
     if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
         # Forward only: the stage loop needs no checkpoints (nor their closure conversion).
         solver = eqx.tree_at(lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None)
-    x0s = jnp.asarray(x0s)
-    real_params = jnp.asarray(real_params, x0s.dtype)
     num_members, size = x0s.shape
     dtype = x0s.dtype
     args = (system, controller, real_params.T)
