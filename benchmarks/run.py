@@ -42,6 +42,7 @@ import scipy_loop
 from scipy.integrate import solve_ivp
 
 import phadapt
+from phadapt._io import save_figure, write_text
 
 T1 = 40.0
 NUM_SAVE = 41
@@ -796,6 +797,11 @@ def markdown(r) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_json(path, obj):
+    """`obj` as JSON at `path`, written atomically (a stopped run leaves no half file)."""
+    write_text(path, json.dumps(obj, indent=1, default=str))
+
+
 def plot(r, path):
     import matplotlib
 
@@ -823,7 +829,7 @@ def plot(r, path):
     ax2.set_ylabel("seconds per trajectory")
     ax2.set_title("phadapt, n-link chain")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 def main(argv=None):
@@ -868,7 +874,7 @@ def main(argv=None):
         row = panda.bench_panda(int(n), t1, int(scipy_n))
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "panda.json").write_text(json.dumps(row, indent=1))
+        write_json(out / "panda.json", row)
         print(json.dumps(row, indent=1))
         return
     if args.chain_row:  # one row of bench_chain, in its own process
@@ -881,14 +887,14 @@ def main(argv=None):
         x0, theta = members(system, controller, args.sampled)
         row = bench_sampled(system, controller, x0, theta, args.sampled, 4, args.t1)
         row["environment"] = environment()
-        (out / "sampled.json").write_text(json.dumps(row, indent=1, default=str))
+        write_json(out / "sampled.json", row)
         print(json.dumps({k: v for k, v in row.items() if k != "environment"}, indent=1))
         return
     start = time.perf_counter()
     results = run(args.quick, args.sizes, args.only_main, not args.no_variants)
     results["wall_time_s"] = time.perf_counter() - start
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    (out / "results.md").write_text(markdown(results))
+    write_json(out / "results.json", results)
+    write_text(out / "results.md", markdown(results))
     plot(results, out / "scaling.png")
     print(markdown(results))
     print(f"wrote {out} in {results['wall_time_s']:.0f} s")

@@ -68,15 +68,10 @@ class PinocchioLoop:
         g = pin.computeGeneralizedGravity(model, data, q)
         return mass @ qd2 + c @ qd1 + 0.5 * (c + c.T) @ ybar + g, mass
 
-    def rhs(self, t, x):
-        q, p, zhat = x[:7], x[7:14], x[14:24]
+    def _law(self, t, q, qdot, zhat):
+        """``(u, Delta)`` of (33) and (31) at the state, ``qdot`` the plant's velocity."""
         qd, qd1, qd2 = self.reference(t)
         real, data = self.models[0], self.datas[0]
-        mass = pin.crba(real, data, q)
-        mass = np.triu(mass) + np.triu(mass, 1).T
-        qdot = np.linalg.solve(mass, p)
-        c_plant = pin.computeCoriolisMatrix(real, data, q, qdot)
-        g = pin.computeGeneralizedGravity(real, data, q).copy()
         ybar = qdot - qd1
         u_real, _ = self._law_terms(real, data, q, qd1, qd2, ybar)
         delta = np.empty((7, 10))
@@ -85,8 +80,33 @@ class PinocchioLoop:
             delta[:, i] = u_i - u_real
         theta_hat = self.nominal + zhat
         u = u_real + delta @ (theta_hat - self.real) - self.kp * (q - qd) - self.kd * ybar
+        return u, delta, ybar
+
+    def _velocity(self, q, p):
+        real, data = self.models[0], self.datas[0]
+        mass = pin.crba(real, data, q)
+        mass = np.triu(mass) + np.triu(mass, 1).T
+        return np.linalg.solve(mass, p)
+
+    def rhs(self, t, x):
+        q, p, zhat = x[:7], x[7:14], x[14:24]
+        real, data = self.models[0], self.datas[0]
+        qdot = self._velocity(q, p)
+        c_plant = pin.computeCoriolisMatrix(real, data, q, qdot)
+        g = pin.computeGeneralizedGravity(real, data, q).copy()
+        u, delta, ybar = self._law(t, q, qdot, zhat)
         pdot = c_plant.T @ qdot - g + u
         return np.concatenate([qdot, pdot, -self.ka * (delta.T @ ybar)])
+
+    def inputs(self, ts, ys):
+        """The input (33) at each saved ``(ts[j], ys[:, j])``: what torque percentiles
+        against the joint limits need beside the states ``solve`` returns."""
+        out = np.empty((len(ts), 7))
+        for j, t in enumerate(ts):
+            x = ys[:, j]
+            q = x[:7]
+            out[j] = self._law(t, q, self._velocity(q, x[7:14]), x[14:24])[0]
+        return out
 
     def solve(self, x0, ts, rtol=1e-6, atol=1e-8):
         return solve_ivp(self.rhs, (ts[0], ts[-1]), x0, t_eval=ts, rtol=rtol, atol=atol)
@@ -123,6 +143,8 @@ def from_case(case):
 
 def check(n=3, seed=0):
     """Max relative difference of the right-hand side against phadapt's at random states."""
+    import jax.numpy as jnp
+
     import phadapt
     from phadapt._cases import case
     from phadapt._sim._closed_loop import vector_field
@@ -136,7 +158,9 @@ def check(n=3, seed=0):
         x = np.concatenate([loop.home + 0.3 * rng.normal(size=7), rng.normal(size=17)])
         t = float(rng.uniform(0, 5))
         mine = np.asarray(
-            vector_field(t, np.concatenate([x, np.zeros(3)]), (c.system, controller))
+            vector_field(
+                t, jnp.asarray(np.concatenate([x, np.zeros(3)])), (c.system, controller)
+            )
         )
         theirs = loop.rhs(t, x)
         worst = max(worst, float(np.max(np.abs(mine[:24] - theirs)) / np.max(np.abs(theirs))))
