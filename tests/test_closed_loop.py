@@ -166,6 +166,33 @@ def test_observe_saved_traces_the_observation_once(count):
     assert len(traces) == 1 and alone["y"].shape == (count, 3)
 
 
+@pytest.mark.parametrize(("members", "group"), [(None, 32), (1, 32), (100, 5), (4096, 1)])
+def test_observed_members_sets_the_times_per_group(members, group):
+    """Within `observed_members(N)` the saved times are observed about OBSERVED_PAIRS / N
+    at a time (the scan over groups has that many fewer steps), with the same values."""
+    import contextlib
+
+    import jax
+    import jax.numpy as jnp
+
+    from phadapt._sim._closed_loop import observe_saved, observed_members
+
+    ts = jnp.linspace(0.0, 1.0, 41)
+    ys = jnp.cos(jnp.arange(3.0 * 41)).reshape(41, 3)
+
+    def observation(t, y):
+        return {"sum": t + jnp.sum(jnp.sin(y)), "y": 2.0 * y}
+
+    context = contextlib.nullcontext() if members is None else observed_members(members)
+    with context:
+        jaxpr = jax.make_jaxpr(lambda a, b: observe_saved(observation, a, b))(ts, ys)
+        saved = jax.jit(lambda a, b: observe_saved(observation, a, b))(ts, ys)
+    (scan,) = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
+    assert scan.params["length"] == -(-41 // group)
+    np.testing.assert_allclose(saved["sum"], ts + np.sum(np.sin(ys), axis=1), rtol=1e-15)
+    np.testing.assert_array_equal(saved["y"], 2.0 * ys)
+
+
 def test_written_out_lyapunov_rate_equals_its_jvp():
     """The PH laws' H (36) and its rate along the field, written out
     (`ph_lyapunov_and_rate`: ``1/2 ybar^T M ybar``, no ``M^{-1}``), equal a JVP of

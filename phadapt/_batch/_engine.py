@@ -21,6 +21,7 @@ from .._sim import (
     NotLaneable,
     SolverOptions,
     initial_state,
+    observed_members,
     own_steps_apply,
     solve_batch,
     solve_deployed,
@@ -130,7 +131,8 @@ def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=Tru
                 )
             except NotLaneable:
                 pass  # a right-hand side that needs vmap: the vmapped solve below
-        with unrolled_stages(unroll):
+        members = jax.tree.leaves(drawn_)[0].shape[0]
+        with unrolled_stages(unroll), observed_members(members):
             return jax.vmap(lambda d: _member(system, controller, d, *rest, full))(drawn_)
 
     sharded = jax.shard_map(

@@ -12,6 +12,7 @@ from ._closed_loop import (
     initial_state as initial_state,
     lyapunov as lyapunov,
     observe as observe,
+    observed_members as observed_members,
     solution_from_states as solution_from_states,
     vector_field as vector_field,
 )
