@@ -174,8 +174,9 @@ OBSERVE_TIMES_PER_STEP = 32
 
 #: (time, member) pairs observed together, where the members observed at once are known
 #: (`observed_members`): fewer times per group for a large vmap of members, whose
-#: intermediates (a robot's 7 x 7 matrices per pair) would leave the cache otherwise.
-OBSERVED_PAIRS = 512
+#: intermediates (a robot's 7 x 7 matrices per pair) would leave the cache otherwise
+#: (benchmarks/README.md, "The observation in groups of pairs").
+OBSERVED_PAIRS = 128
 
 _observed = threading.local()
 
