@@ -166,7 +166,9 @@ def test_observe_saved_traces_the_observation_once(count):
     assert len(traces) == 1 and alone["y"].shape == (count, 3)
 
 
-@pytest.mark.parametrize(("members", "group"), [(None, 32), (1, 32), (16, 8), (100, 1), (4096, 1)])
+@pytest.mark.parametrize(
+    ("members", "group"), [(None, 32), (1, 32), (16, 8), (100, 1), (4096, 1)]
+)
 def test_observed_members_sets_the_times_per_group(members, group):
     """Within `observed_members(N)` the saved times are observed about OBSERVED_PAIRS / N
     at a time (the scan over groups has that many fewer steps), with the same values."""
