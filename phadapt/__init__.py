@@ -110,14 +110,18 @@ from ._systems import (
     vertical_2r as vertical_2r,
 )
 from ._tuning import (
+    NaturalFrequencyGains as NaturalFrequencyGains,
     PositiveGains as PositiveGains,
     TuningCost as TuningCost,
+    TuningMembers as TuningMembers,
     TuningResult as TuningResult,
     batch_cost as batch_cost,
     batch_cost_and_grad as batch_cost_and_grad,
+    cma_es_tune as cma_es_tune,
     error_envelope as error_envelope,
     nelder_mead_tune as nelder_mead_tune,
     sample_initial_states as sample_initial_states,
+    sample_members as sample_members,
     tune as tune,
 )
 from .plot import (
@@ -210,15 +214,19 @@ __all__ = [
     "desired_excitation",
     "excitation",
     "solution_excitation",
-    # tuning: gains through the solve, the gradient-free baseline
+    # tuning: gains through the solve, the gradient-free baselines
+    "NaturalFrequencyGains",
     "PositiveGains",
     "TuningCost",
+    "TuningMembers",
     "TuningResult",
     "batch_cost",
     "batch_cost_and_grad",
+    "cma_es_tune",
     "error_envelope",
     "nelder_mead_tune",
     "sample_initial_states",
+    "sample_members",
     "tune",
     # figures of one solution (all figures: phadapt.plot)
     "plot_energy",

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 import phadapt
-from phadapt._tuning._gradient import PositiveGains
+from phadapt._tuning import PositiveGains
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 WEIRD = st.floats(allow_nan=True, allow_infinity=True, width=64)

@@ -13,7 +13,8 @@ import pytest
 import phadapt
 from phadapt._batch._checkpoint import ChunkStore
 from phadapt._io import MANIFEST, RunFolder, read_manifest, write_text
-from phadapt._tuning._gradient import TuningCost, checkpoint_path, tune
+from phadapt._tuning import TuningCost, tune
+from phadapt._tuning._checkpoint import checkpoint_path
 from phadapt.cli import main
 
 TINY = TuningCost(horizon=1.0)
@@ -423,12 +424,12 @@ def test_envelope_of_failed_runs_says_so():
 
 
 def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
-    import phadapt._tuning._gradient as gradient
+    import phadapt._tuning._tune as tuning
 
-    def failing(params0, params, *args):
+    def failing(labelled, *args):
         return {"initial": 0.1, "failed_initial": 0, "final": None, "failed_final": 1}
 
-    monkeypatch.setattr(gradient, "_heldout", failing)
+    monkeypatch.setattr(tuning, "heldout_costs", failing)
     out = tmp_path / "t"
     assert main(["tune", "--out", str(out), *COMMANDS["tune"]]) == 1
     captured = capsys.readouterr()

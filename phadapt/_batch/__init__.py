@@ -21,6 +21,7 @@ from ._samplers import (
     Sample as Sample,
     Sampler as Sampler,
     UniformSampler as UniformSampler,
+    member_inputs as member_inputs,
 )
 from ._summary import (
     NPZ_FIELDS as NPZ_FIELDS,

@@ -13,7 +13,9 @@ from ._closed_loop import (
     lyapunov as lyapunov,
     observe as observe,
     observed_members as observed_members,
+    rates_and_input as rates_and_input,
     solution_from_states as solution_from_states,
+    status_code as status_code,
     vector_field as vector_field,
 )
 from ._hardware import (
@@ -63,4 +65,5 @@ from ._solvers import (
     ClassicalRK4 as ClassicalRK4,
     UnrolledERK as UnrolledERK,
     fast_solver as fast_solver,
+    integrate as integrate,
 )

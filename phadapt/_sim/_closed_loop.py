@@ -114,6 +114,13 @@ def _rates(t, x, system: MechanicalSystem, controller: AbstractController):
     return xdot, u, qdot, zhat
 
 
+def rates_and_input(t, x, system: MechanicalSystem, controller: AbstractController):
+    """``(x', u)``: the closed loop's right-hand side (`vector_field`) and the input (33)
+    at ``(t, x)``, from one evaluation."""
+    xdot, u, _, _ = _rates(t, x, system, controller)
+    return xdot, u
+
+
 def vector_field(t, x, args):
     """The closed-loop right-hand side ``x' = f(t, x)``: the plant (12)-(13) driven by the
     controller, the adaptive state's rate (34) and the rates of the running integrals.
@@ -327,7 +334,8 @@ class ClosedLoopSolution(eqx.Module):
         return self.status == Status.SUCCESS
 
 
-def _status_code(result, ys) -> Int[Array, ""]:
+def status_code(result, ys) -> Int[Array, ""]:
+    """The `Status` of a diffrax `result` whose saved states are `ys`."""
     finite = jnp.all(jnp.isfinite(ys))
     return jnp.where(
         result == diffrax.RESULTS.successful,
@@ -376,7 +384,7 @@ def solution_from_states(
         ybar_l2_squared=integrals[:, 1],
         control_effort=integrals[:, 2],
         lambda_min=jnp.min(obs.lambda_min),
-        status=_status_code(result, xs),
+        status=status_code(result, xs),
         num_steps=jnp.asarray(num_steps),
         parameter_names=system.parameter_names,
         saturation_fraction=jnp.zeros(system.dof, xs.dtype)

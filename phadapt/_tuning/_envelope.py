@@ -7,7 +7,8 @@ import numpy as np
 
 from .._controllers import Gains
 from .._misc import host_checked_jit, is_integer
-from ._gradient import TuningCost, check_states, solve_for_cost
+from .._sim import solve_on_lanes
+from ._cost import TuningCost, as_members
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):
@@ -16,7 +17,8 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     **Arguments:**
 
     - `system`, `controller`: the closed loop; `gains`: the gains to use.
-    - `x0s`: flat initial states (`sample_initial_states`).
+    - `x0s`: the members: a `TuningMembers` (`sample_members`) or flat initial states
+      (`sample_initial_states`) with the system's real parameters.
     - `horizon`: [s]; `num`: save points.
 
     **Returns:** ``(ts, bands)``: the save times and a ``(3, len(ts))`` array of the 5th,
@@ -31,17 +33,20 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
         raise ValueError(f"`num` must be an integer >= 2, got {num!r}.")
     if not isinstance(gains, Gains):
         raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")
-    check_states(system, controller, x0s)
+    members = as_members(system, controller, x0s)
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
     ts = jnp.linspace(0.0, horizon, num)
-    qbar = np.asarray(_error_norms(system, controller, x0s, ts, cost))
+    qbar = np.asarray(_error_norms(system, controller, members, ts, cost))
     return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)
 
 
 @host_checked_jit
-def _error_norms(system, controller, x0s, ts, cost):
+def _error_norms(system, controller, members, ts, cost):
     # One compile per system and controller type: new gains or states reuse it.
-    def one(x0):
-        return jnp.linalg.norm(solve_for_cost(system, controller, x0, ts, cost).qbar, axis=1)
+    def one(x0, theta):
+        sol = solve_on_lanes(
+            system.with_real(theta), controller, x0, ts, options=cost.options()
+        )
+        return jnp.linalg.norm(sol.qbar, axis=1)
 
-    return jax.vmap(one)(x0s)
+    return jax.vmap(one)(members.x0, members.theta)

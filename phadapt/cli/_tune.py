@@ -1,5 +1,5 @@
-"""``phadapt tune``: gradient tuning of the paper's case (or any ``--system``), the
-gradient-free baseline, tuning.json and figures."""
+"""``phadapt tune``: gradient tuning of any adaptive law on the paper's case (or any
+``--system``), a gradient-free baseline at equal wall time, tuning.json and figures."""
 
 import shutil
 import sys
@@ -7,8 +7,10 @@ import time
 
 from .._sim import JOB_DEFAULTS
 from ._args import (
+    add_deployment_arguments,
     add_device_argument,
     add_output_arguments,
+    deployment_from,
     positive,
     positive_int,
     run_folder,
@@ -16,30 +18,97 @@ from ._args import (
 )
 from ._systems import add_system_arguments, case_from
 
+#: ``--law`` names (as ``phadapt compare --controllers`` spells them, and short forms).
+LAWS = {"ph_adaptive": "ph_adaptive", "ph": "ph_adaptive", "slotine_li": "slotine_li"}
+LAWS["slotine-li"] = "slotine_li"
+
+#: Defaults where the command line leaves them out: the paper's case (and the other
+#: built-in models), and robot arms, whose gradient steps cost more and whose cost knows
+#: the payload distribution and the torque limits.
+DEFAULTS = {
+    "model": {"steps": 200, "batch": 64, "heldout": 256, "t1": 20.0, "lr": 0.05},
+    "robot": {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1},
+}
+#: A robot's payload mass is drawn from this range, relative to the case's payload.
+PAYLOAD_RANGE = (0.25, 1.75)
+#: A robot's effort weight (effort relative to the torque limits) and solver tolerances.
+ROBOT_CONTROL_WEIGHT, ROBOT_RTOL, ROBOT_ATOL = 0.1, 1e-6, 1e-8
+
+
+def _resolved(args, chosen) -> dict:
+    kind = "robot" if chosen.robot is not None else "model"
+    values = {}
+    for name, default in DEFAULTS[kind].items():
+        given = getattr(args, name)
+        values[name] = default if given is None else given
+    values["parameterization"] = args.parameterization or (
+        "natural" if kind == "robot" else "log"
+    )
+    return values
+
+
+def _cost(args, chosen, horizon):
+    from .. import TuningCost
+
+    if chosen.robot is None:
+        return TuningCost(horizon=horizon, max_steps=args.max_steps)
+    from .._cases import PayloadSampler
+
+    payload_mass = _payload_mass(chosen)
+    low, high = args.payload_range or tuple(f * payload_mass for f in PAYLOAD_RANGE)
+    sampler = PayloadSampler(mass_range=(low, high), com_offset=0.05, q0_spread=0.05)
+    limits = None if chosen.torque_limits is None else tuple(chosen.torque_limits)
+    return TuningCost(
+        horizon=horizon,
+        max_steps=args.max_steps,
+        sampler=sampler,
+        torque_limits=limits,
+        control_weight=ROBOT_CONTROL_WEIGHT if limits is not None else 1e-4,
+        rtol=ROBOT_RTOL,
+        atol=ROBOT_ATOL,
+    )
+
+
+def _payload_mass(chosen) -> float:
+    names = list(chosen.system.parameter_names)
+    if "payload.m" not in names:
+        raise ValueError(
+            f"{chosen.name}: tuning a robot draws its payload; keep the payload uncertain "
+            "(--uncertain payload)."
+        )
+    return float(chosen.system.real[names.index("payload.m")]) or 1.0
+
 
 def run_tuning(args) -> dict:
     """Tune ``--system`` (default the paper's 2R case) from its default gains and write
     DIR/tuning.json etc."""
+    import diffrax
     import jax
     import numpy as np
 
-    from .. import (
-        AdaptivePH,
-        PositiveGains,
-        TuningCost,
-        batch_cost,
-        error_envelope,
-        nelder_mead_tune,
-        sample_initial_states,
-        tune,
-    )
+    from .. import cma_es_tune, error_envelope, nelder_mead_tune, tune
+    from .._batch import CONTROLLERS
     from .._io import write_json
-    from .._tuning import CHECKPOINT_NAME
+    from .._tuning import CHECKPOINT_NAME, batch_cost_parts, sample_members, start_parameters
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
-    steps, batch, heldout, seed = args.steps, args.batch, args.heldout, args.seed
-    horizon, resume, baseline = args.t1, args.resume, not args.no_baseline
-    cost = TuningCost(horizon=horizon, max_steps=args.max_steps)
+    chosen = case_from(args)
+    system = chosen.system
+    deployment, adaptation = deployment_from(args, system)
+    values = _resolved(args, chosen)
+    steps, batch, heldout, horizon = (values[n] for n in ("steps", "batch", "heldout", "t1"))
+    cost = _cost(args, chosen, horizon)
+    law = CONTROLLERS[LAWS[args.law]]
+    controller = (
+        law(system, chosen.trajectory, chosen.gains)
+        if adaptation is None
+        else law(system, chosen.trajectory, chosen.gains, adaptation)
+    )
+    adjoint = {
+        "auto": None,
+        "forward": diffrax.ForwardMode(),
+        "reverse": diffrax.RecursiveCheckpointAdjoint(),
+    }[args.gradient]
     folder = run_folder(args, "tune")
     out = folder.dir
     if folder.resumed_complete:  # extend a complete run: start from its checkpoint
@@ -47,52 +116,70 @@ def run_tuning(args) -> dict:
         if not source.exists():
             raise ValueError(f"No checkpoint to resume in {folder.final} (expected {source}).")
         shutil.copyfile(source, out / CHECKPOINT_NAME)
-    chosen = case_from(args)
-    system, trajectory = chosen.system, chosen.trajectory
-    controller = AdaptivePH(system, trajectory, chosen.gains)
     times, start = [], time.perf_counter()
-    checkpoint_dir = out
     result = tune(
         system,
         controller,
         steps=steps,
         train_batch=batch,
         heldout_batch=heldout,
-        seed=seed,
+        seed=args.seed,
         cost=cost,
-        learning_rate=args.lr,
-        checkpoint_dir=checkpoint_dir,
+        learning_rate=values["lr"],
+        parameterization=values["parameterization"],
+        adjoint=adjoint,
+        checkpoint_dir=out,
         # An unfinished run killed before its first checkpoint starts from step 0.
-        resume=resume is not None and (out / CHECKPOINT_NAME).exists(),
+        resume=args.resume is not None and (out / CHECKPOINT_NAME).exists(),
         progress=not args.no_progress,
         callback=lambda step, value: times.append(time.perf_counter() - start),
+        deployment=deployment,
     )
     report = result.to_json()
     report["run_id"] = folder.run_id
+    report["system"], report["law"] = chosen.name, LAWS[args.law]
     report["devices"], report["backend"] = jax.device_count(), jax.default_backend()
-    key_train, key_heldout = jax.random.split(jax.random.PRNGKey(seed))
-    x_heldout = sample_initial_states(system, controller, cost, heldout, key_heldout)
-    nm_history = []
-    if baseline:
-        x_train = sample_initial_states(system, controller, cost, batch, key_train)
-        params0 = PositiveGains.from_gains(controller.gains)
-        nm_params, nm_history = nelder_mead_tune(
-            params0, system, controller, x_train, cost, max_evals=max(steps, 1)
+    key_train, key_heldout = jax.random.split(jax.random.key(args.seed))
+    x_heldout = sample_members(system, controller, cost, heldout, key_heldout)
+    baseline_history = []
+    if args.baseline != "none":
+        x_train = sample_members(system, controller, cost, batch, key_train)
+        params0 = start_parameters(system, controller, values["parameterization"])
+        search = nelder_mead_tune if args.baseline == "nelder-mead" else cma_es_tune
+        # Equal wall time: the gradient's, compile included.
+        budget = max(result.wall_time_s, 1e-3)
+        base_params, baseline_history = search(
+            params0,
+            system,
+            controller,
+            x_train,
+            cost,
+            max_evals=10**6,  # the wall time is the budget
+            max_seconds=budget,
+            deployment=None if deployment is None else _training(deployment),
         )
-        nm_heldout, nm_status = batch_cost(nm_params, system, controller, x_heldout, cost)
-        nm_failed = int(np.sum(np.asarray(nm_status) != 0))
+        base_heldout, parts = batch_cost_parts(
+            base_params, system, controller, x_heldout, cost, deployment
+        )
+        base_failed = int(np.sum(np.asarray(parts.status) != 0))
         report["baseline"] = {
-            "method": "Nelder-Mead (scipy, adaptive) in log-gain space, same training batch",
-            "evaluations": len(nm_history),
-            "simulations": len(nm_history) * batch,
-            "wall_time_s": nm_history[-1][1] if nm_history else 0.0,
-            "train_best": nm_history[-1][2] if nm_history else None,
-            "heldout_final": float(nm_heldout) if nm_failed == 0 else None,
-            "heldout_failed": nm_failed,
-            "final_gains": nm_params.to_gains().diagonals(),
+            "method": {
+                "nelder-mead": "Nelder-Mead (scipy, adaptive)",
+                "cma-es": "CMA-ES (pycma)",
+            }[args.baseline]
+            + f" over the same parameters ({values['parameterization']}), same training "
+            "batch, the gradient's wall time",
+            "evaluations": len(baseline_history),
+            "simulations": len(baseline_history) * batch,
+            "wall_time_s": baseline_history[-1][1] if baseline_history else 0.0,
+            "train_best": baseline_history[-1][2] if baseline_history else None,
+            "heldout_final": float(base_heldout) if base_failed == 0 else None,
+            "heldout_failed": base_failed,
+            "final_gains": base_params.to_gains().diagonals(),
         }
     report["gradient"] = {
-        "method": "Adam on log-gains, gradient by RecursiveCheckpointAdjoint",
+        "method": f"Adam on {values['parameterization']} parameters, "
+        f"{result.optimizer['gradient']}-mode gradient through the solve",
         "simulations": steps * batch,
         "wall_time_s": result.wall_time_s,
         "train_best": float(np.min(result.loss_history)) if result.loss_history else None,
@@ -105,7 +192,7 @@ def run_tuning(args) -> dict:
             else (np.linspace(0, result.wall_time_s, len(result.loss_history)))
         )
         loss = np.asarray(result.loss_history)
-        save(plot_tuning_loss(loss, grad_times, nm_history, batch), out / "loss.png")
+        save(plot_tuning_loss(loss, grad_times, baseline_history, batch), out / "loss.png")
     before = error_envelope(system, controller, controller.gains, x_heldout, horizon)
     after = error_envelope(system, controller, result.params.to_gains(), x_heldout, horizon)
     save(plot_tuning_envelopes(before, after), out / "envelope.png")
@@ -113,25 +200,71 @@ def run_tuning(args) -> dict:
     return report
 
 
+def _training(deployment):
+    from .._tuning import training_deployment
+
+    return training_deployment(deployment)
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("tune", help="tune Kp, Kd, Ka by gradient descent through the solve")
+    p = sub.add_parser(
+        "tune", help="tune Kp, Kd, Ka of an adaptive law by gradient descent through the solve"
+    )
     add_system_arguments(p)
-    p.add_argument("--steps", type=positive_int, default=200, help="optimizer steps")
-    p.add_argument("--batch", type=positive_int, default=64, help="training batch size")
-    p.add_argument("--heldout", type=positive_int, default=256, help="held-out batch size")
+    p.add_argument(
+        "--law",
+        choices=tuple(LAWS),
+        default="ph_adaptive",
+        help="the adaptive law to tune (default the paper's PH law)",
+    )
+    model, robot = DEFAULTS["model"], DEFAULTS["robot"]
+
+    def default(name):
+        return f"(default {model[name]}; robots {robot[name]})"
+
+    p.add_argument("--steps", type=positive_int, help=f"optimizer steps {default('steps')}")
+    p.add_argument("--batch", type=positive_int, help=f"training batch {default('batch')}")
+    p.add_argument("--heldout", type=positive_int, help=f"held-out batch {default('heldout')}")
     p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--lr", type=positive, default=0.05, help="Adam learning rate")
-    p.add_argument("--t1", type=positive, default=20.0, metavar="SECONDS", help="horizon T")
+    p.add_argument("--lr", type=positive, help=f"Adam learning rate {default('lr')}")
+    p.add_argument("--t1", type=positive, metavar="SECONDS", help=f"horizon T {default('t1')}")
+    p.add_argument(
+        "--parameterization",
+        choices=("log", "cholesky", "natural"),
+        help="what is tuned: log-diagonals (default), full matrices, or per-joint natural "
+        "frequency and damping ratio plus an adaptation gain per kind (default for robots)",
+    )
+    p.add_argument(
+        "--gradient",
+        choices=("auto", "forward", "reverse"),
+        default="auto",
+        help="forward or reverse mode through the solve (auto: forward for robots)",
+    )
+    p.add_argument(
+        "--payload-range",
+        type=positive,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="robots: the payload mass range of the members (kg; default "
+        f"{PAYLOAD_RANGE[0]}-{PAYLOAD_RANGE[1]} x the case's payload)",
+    )
     p.add_argument(
         "--max-steps",
         type=positive_int,
         default=JOB_DEFAULTS["tuning"].max_steps,
         help="step budget of each solve (raise it for long horizons)",
     )
+    p.add_argument(
+        "--baseline",
+        choices=("nelder-mead", "cma-es", "none"),
+        default="nelder-mead",
+        help="gradient-free search at the gradient's wall time (cma-es needs phadapt[bench])",
+    )
+    p.add_argument("--no-baseline", dest="baseline", action="store_const", const="none")
     add_output_arguments(p, resume=True)
-    p.add_argument("--no-baseline", action="store_true", help="skip Nelder-Mead")
     p.add_argument("--no-progress", action="store_true")
     add_device_argument(p)
+    add_deployment_arguments(p)
     p.set_defaults(handler=_run)
 
 
@@ -142,14 +275,25 @@ def _run(args) -> int:
     report = run_tuning(args)
     held = report["heldout"]
     j0, j1 = held["initial"], held["final"]
+    count = report["cost"]["heldout_batch"]
 
     def fmt(j, failed):
-        return f"{j:.5g}" if j is not None else f"failed ({failed} of {args.heldout} members)"
+        return f"{j:.5g}" if j is not None else f"failed ({failed} of {count} members)"
 
     change = "" if None in (j0, j1) else f" ({100 * (1 - j1 / j0):.1f} % lower)"
     print(
         f"held-out J: {fmt(j0, held['failed_initial'])} -> {fmt(j1, held['failed_final'])}{change}"
     )
+    parts0, parts1 = held.get("parts_initial"), held.get("parts_final")
+    if parts0 and parts1:
+        line = f"  tracking (1/T) int |qbar|^2: {parts0['tracking']:.4g} -> {parts1['tracking']:.4g}"
+        if parts1["peak_torque_ratio"] is not None:
+            line += (
+                f"; peak |u|/limit {parts0['peak_torque_ratio']:.2f} -> "
+                f"{parts1['peak_torque_ratio']:.2f}; saturation "
+                f"{100 * parts0['saturation']:.2f} % -> {100 * parts1['saturation']:.2f} %"
+            )
+        print(line)
     for name in ("kp", "kd", "ka"):
         print(
             f"  {name}: {np.round(report['initial_gains'][name], 3).tolist()} -> "
@@ -158,7 +302,7 @@ def _run(args) -> int:
     if "baseline" in report:
         b = report["baseline"]
         print(
-            f"Nelder-Mead, {b['simulations']} simulations: held-out J "
+            f"{b['method'].split(' (')[0]}, {b['evaluations']} evaluations: held-out J "
             f"{fmt(b['heldout_final'], b['heldout_failed'])}"
             f" in {b['wall_time_s']:.1f} s (Adam: {report['gradient']['wall_time_s']:.1f} s)"
         )
@@ -169,7 +313,7 @@ def _run(args) -> int:
     if j1 is None:
         print(
             f"phadapt: error: the tuned gains fail on {held['failed_final']} of "
-            f"{args.heldout} held-out members: the result is not usable (lower --lr or "
+            f"{count} held-out members: the result is not usable (lower --lr or "
             "raise --max-steps)",
             file=sys.stderr,
         )
