@@ -482,3 +482,42 @@ def test_tune_cli_on_a_robot_draws_payloads_and_respects_limits(tmp_path):
     assert set(report["tuned"]["adaptation_by_kind"]) == {"mass", "first_moment", "inertia"}
     parts = report["heldout"]["parts_final"]
     assert 0 < parts["peak_torque_ratio"] < 1 and parts["penalty"] == 0.0
+
+
+def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, monkeypatch):
+    """The second evaluation fails: the run goes back to the first step's gains and takes
+    that update again at half the length (Adam's first update is lr * sign(grad))."""
+    import phadapt._tuning._tune as tuning
+
+    system, controller = paper_case
+    real = tuning.batch_cost_and_grad
+    calls = []
+
+    def flaky(*args, **kwargs):
+        value, status, grads = real(*args, **kwargs)
+        calls.append(args[0])
+        if len(calls) == 2:
+            status = status.at[0].set(phadapt.Status.NON_FINITE)
+        return value, status, grads
+
+    monkeypatch.setattr(tuning, "batch_cost_and_grad", flaky)
+    kwargs = dict(train_batch=2, heldout_batch=2, seed=0, cost=SHORT, progress=False)
+    result = tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
+    assert len(calls) == 4 and len(result.loss_history) == 3
+    full = np.asarray(calls[1].kp_raw - calls[0].kp_raw)  # the update taken back
+    half = np.asarray(calls[2].kp_raw - calls[0].kp_raw)
+    np.testing.assert_allclose(half, 0.5 * full, rtol=1e-12)
+    np.testing.assert_allclose(np.abs(full), 0.2, rtol=1e-4)  # eps of Adam
+
+    def always_failing(*args, **kwargs):
+        value, status, grads = real(*args, **kwargs)
+        calls.append(args[0])
+        if len(calls) > 1:
+            status = status.at[0].set(phadapt.Status.NON_FINITE)
+        return value, status, grads
+
+    calls.clear()
+    monkeypatch.setattr(tuning, "batch_cost_and_grad", always_failing)
+    with pytest.raises(RuntimeError, match="lower the learning rate"):
+        tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
+    assert len(calls) == 2 + tuning.MAX_REJECTED_STEPS

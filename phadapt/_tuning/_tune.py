@@ -10,6 +10,7 @@ from collections.abc import Callable
 import diffrax
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -39,11 +40,17 @@ from ._parameters import (
 PARAMETERIZATIONS = ("log", "cholesky", "natural")
 
 
+#: Updates that led to a failed training solve are taken back, each time at half the
+#: length, at most this many times in a run.
+MAX_REJECTED_STEPS = 5
+
+
 @jit
-def _adam_step(params, opt_state, grads, optimizer):
+def _adam_step(params, opt_state, grads, optimizer, scale):
     # optax mixes int32 step counts with floats; allow that under strict promotion.
     with jax.numpy_dtype_promotion("standard"):
         updates, opt_state = optimizer.update(grads, opt_state, params)
+        updates = jax.tree.map(lambda u: scale * u, updates)
     return eqx.apply_updates(params, updates), opt_state
 
 
@@ -179,8 +186,10 @@ def tune(
     an integer, an unknown `parameterization`, an `optimizer` that is not an optax
     transformation, a `callback` that is not callable, a controller built for a system of
     other sizes) or a checkpoint that is corrupt or from another configuration;
-    `RuntimeError` when a training solve fails or the gains leave the finite range (the
-    message names the cause: step budget, overflow, learning rate).
+    `RuntimeError` when a training solve fails at the start gains, or after
+    `MAX_REJECTED_STEPS` updates taken back (an update after which a training solve
+    fails is taken back and taken again at half the length), or when the gains leave the
+    finite range (the message names the cause: step budget, overflow, learning rate).
     """
     _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
     check_closed_loop(system, controller)
@@ -222,6 +231,7 @@ def tune(
     heldout_members = sample_members(system, controller, cost, heldout_batch, key_heldout)
     params, opt_state = params0, optimizer.init(eqx.filter(params0, eqx.is_array))
     best = params0  # the parameters of the lowest training cost met
+    retreat = _Retreat(params0, opt_state, params0, 1.0, 0)
     meta = {
         "seed": seed,
         "train_batch": train_batch,
@@ -236,40 +246,56 @@ def tune(
     if resume:
         if checkpoint_dir is None:
             raise ValueError("`resume=True` needs `checkpoint_dir`.")
-        (params, best), opt_state, history, start_step = load_checkpoint(
-            checkpoint_dir, (params, best), opt_state, meta, steps
+        (params, best, retreat), opt_state, history, start_step = load_checkpoint(
+            checkpoint_dir, (params, best, retreat), opt_state, meta, steps
         )
     if checkpoint_dir is not None:
         pathlib.Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
 
     trained_on = training_deployment(deployment)
     start = time.perf_counter()
-    bar = _progress(range(start_step, steps), progress, initial=start_step, total=steps)
-    for step in bar:
+    bar = _progress(progress, initial=start_step, total=steps)
+    step = start_step
+    while step < steps:
         value, status, grads = batch_cost_and_grad(
             params, system, controller, train, cost, trained_on, adjoint=adjoint
         )
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
-            raise RuntimeError(_failure(step, value, status, params, learning_rate))
+            if step == 0 or retreat.rejected >= MAX_REJECTED_STEPS:
+                raise RuntimeError(_failure(step, value, status, params, learning_rate))
+            # The last update led here (off a stability cliff, say): take it back and
+            # take it again at half the length.
+            retreat = retreat.halved()
+            params, opt_state = _adam_step(
+                retreat.params, retreat.opt_state, retreat.grads, optimizer, retreat.scale
+            )
+            continue
         if not history or value < min(history):
             best = params
         history.append(value)
-        params, opt_state = _adam_step(params, opt_state, grads, optimizer)
+        retreat = _Retreat(params, opt_state, grads, retreat.scale, retreat.rejected)
+        params, opt_state = _adam_step(params, opt_state, grads, optimizer, retreat.scale)
         if not all_finite(params):
             raise RuntimeError(
                 f"Step {step}: the optimizer step took the gains out of the finite range "
                 f"({diagonals(params)}); lower the learning rate (now {learning_rate})."
             )
-        if hasattr(bar, "set_postfix"):
+        if bar is not None:
+            bar.update(1)
             bar.set_postfix(J=f"{value:.4g}")
         if callback is not None:
             callback(step, value)
-        done = step + 1
-        if checkpoint_dir is not None and (done % checkpoint_every == 0 or done == steps):
-            save_checkpoint(checkpoint_dir, (params, best), opt_state, history, done, meta)
+        step += 1
+        if checkpoint_dir is not None and (step % checkpoint_every == 0 or step == steps):
+            state = ((params, best, retreat), opt_state)
+            save_checkpoint(checkpoint_dir, *state, history, step, meta)
+    if bar is not None:
+        bar.close()
     if checkpoint_dir is not None and start_step == steps and steps > 0:
-        save_checkpoint(checkpoint_dir, (params, best), opt_state, history, steps, meta)
+        save_checkpoint(
+            checkpoint_dir, (params, best, retreat), opt_state, history, steps, meta
+        )
 
     best_step = int(np.argmin(history)) if history else 0
     if history and steps > 0:  # the last update's gains have not been evaluated yet
@@ -344,9 +370,30 @@ def _finite_or_none(value):
     return value if math.isfinite(value) else None
 
 
-def _progress(iterable, enabled, **kwargs):
+class _Retreat(eqx.Module):
+    """Where the last good step stood (its parameters, optimizer state and gradient), the
+    length of the updates (halved at each taken-back step) and how many were taken back."""
+
+    params: AbstractGainParameters
+    opt_state: object
+    grads: AbstractGainParameters
+    scale: object
+    rejected: object
+
+    def __init__(self, params, opt_state, grads, scale, rejected):
+        self.params, self.opt_state, self.grads = params, opt_state, grads
+        self.scale = jnp.asarray(scale, float)
+        self.rejected = jnp.asarray(rejected, jnp.int32)
+
+    def halved(self) -> "_Retreat":
+        return _Retreat(
+            self.params, self.opt_state, self.grads, 0.5 * self.scale, self.rejected + 1
+        )
+
+
+def _progress(enabled, **kwargs):
     if not enabled:
-        return iterable
+        return None
     from tqdm.auto import tqdm
 
-    return tqdm(iterable, desc="tuning", unit="step", **kwargs)
+    return tqdm(desc="tuning", unit="step", **kwargs)
