@@ -410,7 +410,7 @@ def test_tune_and_its_helpers_name_the_bad_argument(loop):
         ((params, system, law, x0s, cost, 0), "`max_evals` must be a positive integer, got 0"),
         (
             (law.gains, system, law, x0s, cost, 3),
-            "`params0` must be a PositiveGains, got Gains",
+            "`params0` must be a PositiveGains or NaturalFrequencyGains, got Gains",
         ),
         ((params, system, law, x0s[:, :5], cost, 3), states + r".*got \(2, 5\)"),
     ):

@@ -424,7 +424,8 @@ def test_sweep_runs_the_loop_of_the_run(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_lr_sets_the_adam_step_and_no_baseline_skips_nelder_mead(tmp_path):
-    """Adam's first step moves every log-gain by the learning rate (m/sqrt(v) = sign g)."""
+    """Adam's first step moves every log-gain by the learning rate (m/sqrt(v) = sign g);
+    Nelder-Mead gets Adam's wall time."""
     args = ["--steps", "1", "--batch", "1", "--heldout", "1", "--t1", "0.5", "--no-progress"]
     reports = {}
     for name, extra in (("fast", ["--lr", "0.2", "--no-baseline"]), ("default", [])):
@@ -434,25 +435,25 @@ def test_lr_sets_the_adam_step_and_no_baseline_skips_nelder_mead(tmp_path):
         reports[name] = json.loads((out / "tuning.json").read_text()), arguments
     for name, lr in (("fast", 0.2), ("default", 0.05)):
         report, arguments = reports[name]
-        assert arguments["lr"] == lr
+        assert arguments["lr"] == lr  # run.json records the defaults that ran
         assert report["optimizer"] == {
             "name": "adam",
             "learning_rate": lr,
             "parameterization": "log",
+            "gradient": "reverse",
         }
+        assert report["tuned"]["best_step"] == 1  # the update lowered the training cost
         for gain in ("kp", "kd", "ka"):
             step = np.log(np.divide(report["final_gains"][gain], report["initial_gains"][gain]))
             np.testing.assert_allclose(np.abs(step), lr, rtol=1e-3)
     fast, default = reports["fast"][0], reports["default"][0]
-    assert reports["fast"][1]["no_baseline"] is True and "baseline" not in fast
+    assert reports["fast"][1]["baseline"] == "none" and "baseline" not in fast
     baseline = default["baseline"]
-    assert baseline["evaluations"] == 1 and baseline["simulations"] == 1
-    # One evaluation is the starting simplex point: the initial gains and their cost.
-    for gain in ("kp", "kd", "ka"):
-        np.testing.assert_allclose(
-            baseline["final_gains"][gain], default["initial_gains"][gain], rtol=1e-12
-        )
-    assert baseline["heldout_final"] == pytest.approx(default["heldout"]["initial"], rel=1e-12)
+    assert baseline["evaluations"] >= 1
+    assert baseline["simulations"] == baseline["evaluations"]
+    assert baseline["train_best"] <= default["loss_history"][0] * (1 + 1e-12)
+    # Equal wall time: the search stops at the first evaluation past Adam's time.
+    assert baseline["wall_time_s"] < default["gradient"]["wall_time_s"] + 5.0
 
 
 @pytest.mark.parametrize("lr", ["0", "-0.05", "inf", "nan"])

@@ -518,6 +518,11 @@ def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, m
 
     calls.clear()
     monkeypatch.setattr(tuning, "batch_cost_and_grad", always_failing)
-    with pytest.raises(RuntimeError, match="lower the learning rate"):
-        tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
+    stopped = tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
     assert len(calls) == 2 + tuning.MAX_REJECTED_STEPS
+    assert stopped.stopped.startswith("stopped at step 1 of 3: 5 updates taken back")
+    assert stopped.loss_history == result.loss_history[:1]
+    for name in ("kp", "kd", "ka"):  # the best met: the start
+        np.testing.assert_allclose(
+            stopped.final_gains[name], stopped.initial_gains[name], rtol=1e-14
+        )

@@ -212,6 +212,14 @@ def sample_members(
     """`n` members drawn from the cost's distribution (`TuningCost`): member ``i`` from
     ``fold_in(key, i)`` with a `sampler`, as `phadapt.monte_carlo` draws them.
 
+    **Arguments:**
+
+    - `system`, `controller`: the closed loop.
+    - `cost`: a `TuningCost` (its `sampler`, or its `q0_spread` and `p0`).
+    - `n`: the number of members; `key`: a ``jax.random.key``.
+
+    **Returns:** a `TuningMembers`.
+
     **Raises:** `ValueError` for a `cost` that is not a `TuningCost`, an `n` that is not
     an integer >= 0, a controller built for a system of other sizes, or a sampler whose
     draws do not fit the system.
@@ -240,7 +248,14 @@ def sample_members(
 
 
 def sample_initial_states(system, controller, cost, n, key) -> Float[Array, "n state"]:
-    """The flat initial states of `sample_members` (an array ``(n, state)``)."""
+    """The flat initial states of `sample_members`.
+
+    **Arguments:** as `sample_members`.
+
+    **Returns:** an array ``(n, state)``, one flat state (`initial_state`) per row.
+
+    **Raises:** `ValueError` as `sample_members`.
+    """
     return sample_members(system, controller, cost, n, key).x0
 
 

@@ -41,7 +41,7 @@ PARAMETERIZATIONS = ("log", "cholesky", "natural")
 
 
 #: Updates that led to a failed training solve are taken back, each time at half the
-#: length, at most this many times in a run.
+#: length, at most this many times in a run; then the run stops with the best gains.
 MAX_REJECTED_STEPS = 5
 
 
@@ -68,6 +68,8 @@ class TuningResult:
     - `loss_history`: the training cost per step.
     - `heldout`: J on the held-out batch, before and after, and its parts.
     - `wall_time_s`, `steps`, `seed`.
+    - `stopped`: ``None``, or why the run ended before `steps` (`MAX_REJECTED_STEPS`
+      updates taken back); the gains are then the best met until there.
     - `optimizer`: how the gains were trained: ``{"name": "adam", "learning_rate": ...}``
       (``"name": "custom"`` for a given optax transformation), the `parameterization`
       and the `gradient` (``"forward"`` or ``"reverse"`` mode).
@@ -87,6 +89,7 @@ class TuningResult:
     seed: int
     optimizer: dict
     params: AbstractGainParameters = dataclasses.field(repr=False)
+    stopped: str | None = None
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -186,10 +189,11 @@ def tune(
     an integer, an unknown `parameterization`, an `optimizer` that is not an optax
     transformation, a `callback` that is not callable, a controller built for a system of
     other sizes) or a checkpoint that is corrupt or from another configuration;
-    `RuntimeError` when a training solve fails at the start gains, or after
-    `MAX_REJECTED_STEPS` updates taken back (an update after which a training solve
-    fails is taken back and taken again at half the length), or when the gains leave the
-    finite range (the message names the cause: step budget, overflow, learning rate).
+    `RuntimeError` when a training solve fails at the start gains or the gains leave the
+    finite range (the message names the cause: step budget, overflow, learning rate). An
+    update after which a training solve fails is taken back and taken again at half the
+    length; after `MAX_REJECTED_STEPS` of them the run stops with the best gains met
+    (`TuningResult.stopped` says so).
     """
     _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
     check_closed_loop(system, controller)
@@ -255,15 +259,21 @@ def tune(
     trained_on = training_deployment(deployment)
     start = time.perf_counter()
     bar = _progress(progress, initial=start_step, total=steps)
-    step = start_step
+    step, stopped = start_step, None
     while step < steps:
         value, status, grads = batch_cost_and_grad(
             params, system, controller, train, cost, trained_on, adjoint=adjoint
         )
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
-            if step == 0 or retreat.rejected >= MAX_REJECTED_STEPS:
+            if step == 0:
                 raise RuntimeError(_failure(step, value, status, params, learning_rate))
+            if retreat.rejected >= MAX_REJECTED_STEPS:
+                stopped = (
+                    f"stopped at step {step} of {steps}: {MAX_REJECTED_STEPS} updates "
+                    "taken back; " + _failure(step, value, status, params, learning_rate)
+                )
+                break
             # The last update led here (off a stability cliff, say): take it back and
             # take it again at half the length.
             retreat = retreat.halved()
@@ -298,7 +308,7 @@ def tune(
         )
 
     best_step = int(np.argmin(history)) if history else 0
-    if history and steps > 0:  # the last update's gains have not been evaluated yet
+    if history and stopped is None:  # the last update's gains are not evaluated yet
         last, status = batch_cost(params, system, controller, train, cost, trained_on)
         if np.all(np.asarray(status) == Status.SUCCESS) and float(last) < min(history):
             best, best_step = params, steps
@@ -322,6 +332,7 @@ def tune(
         seed=seed,
         optimizer=trained_by,
         params=best,
+        stopped=stopped,
     )
 
 

@@ -109,6 +109,8 @@ def run_tuning(args) -> dict:
         "forward": diffrax.ForwardMode(),
         "reverse": diffrax.RecursiveCheckpointAdjoint(),
     }[args.gradient]
+    for name, value in values.items():  # run.json records what ran
+        setattr(args, name, value)
     folder = run_folder(args, "tune")
     out = folder.dir
     if folder.resumed_complete:  # extend a complete run: start from its checkpoint
@@ -299,6 +301,8 @@ def _run(args) -> int:
             f"  {name}: {np.round(report['initial_gains'][name], 3).tolist()} -> "
             f"{np.round(report['final_gains'][name], 3).tolist()}"
         )
+    if report.get("stopped"):
+        print(f"phadapt: warning: tuning {report['stopped']}", file=sys.stderr)
     if "baseline" in report:
         b = report["baseline"]
         print(
