@@ -261,6 +261,7 @@ def test_member_cost_equals_a_member_simulated_by_hand(paper_case):
     assert float(value) == pytest.approx(np.mean(totals), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_forward_and_reverse_gradients_match_central_differences(paper_case):
     """dJ/d(log w, log zeta, log a) of the arm cost, forward mode and reverse mode,
     against central differences of J."""
@@ -297,6 +298,7 @@ def test_forward_and_reverse_gradients_match_central_differences(paper_case):
         assert fwd[i] == pytest.approx(fd, rel=1e-4, abs=1e-9), i
 
 
+@pytest.mark.slow
 def test_limit_penalty_keeps_the_tuned_gains_inside_the_limits(paper_case):
     """With tight limits the penalty dominates and descent lowers the peak torque; with
     loose limits the penalty is exactly zero."""
@@ -324,6 +326,7 @@ def test_limit_penalty_keeps_the_tuned_gains_inside_the_limits(paper_case):
     assert result.heldout["final"] < result.heldout["initial"]
 
 
+@pytest.mark.slow
 def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
     system, _ = paper_case
     controller = phadapt.SlotineLi(system, phadapt.paper_trajectory(), phadapt.paper_gains())
@@ -365,6 +368,7 @@ def test_gradient_free_baselines_keep_their_budgets(paper_case, search):
     assert timed[-1][1] < 1.0 + 2.0  # one evaluation past the budget at most
 
 
+@pytest.mark.slow
 def test_resume_refuses_another_system_and_an_edited_history(paper_case, tmp_path):
     """The checkpoint knows its closed loop, and its checksum covers the loss history."""
     from phadapt._tuning._checkpoint import checkpoint_path
@@ -384,6 +388,7 @@ def test_resume_refuses_another_system_and_an_edited_history(paper_case, tmp_pat
         tune(system, controller, steps=3, checkpoint_dir=tmp_path, resume=True, **kwargs)
 
 
+@pytest.mark.slow
 def test_forward_sensitivities_match_central_differences_where_steps_are_stiff():
     """Stiff gains at a loose tolerance: the step sizes sit at the stability limit. The
     sensitivities, integrated under the same error control as the state, agree with
@@ -413,6 +418,7 @@ def test_forward_sensitivities_match_central_differences_where_steps_are_stiff()
         assert slope == pytest.approx(float(up - down) / (2 * eps), rel=2e-6)
 
 
+@pytest.mark.slow
 def test_tune_cli_takes_the_law_the_gradient_and_the_parameterization(tmp_path):
     out = tmp_path / "sl"
     args = [
