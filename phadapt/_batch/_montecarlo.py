@@ -210,7 +210,7 @@ def monte_carlo(
     - `chunk`: members per compiled call (rounded up to a multiple of the device count;
       the last chunk is padded, so one shape compiles once). Memory grows with
       ``chunk * len(ts)``; under vmap every member of a chunk steps until the slowest
-      one finishes (jax issue 2586), so very large chunks waste work.
+      one finishes, so very large chunks waste work.
     - `trajectories`: member indices whose full `ClosedLoopSolution` is kept.
     - `devices`: devices to split each chunk over (default: all, ``jax.devices()``;
       across hosts after ``jax.distributed.initialize()``).

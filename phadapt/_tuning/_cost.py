@@ -322,6 +322,17 @@ def _trapezoid_mean(values, ts):
     return jnp.sum(0.5 * (values[1:] + values[:-1]) * jnp.diff(ts)) / (ts[-1] - ts[0])
 
 
+def desired_torque(plant, controller, ts):
+    """``u_ref`` at `ts`: the torque the desired motion needs under the plant's real model
+    (`inverse_dynamics` at ``q_d, q_d', q_d''``), which no gain changes."""
+
+    def needed(t):
+        qd, qd1, qd2 = controller.trajectory.derivatives(t)
+        return inverse_dynamics(plant, plant.real, qd, qd1, qd2)
+
+    return jax.vmap(needed)(ts)
+
+
 def effort_terms(u, u_ref, ts, cost: TuningCost):
     """``(E, P, peak |u_j| / tau_j)`` of inputs `u` saved at `ts` against the torque the
     desired motion needs, `u_ref` (`TuningCost`, with its torque limits)."""
@@ -356,12 +367,7 @@ def member_cost(system, controller, x0, theta, key, cost, options, deployment, l
         penalty = jnp.zeros_like(effort)
         peak = jnp.full_like(effort, jnp.nan)
     else:
-
-        def needed(t):
-            qd, qd1, qd2 = controller.trajectory.derivatives(t)
-            return inverse_dynamics(plant, theta, qd, qd1, qd2)
-
-        u_ref = jax.lax.stop_gradient(jax.vmap(needed)(ts))
+        u_ref = jax.lax.stop_gradient(desired_torque(plant, controller, ts))
         effort, penalty, peak = effort_terms(sol.u, u_ref, ts, cost)
     total = tracking + cost.control_weight * effort + cost.limit_weight * penalty
     saturation = jnp.mean(sol.saturation_fraction)

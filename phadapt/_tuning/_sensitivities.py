@@ -15,14 +15,13 @@ import jax
 import jax.numpy as jnp
 
 from .._sim import StateLayout, integrate, rates_and_input, status_code
-from .._systems import inverse_dynamics
 
 
 def member_cost_with_tangents(system, controller, x0, theta, flat, unravel, cost, options):
     """``(MemberCost, dJ_i/dflat)`` of one member (`TuningCost`), by forward
     sensitivities (module docstring). `flat` and `unravel` are the tuned numbers and
     their map back to gain parameters."""
-    from ._cost import MemberCost, effort_terms
+    from ._cost import MemberCost, desired_torque, effort_terms
 
     plant = system.with_real(theta)
     layout = StateLayout(system.dof, controller.num_adaptive_states(system))
@@ -76,11 +75,7 @@ def member_cost_with_tangents(system, controller, x0, theta, flat, unravel, cost
 
     u, du = jax.vmap(inputs)(xs, tangents, ts)  # (t, k), (t, count, k)
 
-    def needed(t):
-        qd, qd1, qd2 = controller.trajectory.derivatives(t)
-        return inverse_dynamics(plant, theta, qd, qd1, qd2)
-
-    u_ref = jax.vmap(needed)(ts)
+    u_ref = desired_torque(plant, controller, ts)
 
     def rest(u_):
         effort, penalty, peak = effort_terms(u_, u_ref, ts, cost)

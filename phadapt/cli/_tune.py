@@ -89,7 +89,13 @@ def run_tuning(args) -> dict:
     from .. import cma_es_tune, error_envelope, nelder_mead_tune, tune
     from .._batch import CONTROLLERS
     from .._io import write_json
-    from .._tuning import CHECKPOINT_NAME, batch_cost_parts, sample_members, start_parameters
+    from .._tuning import (
+        CHECKPOINT_NAME,
+        batch_cost_parts,
+        sample_members,
+        start_parameters,
+        training_deployment,
+    )
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
     chosen = case_from(args)
@@ -158,7 +164,7 @@ def run_tuning(args) -> dict:
             cost,
             max_evals=10**6,  # the wall time is the budget
             max_seconds=budget,
-            deployment=None if deployment is None else _training(deployment),
+            deployment=training_deployment(deployment),
         )
         base_heldout, parts = batch_cost_parts(
             base_params, system, controller, x_heldout, cost, deployment
@@ -200,12 +206,6 @@ def run_tuning(args) -> dict:
     save(plot_tuning_envelopes(before, after), out / "envelope.png")
     folder.commit()
     return report
-
-
-def _training(deployment):
-    from .._tuning import training_deployment
-
-    return training_deployment(deployment)
 
 
 def add_parser(sub) -> None:

@@ -1,5 +1,5 @@
-"""Before the robot: the parameter-drift study (issue 13, item 5) and the trajectory-
-initialization study of the paper's Sec. V remark (item 6), on the paper's 2R arm."""
+"""Before the robot: the parameter-drift study and the trajectory-initialization study of
+the paper's Sec. V remark, on the paper's 2R arm."""
 
 import jax
 import jax.numpy as jnp
