@@ -90,14 +90,11 @@ def bench_panda(n=256, t1=40.0, scipy_members=2, save_grids=SAVE_GRIDS):
     controller = phadapt.AdaptivePH(system, case.trajectory, case.gains)
     grids = [_grid_row(system, controller, case, n, t1, scipy_members, hz) for hz in save_grids]
     # One right-hand side per member at N, against crba + rnea.
-    from phadapt._sim import initial_state
-    from phadapt._sim._closed_loop import vector_field
-
-    x0 = initial_state(system, controller, case.trajectory(0.0) + 0.01, None, None)
+    x0 = phadapt.initial_state(system, controller, case.trajectory(0.0) + 0.01, None, None)
     xs = jnp.tile(x0[None], (n, 1)) + 1e-3 * jax.random.normal(
         jax.random.PRNGKey(0), (n, x0.size)
     )
-    field = jax.jit(jax.vmap(lambda x: vector_field(0.3, x, (system, controller))))
+    field = jax.jit(jax.vmap(lambda x: phadapt.vector_field(0.3, x, (system, controller))))
     jax.block_until_ready(field(xs))
     # Interleaved rounds, the minimum of each side: both are short and the machine is
     # shared, so one pass of either moves by up to ~1.5x.

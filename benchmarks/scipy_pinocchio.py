@@ -23,7 +23,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.integrate import solve_ivp
 
-from phadapt._robots import from_com, robot_path, robot_spec
+from phadapt.robots import from_com, robot_path, robot_spec
 
 
 def _models(payload_params):
@@ -146,10 +146,8 @@ def check(n=3, seed=0):
     import jax.numpy as jnp
 
     import phadapt
-    from phadapt._cases import case
-    from phadapt._sim._closed_loop import vector_field
 
-    c = case("panda")
+    c = phadapt.case("panda")
     controller = phadapt.AdaptivePH(c.system, c.trajectory, c.gains)
     loop = from_case(c)
     rng = np.random.default_rng(seed)
@@ -158,7 +156,7 @@ def check(n=3, seed=0):
         x = np.concatenate([loop.home + 0.3 * rng.normal(size=7), rng.normal(size=17)])
         t = float(rng.uniform(0, 5))
         mine = np.asarray(
-            vector_field(
+            phadapt.vector_field(
                 t, jnp.asarray(np.concatenate([x, np.zeros(3)])), (c.system, controller)
             )
         )

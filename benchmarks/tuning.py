@@ -15,11 +15,13 @@ run at tiny sizes, ``--only gradient|baselines|study``).
 Writes ``benchmarks/tuning_results.json`` (atomically) and prints the tables.
 """
 
+# ruff: noqa: E402
 import argparse
 import json
 import os
 import pathlib
 import resource
+import sys
 import time
 
 import diffrax
@@ -29,6 +31,27 @@ import numpy as np
 import phadapt
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from _common import write_json
+
+#: What ``phadapt tune`` does for a robot arm where its command line leaves things out
+#: (its ``--help``): the sizes and the learning rate, the payload mass range relative to
+#: the case's payload, and the effort weight; tests/test_benchmarks.py checks that they
+#: are still the command's.
+ROBOT_TUNE_DEFAULTS = {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1}
+PAYLOAD_RANGE = (0.25, 1.75)
+ROBOT_CONTROL_WEIGHT = 0.1
+
+
+def start_parameters(system, controller, parameterization):
+    """The controller's gains as `phadapt.tune` starts from them: per-joint natural
+    frequencies about the desired motion's start (``"natural"``), else the positive
+    log-diagonals or Cholesky factors (`phadapt.PositiveGains`)."""
+    if parameterization == "natural":
+        q0 = controller.trajectory.derivatives(0.0)[0]
+        return phadapt.NaturalFrequencyGains.from_gains(controller.gains, system, q0)
+    return phadapt.PositiveGains.from_gains(controller.gains, parameterization)
 
 
 def _env() -> dict:
@@ -62,15 +85,13 @@ def paper_setup(quick):
 
 def panda_setup(quick, law=phadapt.AdaptivePH):
     """The Panda as ``phadapt tune --system panda`` tunes it (cli/_tune.py)."""
-    from phadapt.cli._tune import DEFAULTS, PAYLOAD_RANGE, ROBOT_CONTROL_WEIGHT
-
     case = phadapt.case("panda:2" if quick else "panda")
     controller = law(case.system, case.trajectory, case.gains)
     mass = 1.5
     sampler = phadapt.robots.PayloadSampler(
         mass_range=tuple(f * mass for f in PAYLOAD_RANGE), com_offset=0.05, q0_spread=0.05
     )
-    defaults = DEFAULTS["robot"]
+    defaults = ROBOT_TUNE_DEFAULTS
     cost = phadapt.TuningCost(
         horizon=1.0 if quick else defaults["t1"],
         sampler=sampler,
@@ -87,7 +108,7 @@ def gradient_rows(setup, reverse=True):
     case, controller, cost, batch, _, parameterization, _ = setup
     system = case.system
     members = phadapt.sample_members(system, controller, cost, batch, jax.random.key(1))
-    params = phadapt._tuning.start_parameters(system, controller, parameterization)
+    params = start_parameters(system, controller, parameterization)
     count = int(jax.flatten_util.ravel_pytree(params)[0].shape[0])
     row = {"case": case.name, "batch": batch, "T": cost.horizon, "tuned_numbers": count}
     row["forward"] = _first_and_steady(
@@ -126,7 +147,7 @@ def baseline_rows(setup, steps, seed=0):
     key_train, key_heldout = jax.random.split(jax.random.key(seed))
     train = phadapt.sample_members(system, controller, cost, batch, key_train)
     held = phadapt.sample_members(system, controller, cost, heldout, key_heldout)
-    params0 = phadapt._tuning.start_parameters(system, controller, parameterization)
+    params0 = start_parameters(system, controller, parameterization)
     rows = {
         "case": case.name,
         "steps": steps,
@@ -292,9 +313,7 @@ def main(argv=None):
     if only in (None, "study"):
         results["study"] = study(quick, ph_result, steps_panda)
         print(json.dumps(results["study"], indent=1))
-    from phadapt._io import write_json
-
-    write_json(pathlib.Path(args.out), results)
+    write_json(pathlib.Path(args.out), results, strict=True)
     return results
 
 
