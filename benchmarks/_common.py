@@ -6,7 +6,6 @@ import math
 import os
 import pathlib
 import platform
-import tempfile
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -59,14 +58,12 @@ def environment():
 def write_bytes(path, data: bytes) -> pathlib.Path:
     """`data` at `path`, through a temporary file beside it and ``os.replace``."""
     path = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    partial = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+        partial.write_bytes(data)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)  # gone after the replace; left only by a failure
     return path
 
 
