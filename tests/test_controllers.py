@@ -204,3 +204,63 @@ def test_bad_controller_arguments(paper):
     small = phadapt.Gains.diagonal([1.0, 1.0], [1.0, 1.0], [1.0])
     with pytest.raises(ValueError, match="`ka` must be"):
         phadapt.SlotineLi(system, trajectory, small)
+
+
+def _phadapt_classes(base):
+    """``base`` and every subclass of it defined in phadapt."""
+    found, todo = [], [base]
+    while todo:
+        cls = todo.pop()
+        if cls.__module__.startswith("phadapt"):
+            found.append(cls)
+        todo.extend(cls.__subclasses__())
+    return found
+
+
+@pytest.mark.parametrize(
+    "base",
+    [
+        phadapt.AbstractController,
+        phadapt.AbstractTrajectory,
+        phadapt.AbstractAdaptation,
+    ],
+)
+def test_abstract_final_pattern(base):
+    """Abstract classes have no fields and no ``__init__``; concrete ones are final (no
+    phadapt class subclasses a concrete one), as in equinox's abstract/final pattern."""
+    import dataclasses
+
+    classes = _phadapt_classes(base)
+    assert len(classes) >= 4
+    for cls in classes:
+        abstract = cls.__name__.startswith("Abstract")
+        if abstract:
+            assert dataclasses.fields(cls) == (), cls
+            init = vars(cls).get("__init__")  # dataclass-made (no source file) or none
+            assert init is None or init.__code__.co_filename == "<string>", cls
+        else:
+            subclasses = [c for c in cls.__subclasses__() if c.__module__.startswith("phadapt")]
+            assert subclasses == [], (cls, subclasses)
+
+
+def test_adaptations_check_that_they_fit(paper):
+    """Each adaptation checks its own per-parameter values and gain when the law is built."""
+    system, gains, trajectory = paper
+    m = system.num_parameters
+    phadapt.AdaptivePH(
+        system, trajectory, gains, adaptation=phadapt.Projection(-np.ones(m), np.ones(m))
+    )
+    with pytest.raises(ValueError, match="projection bounds need 4 values"):
+        phadapt.AdaptivePH(
+            system, trajectory, gains, adaptation=phadapt.Projection(-np.ones(3), np.ones(3))
+        )
+    with pytest.raises(ValueError, match="diagonal `ka`"):
+        full = phadapt.Gains(gains.kp, gains.kd, gains.ka + 0.1)
+        phadapt.SlotineLi(
+            system, trajectory, full, adaptation=phadapt.Projection(-np.ones(m), np.ones(m))
+        )
+    with pytest.raises(ValueError, match="`prior` needs 4 values"):
+        phadapt.SlotineLi(
+            system, trajectory, gains, adaptation=phadapt.SigmaModification(0.1, np.ones(2))
+        )
+    assert phadapt.PlainAdaptation().check_fits(m, gains.ka) is None

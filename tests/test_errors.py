@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._systems import PAPER_CONSTANTS, planar_2r_damping, planar_2r_mass_matrix
+from phadapt._systems import (
+    PAPER_CONSTANTS,
+    RobotDynamics,
+    planar_2r_damping,
+    planar_2r_mass_matrix,
+)
 
 
 def test_non_affine_parameter_is_named(paper):
@@ -73,7 +78,11 @@ def _diag_mass(q, th):
         ({"damping": lambda q, qd, th: jnp.eye(3)}, r"`damping` must return a \(2, 2\) array"),
         ({"potential": lambda q, th: q * th["m"]}, r"`potential` must return a scalar"),
         (
-            {"mass_action": lambda q, v, th: 2.0 * _diag_mass(q, th) @ v},
+            {
+                "fast_paths": RobotDynamics(
+                    mass_action=lambda q, v, th: 2.0 * _diag_mass(q, th) @ v
+                )
+            },
             r"`mass_action\(q, v, params\)` must equal",
         ),
         ({"uncertain": {"m": (1.0, float("nan"))}}, r"real parameter values contain NaN"),
@@ -97,7 +106,7 @@ def test_each_model_check_refuses_its_case(changes, message):
         uncertain={"m": (1.0, 1.2)},
         potential=lambda q, th: th["m"] * jnp.sum(1.0 - jnp.cos(q)),
         damping=lambda q, qd, th: 0.1 * jnp.eye(2),
-        mass_action=lambda q, v, th: _diag_mass(q, th) @ v,
+        fast_paths=RobotDynamics(mass_action=lambda q, v, th: _diag_mass(q, th) @ v),
     )
     phadapt.MechanicalSystem(**model)
     with pytest.raises(ValueError, match=message):

@@ -14,6 +14,7 @@ pin = pytest.importorskip("pinocchio", reason="the robot tests compare against P
 from helpers import check_jit, robot_path  # noqa: E402
 
 import phadapt  # noqa: E402
+from phadapt._systems import RobotDynamics  # noqa: E402
 from phadapt._systems._affine import affine_by_structure, check_by_hessians  # noqa: E402
 from phadapt.robots import (  # noqa: E402
     Friction,
@@ -173,8 +174,8 @@ def test_inertial_torque_against_pinocchio(robot):
     bare, loaded = _pin_models(spec)
     system = model.system
     k = system.dof
-    assert system.inertial_torque is not None
-    torque = check_jit(system.inertial_torque)
+    assert system.fast_paths.inertial_torque is not None
+    torque = check_jit(system.fast_paths.inertial_torque)
     rng = np.random.default_rng(31)
     h = 1e-6
     for theta, reference in ((system.nominal, bare), (system.real, loaded)):
@@ -388,7 +389,7 @@ def test_mass_action_against_pinocchio(robot):
     data = loaded.createData()
     system = model.system
     params = system.params(system.real)
-    action, mass = system.mass_action, system.mass_matrix
+    action, mass = system.fast_paths.mass_action, system.mass_matrix
     rng = np.random.default_rng(5)
     for _ in range(10):
         q, v, u, w = map(jnp.asarray, rng.normal(size=(4, system.dof)))
@@ -430,12 +431,16 @@ def test_prismatic_joint_mass_action():
             system.mass(q, system.real), crba, atol=TOL * np.abs(crba).max()
         )
         np.testing.assert_allclose(
-            system.mass_action(q, v, params), crba @ v, atol=TOL * np.abs(crba @ v).max()
+            system.fast_paths.mass_action(q, v, params),
+            crba @ v,
+            atol=TOL * np.abs(crba @ v).max(),
         )
         np.testing.assert_allclose(
             system.rho(q, system.real), gravity, atol=TOL * np.abs(gravity).max()
         )
-        rate = jax.jvp(lambda q_, v=v: system.mass_action(q_, v, params), (q,), (u,))[1]
+        rate = jax.jvp(
+            lambda q_, v=v: system.fast_paths.mass_action(q_, v, params), (q,), (u,)
+        )[1]
         generic = jax.jvp(lambda q_, v=v: system.mass(q_, system.real) @ v, (q,), (u,))[1]
         np.testing.assert_allclose(rate, generic, atol=TOL * np.abs(generic).max())
 
@@ -459,9 +464,15 @@ def test_recursive_closed_loop_equals_generic():
     )
     fast = load_robot(robot_path(spec["path"]), **common).system
     generic = load_robot(robot_path(spec["path"]), recursive=False, **common).system
-    assert fast.mass_action is not None and generic.mass_action is None
-    assert fast.inertia_covector is not None and generic.inertia_covector is None
-    assert fast.inertial_torque is not None and generic.inertial_torque is None
+    assert fast.fast_paths.mass_action is not None and generic.fast_paths.mass_action is None
+    assert (
+        fast.fast_paths.inertia_covector is not None
+        and generic.fast_paths.inertia_covector is None
+    )
+    assert (
+        fast.fast_paths.inertial_torque is not None
+        and generic.fast_paths.inertial_torque is None
+    )
     k = fast.dof
     trajectory = phadapt.Sinusoid(
         amplitude=0.3 * np.ones(k), frequency=0.5 * np.ones(k), offset=np.zeros(k)
@@ -537,7 +548,7 @@ def test_written_out_derivatives_against_pinocchio_and_autodiff(robot):
     @check_jit
     def covectors(q, x, y, v, a, g):
         products, rates = ((x, a),), ((x, v, y), (y, x, g))
-        given = system.inertia_covector(q, products, rates, g, params)
+        given = system.fast_paths.inertia_covector(q, products, rates, g, params)
         return given, inertia_covector_autodiff(system, q, products, rates, g, params)
 
     @check_jit
@@ -554,8 +565,8 @@ def test_written_out_derivatives_against_pinocchio_and_autodiff(robot):
         q, x, y, v, a, g = (jnp.asarray(rng.normal(size=k)) for _ in range(6))
         distinct, equal = form_gradients(q, x, y)
         for given, want in (
-            (system.mass_form_gradient(q, x, y, params), distinct),
-            (system.mass_form_gradient(q, x, x, params), equal),
+            (system.fast_paths.mass_form_gradient(q, x, y, params), distinct),
+            (system.fast_paths.mass_form_gradient(q, x, x, params), equal),
         ):
             np.testing.assert_allclose(given, want, rtol=0, atol=1e-12 * np.abs(want).max())
         qp = pin.integrate(loaded, pin.neutral(loaded), np.asarray(q))
@@ -609,7 +620,9 @@ def test_written_out_derivatives_must_be_right():
         return {"m": value}
 
     def build(**hooks):
-        return phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, potential=energy, **hooks)
+        return phadapt.MechanicalSystem(
+            mass, 2, {"m": (1.0, 2.0)}, potential=energy, fast_paths=RobotDynamics(**hooks)
+        )
 
     system = build(mass_form_gradient=form_gradient, inertia_covector=covector)
     theta = system.nominal
@@ -653,7 +666,7 @@ def test_written_out_lyapunov_rate_on_a_robot():
 
     case = phadapt.case("panda", joints=3)
     system = case.system
-    assert system.mass_action is not None
+    assert system.fast_paths.mass_action is not None
     controller = phadapt.AdaptivePH(system, case.trajectory, case.gains)
     x0 = initial_state(system, controller, case.trajectory(0.0) + 0.05, None, None)
 
@@ -703,9 +716,18 @@ def test_mass_action_must_equal_the_mass_matrix():
     def mass(q, p):
         return p["m"] * jnp.eye(2) + 0 * q[0]
 
-    phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: p["m"] * v)
+    def build(action):
+        return phadapt.MechanicalSystem(
+            mass, 2, {"m": (1.0, 2.0)}, fast_paths=RobotDynamics(mass_action=action)
+        )
+
+    build(lambda q, v, p: p["m"] * v)
     with pytest.raises(ValueError, match="mass_action"):
-        phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, mass_action=lambda q, v, p: 2 * v)
+        build(lambda q, v, p: 2 * v)
+    with pytest.raises(ValueError, match="fast_paths"):
+        phadapt.MechanicalSystem(mass, 2, {"m": (1.0, 2.0)}, fast_paths=lambda q, v, p: v)
+    with pytest.raises(ValueError, match="mass_action"):
+        RobotDynamics(mass_action=1.0)
 
 
 # Serial arms of other makers from the same maintained package, each as its URDF comes

@@ -1,10 +1,11 @@
 """The controller family: one abstract base that validates, two abstract kinds.
 
-`AbstractController` owns construction and the fields every law has (the trajectory,
-the gains, the system's sizes); its `__check_init__` checks the gain sizes and the
-trajectory's shape, and an adaptive law also checks assumption A.4 when it is built.
-Concrete laws are final and implement only abstract members (the equinox abstract/final
-pattern):
+`AbstractController` declares the fields every law has (the trajectory, the gains, the
+system's sizes) as abstract variables; its `__check_init__` checks the gain sizes and the
+trajectory's shape. Concrete laws are final: they declare those fields, build them with
+`controller_fields` (and an adaptive law its `adaptation` with `adaptation_field`, which
+also checks assumption A.4), and implement only abstract members (the equinox
+abstract/final pattern):
 
 - `AbstractNominalLaw`: no adaptive state, the nominal model (laws (30), computed torque,
   PD+); certificate: the error energy (36) without the estimation term.
@@ -18,14 +19,49 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._custom_types import ParamVector, Scalar, ScalarLike, Vector
-from .._misc import is_concrete
 from .._systems import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
 from ._gains import Gains
-from ._robust import AbstractAdaptation, PlainAdaptation, Projection
+from ._robust import AbstractAdaptation, PlainAdaptation
 from ._trajectory import AbstractTrajectory, as_trajectory
+
+
+def controller_fields(
+    system: MechanicalSystem, trajectory, gains: Gains
+) -> tuple[AbstractTrajectory, Gains, int, int]:
+    """``(trajectory, gains, dof, num_parameters)``: the fields every law declares, from
+    its constructor's arguments (`AbstractController`), checked for their types.
+
+    **Raises:** `ValueError` if `system` is not a `MechanicalSystem` or `gains` not a
+    `Gains`, or the trajectory is not one (`as_trajectory`).
+    """
+    if not isinstance(system, MechanicalSystem):
+        raise ValueError(f"`system` must be a MechanicalSystem, got {type(system).__name__}.")
+    if not isinstance(gains, Gains):
+        raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")
+    return as_trajectory(trajectory), gains, system.dof, system.num_parameters
+
+
+def adaptation_field(
+    system: MechanicalSystem, gains: Gains, adaptation: AbstractAdaptation | None
+) -> AbstractAdaptation:
+    """The `adaptation` field of an adaptive law (`PlainAdaptation` for ``None``), checked
+    against the system and the gains; checks assumption A.4 of the system as well, which
+    every adaptive law needs.
+
+    **Raises:** `ValueError` if A.4 fails (`check_affine`), or if `adaptation` is not an
+    `AbstractAdaptation` or does not fit (`AbstractAdaptation.check_fits`).
+    """
+    check_affine(system)
+    adaptation = PlainAdaptation() if adaptation is None else adaptation
+    if not isinstance(adaptation, AbstractAdaptation):
+        raise ValueError(
+            "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
+            f"DeadZone), got {type(adaptation).__name__}."
+        )
+    adaptation.check_fits(system.num_parameters, gains.ka)
+    return adaptation
 
 
 class AbstractController(eqx.Module):
@@ -36,6 +72,10 @@ class AbstractController(eqx.Module):
     H of eq. (36) and ``-dH/dt`` of eq. (38) for the PH laws), `estimates` and
     `num_adaptive_states`. Gains are ordinary array fields: new gains do not recompile.
 
+    A concrete law declares the fields ``trajectory: AbstractTrajectory``,
+    ``gains: Gains``, ``dof: int`` and ``num_parameters: int`` (the last two static) and
+    sets them in its ``__init__`` from `controller_fields`.
+
     **Arguments:**
 
     - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
@@ -43,30 +83,16 @@ class AbstractController(eqx.Module):
       ``t -> q_d(t)``.
     - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
 
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or (for an adaptive law) if
-    assumption A.4 fails (`check_affine`).
+    **Raises:** `ValueError` if the gains or the trajectory do not fit the system, or (for
+    an adaptive law) if assumption A.4 fails (`check_affine`).
     """
 
-    trajectory: AbstractTrajectory
-    gains: Gains
-    dof: int = eqx.field(static=True)
-    num_parameters: int = eqx.field(static=True)
-    #: Whether the law estimates the uncertain parameters (then A.4 is checked).
+    trajectory: eqx.AbstractVar[AbstractTrajectory]
+    gains: eqx.AbstractVar[Gains]
+    dof: eqx.AbstractVar[int]
+    num_parameters: eqx.AbstractVar[int]
+    #: Whether the law estimates the uncertain parameters (then ``Ka`` is checked).
     adaptive: eqx.AbstractClassVar[bool]
-
-    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
-        if not isinstance(system, MechanicalSystem):
-            raise ValueError(
-                f"`system` must be a MechanicalSystem, got {type(system).__name__}."
-            )
-        if not isinstance(gains, Gains):
-            raise ValueError(f"`gains` must be a phadapt.Gains, got {type(gains).__name__}.")
-        self.trajectory = as_trajectory(trajectory)
-        self.gains = gains
-        self.dof = system.dof
-        self.num_parameters = system.num_parameters
-        if self.adaptive:
-            check_affine(system)
 
     def __check_init__(self):
         k, m = self.dof, self.num_parameters
@@ -136,13 +162,27 @@ class AbstractController(eqx.Module):
     ) -> tuple[Scalar, Scalar]:
         """``(H, dH/dt)``: the `lyapunov` value and its rate along the closed loop's flow,
         `rates` being ``(q', p', zhat')`` there (``q' = M(q)^{-1} p``, real parameters).
-        By default one JVP of `lyapunov` in the direction ``(1, q', p', zhat')``."""
-        t = jnp.asarray(t, q.dtype)
-        return jax.jvp(
-            lambda t_, q_, p_, z_: self.lyapunov(system, t_, q_, p_, z_),
-            (t, q, p, zhat),
-            (jnp.ones((), q.dtype), *rates),
-        )
+        By default `lyapunov_and_rate_by_jvp`."""
+        return lyapunov_and_rate_by_jvp(self, system, t, q, p, zhat, rates)
+
+
+def lyapunov_and_rate_by_jvp(
+    controller: AbstractController,
+    system: MechanicalSystem,
+    t: ScalarLike,
+    q: Vector,
+    p: Vector,
+    zhat: ParamVector,
+    rates: tuple[Vector, Vector, ParamVector],
+) -> tuple[Scalar, Scalar]:
+    """The controller's `lyapunov` and its rate along the flow, by one JVP of `lyapunov` in
+    the direction ``(1, q', p', zhat')`` (`rates` being ``(q', p', zhat')``)."""
+    t = jnp.asarray(t, q.dtype)
+    return jax.jvp(
+        lambda t_, q_, p_, z_: controller.lyapunov(system, t_, q_, p_, z_),
+        (t, q, p, zhat),
+        (jnp.ones((), q.dtype), *rates),
+    )
 
 
 def ph_lyapunov(
@@ -193,10 +233,10 @@ def ph_lyapunov_and_rate(
     qd, qd1, qd2 = controller.trajectory.derivatives(t)
     params = system.params(system.real)
     qbar, ybar = q - qd, qdot - qd1
-    if system.mass_action is not None:
+    if system.fast_paths.mass_action is not None:
 
         def action(q_, v):
-            return system.mass_action(q_, v, params)
+            return system.fast_paths.mass_action(q_, v, params)
 
         momentum_error = action(q, ybar)
         inertial = action(q, qd2)
@@ -236,7 +276,9 @@ class AbstractNominalLaw(AbstractController):
 
     Its `lyapunov` is the error energy (36) without the estimation term and `dissipation`
     the rate eq. (38) would give; with a wrong model neither is a guarantee. Subclasses
-    implement `control`.
+    implement `control`. `lyapunov_and_rate` is the written-out rate of (36)
+    (`ph_lyapunov_and_rate`); a law that defines its own `lyapunov` defines its
+    `lyapunov_and_rate` too (e.g. as `lyapunov_and_rate_by_jvp`).
 
     **Arguments:**
 
@@ -268,8 +310,6 @@ class AbstractNominalLaw(AbstractController):
         return ph_lyapunov(self, system, t, q, p, zhat)
 
     def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
-        if type(self).lyapunov is not AbstractNominalLaw.lyapunov:  # a law's own H
-            return super().lyapunov_and_rate(system, t, q, p, zhat, rates)
         return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
     def dissipation(self, system, t, q, y):
@@ -280,8 +320,9 @@ class AbstractAdaptiveLaw(AbstractController):
     """A law that estimates every uncertain parameter: ``theta_hat = nominal + zhat``.
 
     Its estimation energy is ``1/2 zbar^T Ka^{-1} zbar`` (the last term of (36)),
-    ``zbar = zhat - z``. Subclasses implement `control`, `lyapunov` and `dissipation`.
-    Built as ``Law(system, trajectory, gains, adaptation=None)``.
+    ``zbar = zhat - z``. Subclasses implement `control`, `lyapunov` and `dissipation`,
+    and declare an ``adaptation: AbstractAdaptation`` field besides the common ones, set
+    from `adaptation_field`. Built as ``Law(system, trajectory, gains, adaptation=None)``.
 
     **Arguments:**
 
@@ -298,37 +339,8 @@ class AbstractAdaptiveLaw(AbstractController):
     (concrete) ``Ka`` that is not diagonal.
     """
 
-    adaptation: AbstractAdaptation
+    adaptation: eqx.AbstractVar[AbstractAdaptation]
     adaptive: ClassVar[bool] = True
-
-    def __init__(self, system, trajectory, gains, adaptation: AbstractAdaptation | None = None):
-        super().__init__(system, trajectory, gains)
-        adaptation = PlainAdaptation() if adaptation is None else adaptation
-        if not isinstance(adaptation, AbstractAdaptation):
-            raise ValueError(
-                "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
-                f"DeadZone), got {type(adaptation).__name__}."
-            )
-        lower = getattr(adaptation, "lower", None)
-        if lower is not None and lower.shape != (system.num_parameters,):
-            raise ValueError(
-                f"The projection bounds need {system.num_parameters} values (one per "
-                f"uncertain parameter), got {lower.shape}."
-            )
-        prior = getattr(adaptation, "prior", None)
-        if prior is not None and np.shape(prior) != (system.num_parameters,):
-            raise ValueError(
-                f"The sigma-modification `prior` needs {system.num_parameters} values (one "
-                f"per uncertain parameter), got shape {np.shape(prior)}."
-            )
-        if isinstance(adaptation, Projection) and is_concrete(gains.ka):
-            ka = np.asarray(gains.ka)  # on the host: no program compiled for a check
-            if np.any(ka != np.diag(np.diag(ka))):
-                raise ValueError(
-                    "Projection onto a box needs a diagonal `ka` (the adaptation gain); "
-                    f"got {ka.tolist()}."
-                )
-        self.adaptation = adaptation
 
     @property
     def balance(self) -> str:

@@ -12,8 +12,9 @@ from typing import Literal
 import equinox as eqx
 
 from .._systems import MechanicalSystem, coriolis
-from ._base import AbstractNominalLaw
+from ._base import AbstractNominalLaw, controller_fields
 from ._gains import Gains
+from ._trajectory import AbstractTrajectory
 
 
 class ComputedTorque(AbstractNominalLaw):
@@ -43,10 +44,15 @@ class ComputedTorque(AbstractNominalLaw):
     not fit the system.
     """
 
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
     outer_loop: Literal["torque", "acceleration"] = eqx.field(static=True)
 
     def __init__(self, system: MechanicalSystem, trajectory, gains: Gains, outer_loop="torque"):
-        super().__init__(system, trajectory, gains)
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
         self.outer_loop = outer_loop
 
     def __check_init__(self):
@@ -92,6 +98,15 @@ class PDPlusFeedforward(AbstractNominalLaw):
 
     **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
     """
+
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+
+    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
 
     def control(self, system, t, q, y, zhat):
         qd, qd1, qd2 = self.trajectory.derivatives(t)

@@ -1,6 +1,7 @@
 """The paper's laws: the tracking input (30), the regressor (31) and the adaptive law
 (33)-(34)."""
 
+import equinox as eqx
 import jax
 
 from .._custom_types import ParamVector, Regressor, ScalarLike, Vector
@@ -8,12 +9,15 @@ from .._systems import MechanicalSystem, matvec, parameter_covector, quadratic
 from ._base import (
     AbstractAdaptiveLaw,
     AbstractNominalLaw,
+    adaptation_field,
+    controller_fields,
     parameter_jacobian,
     ph_dissipation,
     ph_lyapunov,
     ph_lyapunov_and_rate,
 )
 from ._gains import Gains
+from ._robust import AbstractAdaptation
 from ._trajectory import AbstractTrajectory
 
 
@@ -50,8 +54,8 @@ def tracking_input(
     params = system.params(theta)
     qbar = q - qd
     ybar = y - qd1
-    if system.inertial_torque is not None:  # one recursion (the robots' chains)
-        model = system.inertial_torque(q, qd2, qd1, 0.5 * (qd1 + y), params)
+    if system.fast_paths.inertial_torque is not None:  # one recursion (the robots' chains)
+        model = system.fast_paths.inertial_torque(q, qd2, qd1, 0.5 * (qd1 + y), params)
         return (
             model
             + matvec(system.damping(q, y, params), qd1)
@@ -77,7 +81,7 @@ def _mass_products(system: MechanicalSystem, params, q, u, a, w):
     From ``M`` itself (one JVP gives ``M`` and ``M'[u]``, one gradient), or, where the
     system has a `mass_action`, from that: ``M'[u] w`` is the JVP of ``q -> M(q) w`` along
     ``u``, and no ``k x k`` matrix is formed or differentiated."""
-    if system.mass_action is None:
+    if system.fast_paths.mass_action is None:
 
         def mass_of(q_):
             return system.mass_matrix(q_, params)
@@ -87,11 +91,11 @@ def _mass_products(system: MechanicalSystem, params, q, u, a, w):
         return matvec(mass, a), matvec(mass_rate, w), grad_kinetic
 
     def action(q_, v):
-        return system.mass_action(q_, v, params)
+        return system.fast_paths.mass_action(q_, v, params)
 
     _, rate = jax.jvp(lambda q_: action(q_, w), (q,), (u,))
-    if system.mass_form_gradient is not None:
-        grad_kinetic = system.mass_form_gradient(q, u, u, params)
+    if system.fast_paths.mass_form_gradient is not None:
+        grad_kinetic = system.fast_paths.mass_form_gradient(q, u, u, params)
     else:
         grad_kinetic = jax.grad(lambda q_: u @ action(q_, u))(q)
     return action(q, a), rate, grad_kinetic
@@ -173,6 +177,15 @@ class NominalTracking(AbstractNominalLaw):
     **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
     """
 
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+
+    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+
     def control(self, system, t, q, y, zhat):
         u = tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
         return u, zhat
@@ -200,8 +213,25 @@ class AdaptivePH(AbstractAdaptiveLaw):
     the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
     """
 
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+    adaptation: AbstractAdaptation
+
+    def __init__(
+        self,
+        system: MechanicalSystem,
+        trajectory,
+        gains: Gains,
+        adaptation: AbstractAdaptation | None = None,
+    ):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+        self.adaptation = adaptation_field(system, gains, adaptation)
+
     def control(self, system, t, q, y, zhat):
-        if system.inertia_covector is not None:
+        if system.fast_paths.inertia_covector is not None:
             # Delta^T ybar written out by the system (the robots' chains): no reverse pass.
             theta = system.nominal + zhat
             u = tracking_input(system, theta, self.trajectory, self.gains, t, q, y)

@@ -54,10 +54,15 @@ class AbstractAdaptation(eqx.Module):
     sampled `Deployment`), and sets the class attribute `balance`, what remains of the
     certificate (38): ``"exact"``, ``"inequality"`` (``dH/dt <= -ybar^T (D + Kd) ybar``,
     the bound (45) holds) or ``"none"``. It reaches the solution as
-    `ClosedLoopSolution.balance`.
+    `ClosedLoopSolution.balance`. One that holds per-parameter values overrides
+    `check_fits`, which the law calls when it is built.
     """
 
-    balance: ClassVar[str]
+    balance: eqx.AbstractClassVar[str]
+
+    def check_fits(self, num_parameters: int, ka: Matrix) -> None:
+        """Raise `ValueError` if this adaptation does not fit a law with `num_parameters`
+        uncertain parameters and adaptation gain `ka`; nothing to check by default."""
 
     @abc.abstractmethod
     def rate(
@@ -173,6 +178,20 @@ class Projection(AbstractAdaptation):
     def project(self, zhat, nominal):
         return jnp.clip(nominal + zhat, self.lower, self.upper) - nominal
 
+    def check_fits(self, num_parameters, ka):
+        if self.lower.shape != (num_parameters,):
+            raise ValueError(
+                f"The projection bounds need {num_parameters} values (one per "
+                f"uncertain parameter), got {self.lower.shape}."
+            )
+        if is_concrete(ka):
+            ka = np.asarray(ka)  # on the host: no program compiled for a check
+            if np.any(ka != np.diag(np.diag(ka))):
+                raise ValueError(
+                    "Projection onto a box needs a diagonal `ka` (the adaptation gain); "
+                    f"got {ka.tolist()}."
+                )
+
 
 class SigmaModification(AbstractAdaptation):
     """Sigma-modification of the adaptation law (34) (Ioannou and Kokotovic 1984;
@@ -211,6 +230,13 @@ class SigmaModification(AbstractAdaptation):
                     f"`prior` must be a finite vector, one value per uncertain parameter, "
                     f"got {prior}."
                 )
+
+    def check_fits(self, num_parameters, ka):
+        if self.prior is not None and np.shape(self.prior) != (num_parameters,):
+            raise ValueError(
+                f"The sigma-modification `prior` needs {num_parameters} values (one "
+                f"per uncertain parameter), got shape {np.shape(self.prior)}."
+            )
 
     def rate(self, tau, zhat, nominal, ka, error):
         prior = jnp.zeros_like(zhat) if self.prior is None else self.prior

@@ -18,13 +18,15 @@ so that ``K s = Kd ybar + Kp qbar``: at the same state the feedback torque is th
 the PH laws (30) and (33).
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._custom_types import Matrix, Regressor, Scalar, Vector
-from .._systems import inverse_dynamics, parameter_covector, solve_spd
-from ._base import AbstractAdaptiveLaw, parameter_jacobian
+from .._systems import MechanicalSystem, inverse_dynamics, parameter_covector, solve_spd
+from ._base import AbstractAdaptiveLaw, adaptation_field, controller_fields, parameter_jacobian
 from ._gains import Gains
+from ._robust import AbstractAdaptation
 from ._trajectory import AbstractTrajectory
 
 
@@ -109,8 +111,25 @@ class SlotineLi(AbstractAdaptiveLaw):
     the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
     """
 
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+    adaptation: AbstractAdaptation
+
+    def __init__(
+        self,
+        system: MechanicalSystem,
+        trajectory,
+        gains: Gains,
+        adaptation: AbstractAdaptation | None = None,
+    ):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+        self.adaptation = adaptation_field(system, gains, adaptation)
+
     def control(self, system, t, q, y, zhat):
-        if system.inertia_covector is not None:
+        if system.fast_paths.inertia_covector is not None:
             # Y^T s written out by the system (the robots' chains), no reverse pass:
             # s^T C(q, y) qr' = 1/2 (s^T M'[y] qr' + s^T M'[qr'] y - y^T M'[s] qr').
             theta = system.nominal + zhat

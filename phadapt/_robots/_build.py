@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._misc import jit
-from .._systems import MechanicalSystem
+from .._systems import MechanicalSystem, RobotDynamics
 from ._kinematics import (
     _add,
     frame_pose,
@@ -119,12 +119,11 @@ def load_robot(
     - `payload`: one `Payload` or several (distinct names).
     - `friction`: a `Friction`, or its `viscous` argument alone.
     - `gravity`: in the URDF root frame (m/s^2).
-    - `recursive`: give the system the ``O(k)`` mass action ``M(q) v``
-      (`MechanicalSystem.mass_action`, Featherstone Sec. 5.3), which the plant and the laws
-      differentiate instead of ``M``, the kinetic-energy gradients
-      (`MechanicalSystem.mass_form_gradient`) and the parameter covector
-      (`MechanicalSystem.inertia_covector`) the adaptive laws take ``Delta^T ybar`` from
-      (default); ``False`` leaves both out, so every product goes through ``M(q)`` and
+    - `recursive`: give the system the chain's ``O(k)`` recursions as its `fast_paths`
+      (a `RobotDynamics`: the mass action ``M(q) v``, Featherstone Sec. 5.3, which the
+      plant and the laws differentiate instead of ``M``, the kinetic-energy gradients, the
+      parameter covector the adaptive laws take ``Delta^T ybar`` from and the model terms
+      of (30)) (default); ``False`` leaves them out, so every product goes through ``M(q)`` and
       autodiff (the generic path, the same numbers to rounding: for checks).
 
     **Returns:** a `RobotModel`: the `system`, the static `chain`, the payloads, forward
@@ -181,10 +180,14 @@ def load_robot(
         mass_matrix=mass,
         potential=energy,
         damping=damping,
-        mass_action=action if recursive else None,
-        mass_form_gradient=form_gradient if recursive else None,
-        inertia_covector=covector if recursive else None,
-        inertial_torque=model_torque if recursive else None,
+        fast_paths=RobotDynamics(
+            mass_action=action,
+            mass_form_gradient=form_gradient,
+            inertia_covector=covector,
+            inertial_torque=model_torque,
+        )
+        if recursive
+        else None,
         dof=chain.dof,
         uncertain=uncertain_pairs,
         constants=constants,

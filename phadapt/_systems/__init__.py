@@ -2,6 +2,7 @@
 the built-in models. Imports nothing else of phadapt's."""
 
 from ._affine import check_affine as check_affine
+from ._fast_paths import RobotDynamics as RobotDynamics
 from ._linalg import (
     matvec as matvec,
     positive_definite as positive_definite,

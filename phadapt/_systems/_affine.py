@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._misc import CALL_JAXPR_PARAM, BoundedCache, is_concrete, jit, one_shot_compiles
-from ._system import MechanicalSystem, sample_points
+from ._system import MechanicalSystem
+from ._validation import sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
 

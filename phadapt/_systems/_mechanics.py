@@ -29,15 +29,15 @@ def coriolis(
     **Returns:** the vector ``C(q, q') v``, shape ``(k,)``.
     """
     params = system.params(theta)
-    if system.mass_action is not None:  # O(k) products, no k x k matrix (MechanicalSystem)
+    if system.fast_paths.mass_action is not None:  # O(k) products, no k x k matrix
 
         def action(q_, w):
-            return system.mass_action(q_, w, params)
+            return system.fast_paths.mass_action(q_, w, params)
 
         _, rate_v = jax.jvp(lambda q_: action(q_, v), (q,), (qdot,))
         _, rate_qdot = jax.jvp(lambda q_: action(q_, qdot), (q,), (v,))
-        if system.mass_form_gradient is not None:
-            grad_cross = system.mass_form_gradient(q, qdot, v, params)
+        if system.fast_paths.mass_form_gradient is not None:
+            grad_cross = system.fast_paths.mass_form_gradient(q, qdot, v, params)
         else:
             grad_cross = jax.grad(lambda q_: qdot @ action(q_, v))(q)
         return 0.5 * (rate_v + rate_qdot - grad_cross)
@@ -70,8 +70,8 @@ def inverse_dynamics(system: MechanicalSystem, theta: ParamVector, q, qdot, qddo
     params = system.params(theta)
     inertial = (
         system.mass_matrix(q, params) @ qddot
-        if system.mass_action is None
-        else system.mass_action(q, qddot, params)
+        if system.fast_paths.mass_action is None
+        else system.fast_paths.mass_action(q, qddot, params)
     )
     return (
         inertial
@@ -84,7 +84,7 @@ def inverse_dynamics(system: MechanicalSystem, theta: ParamVector, q, qdot, qddo
 def inertia_covector_autodiff(
     system: MechanicalSystem, q: Vector, products, rates, gravity, params: Params
 ) -> Params:
-    """What `MechanicalSystem.inertia_covector` must return, by autodiff of the user's
+    """What `RobotDynamics.inertia_covector` must return, by autodiff of the user's
     ``M`` and ``V`` (the reference it is checked against): the gradient in `params` of
     ``sum x^T M(q) y + sum x^T M'[u] y + gravity^T rho(q)``."""
 
@@ -138,7 +138,7 @@ def parameter_covector(
     if not system.num_parameters:
         return jnp.zeros((0,), q.dtype)
     params = system.params(theta)
-    hook = system.inertia_covector
+    hook = system.fast_paths.inertia_covector
     if hook is None:
         covector = inertia_covector_autodiff(system, q, products, rates, gravity, params)
     else:

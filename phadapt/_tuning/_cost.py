@@ -449,7 +449,7 @@ def default_adjoint(system: MechanicalSystem, params: AbstractGainParameters):
     mode (``diffrax.RecursiveCheckpointAdjoint``, on batch-last lanes) otherwise: there
     the vmapped forward solve costs several lane solves."""
     count = flat_parameters(params)[0].shape[0]
-    if system.mass_action is not None and count <= 64:
+    if system.fast_paths.mass_action is not None and count <= 64:
         return diffrax.ForwardMode()
     return diffrax.RecursiveCheckpointAdjoint()
 

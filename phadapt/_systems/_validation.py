@@ -1,0 +1,242 @@
+"""The eager checks of a new `MechanicalSystem` (tier one of the errors: shapes, finiteness,
+symmetry and definiteness at sample points, and the written-out fast paths against central
+differences of the system's own ``M`` and ``V``), run once when it is built with concrete
+values. Each failure is a `ValueError` that says what to change."""
+
+import concurrent.futures
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._misc import in_one_shot, jit, one_shot_compiles
+from ._linalg import quadratic
+
+
+def sample_points(system, n: int = 6, seed: int = 0):
+    """`n` seeded configurations (the first at zero) and velocities where the checks look."""
+    rng = np.random.default_rng(seed)
+    k = system.dof
+    qs = rng.uniform(-np.pi, np.pi, size=(n, k))
+    qs[0] = 0.0
+    qdots = rng.normal(size=(n, k))
+    return jnp.asarray(qs), jnp.asarray(qdots)
+
+
+def _model_terms(system, qs, qdots) -> dict:
+    """``M``, ``D`` and ``V`` (and the mass action, where given) of the user's functions
+    at the sample points, for the nominal and the real parameters (leading axes: point,
+    then nominal/real), as NumPy arrays. One compiled program: called eagerly, every
+    operation of the user's functions would compile on its own."""
+    return jax.tree.map(np.asarray, _model_terms_jit(system, qs, qdots))
+
+
+@jit
+def _model_terms_jit(system, qs, qdots):
+    def at(q, qdot, theta):
+        params = system.params(theta)
+        terms = {
+            "mass": system.mass_matrix(q, params),
+            "damping": system.damping(q, qdot, params),
+            "potential": system.potential(q, params),
+        }
+        if system.fast_paths.mass_action is not None:
+            terms["action"] = system.fast_paths.mass_action(q, qdot, params)
+        return terms
+
+    thetas = jnp.stack([system.nominal, system.real])
+    per_point = jax.vmap(at, in_axes=(None, None, 0))
+    return jax.vmap(per_point, in_axes=(0, 0, None))(qs, qdots, thetas)
+
+
+def validate(system) -> None:
+    """Every eager check of `system` (a `MechanicalSystem` with concrete values); raises
+    `ValueError` on the first failure."""
+    k = system.dof
+    for label, theta in (("nominal", system.nominal), ("real", system.real)):
+        if not np.all(np.isfinite(np.asarray(theta))):
+            raise ValueError(f"The {label} parameter values contain NaN or inf: {theta}.")
+    for name, value in system.constants.items():
+        if not np.all(np.isfinite(np.asarray(value))):
+            raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
+    qs, qdots = sample_points(system)
+    with one_shot_compiles():  # checked once: compiled for one evaluation
+        terms = _model_terms(system, qs, qdots)
+    points = np.asarray(qs)
+    for name, key, shape, what in (
+        ("mass_matrix", "mass", (k, k), f"a ({k}, {k}) array"),
+        ("damping", "damping", (k, k), f"a ({k}, {k}) array"),
+        ("potential", "potential", (), "a scalar"),
+        ("mass_action(q, v, params)", "action", (k,), f"shape ({k},)"),
+    ):
+        if key not in terms:
+            continue
+        values = terms[key]
+        if values.shape[2:] != shape:
+            raise ValueError(
+                f"`{name}` must return {what} for dof={k}, got shape {values.shape[2:]}."
+            )
+        finite = np.isfinite(values.reshape(*values.shape[:2], -1)).all(axis=2)
+        if not finite.all():
+            i, j = np.argwhere(~finite)[0]
+            raise ValueError(
+                f"`{name}` returns NaN or inf at q={points[i].round(3)} with the "
+                f"{('nominal', 'real')[j]} parameters."
+            )
+    for i, (q, qdot) in enumerate(zip(points, np.asarray(qdots), strict=True)):
+        for j, label in enumerate(("nominal", "real")):
+            mass = terms["mass"][i, j]
+            scale = float(np.max(np.abs(mass))) + 1e-300
+            if float(np.max(np.abs(mass - mass.T))) > 1e-10 * scale:
+                raise ValueError(
+                    f"`mass_matrix` is not symmetric at q={q.round(3)} with the "
+                    f"{label} parameters."
+                )
+            smallest = float(np.linalg.eigvalsh(mass)[0])
+            if not smallest > 1e-12 * scale:
+                raise ValueError(
+                    f"`mass_matrix` is not positive definite at q={q.round(3)} "
+                    f"with the {label} parameters (smallest eigenvalue {smallest:.3g}). "
+                    "Check the parameter values and the formula."
+                )
+            damping = terms["damping"][i, j]
+            sym = 0.5 * (damping + damping.T)
+            dscale = float(np.max(np.abs(sym))) + 1.0
+            if float(np.linalg.eigvalsh(sym)[0]) < -1e-10 * dscale:
+                raise ValueError(
+                    f"`damping` is not positive semidefinite at q={q.round(3)} "
+                    f"with the {label} parameters: it would inject energy."
+                )
+            if "action" in terms:
+                action = terms["action"][i, j]
+                if float(np.max(np.abs(action - mass @ qdot))) > 1e-10 * scale * (
+                    1.0 + float(np.max(np.abs(qdot)))
+                ):
+                    raise ValueError(
+                        f"`mass_action(q, v, params)` must equal `mass_matrix(q, params) @ v` "
+                        f"(shape ({k},)); it differs at q={q.round(3)} with the "
+                        f"{label} parameters."
+                    )
+    checks = []
+    if system.fast_paths.mass_form_gradient is not None:
+        checks.append(_validate_form_gradient)
+    if system.fast_paths.inertia_covector is not None and system.num_parameters:
+        checks.append(_validate_covector)
+    if system.fast_paths.inertial_torque is not None:
+        checks.append(_validate_inertial_torque)
+    # Each check compiles its function (slow for a robot arm), and XLA
+    # compiles without the GIL: side by side on the cores. The first failure is raised.
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(checks))) as pool:
+        futures = [pool.submit(in_one_shot(check), system, qs[1], qdots) for check in checks]
+    for future in futures:
+        future.result()
+
+
+#: Central-difference step (relative to ``1 + |q|``) of the checks of the written-out
+#: derivatives: they use the system's own compiled ``M`` and ``V`` (a wrong formula is off
+#: by O(1); the differences are good to ~1e-9).
+_DIFFERENCE_STEP = 1e-5
+_DIFFERENCE_RTOL = 1e-6
+
+
+def _central_difference(fn, q, direction):
+    h = _DIFFERENCE_STEP * (1.0 + float(jnp.max(jnp.abs(q))))
+    return (fn(q + h * direction) - fn(q - h * direction)) / (2.0 * h)
+
+
+def _check_close(given, expected, label: str, q) -> None:
+    given, expected = np.asarray(given, float), np.asarray(expected, float)
+    scale = float(np.max(np.abs(expected))) + 1e-12
+    if given.shape != expected.shape or not (
+        float(np.max(np.abs(given - expected))) <= _DIFFERENCE_RTOL * scale
+    ):
+        raise ValueError(f"{label}; it differs at q={np.asarray(q).round(3)}.")
+
+
+def _validate_form_gradient(system, q, vectors) -> None:
+    """The system's `mass_form_gradient` against central differences of its own
+    `mass_matrix` at one configuration, for distinct and for equal vectors."""
+    params = system.params(system.real)
+    x, y = vectors[:2]
+    eye = np.eye(system.dof)
+    for a, b in ((x, y), (x, x)):
+
+        def form(q_, a=a, b=b):
+            return float(quadratic(a, system.mass_matrix(q_, params), b))
+
+        expected = [_central_difference(form, q, jnp.asarray(e)) for e in eye]
+        _check_close(
+            system.fast_paths.mass_form_gradient(q, a, b, params),
+            expected,
+            "`mass_form_gradient(q, x, y, params)` must equal d/dq (x^T M(q) y)",
+            q,
+        )
+
+
+def _validate_covector(system, q, vectors) -> None:
+    """The system's `inertia_covector` against its own `mass_matrix` and `potential` at
+    one configuration, every kind of term at once: the scalar is affine in each uncertain
+    parameter, so a unit step in it gives its gradient exactly, and the ``M'`` and
+    ``rho`` terms are central differences in ``q``."""
+    x, y, u, w, g = vectors[:5]
+
+    def scalar(theta):
+        params = system.params(theta)
+
+        def form(q_, a, b):
+            return float(quadratic(a, system.mass_matrix(q_, params), b))
+
+        def energy(q_):
+            return float(system.potential(q_, params))
+
+        return (
+            form(q, x, y)
+            + _central_difference(lambda r: form(r, w, y), q, u)
+            + _central_difference(energy, q, g)
+        )
+
+    theta = system.real
+    base = scalar(theta)
+    expected = [scalar(theta.at[j].add(1.0)) - base for j in range(system.num_parameters)]
+    params = system.params(theta)
+    given = system.fast_paths.inertia_covector(q, ((x, y),), ((w, u, y),), g, params)
+    _check_close(
+        [given[n] for n in system.parameter_names],
+        expected,
+        "`inertia_covector` must equal the gradient in params of "
+        "x^T M y + x^T M'[u] y + g^T rho (of `mass_matrix` and `potential`)",
+        q,
+    )
+
+
+def _validate_inertial_torque(system, q, vectors) -> None:
+    """The system's `inertial_torque` against its own `mass_matrix` and `potential` at one
+    configuration: ``M a`` exactly, ``M'[u] w``, ``d/dq (u^T M u)`` and ``rho`` by central
+    differences in ``q``."""
+    a, u, w = vectors[:3]
+    params = system.params(system.real)
+
+    def mass_at(q_):
+        return np.asarray(system.mass_matrix(q_, params), float)
+
+    def energy(q_):
+        return float(system.potential(q_, params))
+
+    eye = np.eye(system.dof)
+    kinetic_gradient = [
+        _central_difference(lambda r: float(u @ mass_at(r) @ u), q, jnp.asarray(e)) for e in eye
+    ]
+    rho = [_central_difference(energy, q, jnp.asarray(e)) for e in eye]
+    expected = (
+        mass_at(q) @ np.asarray(a)
+        + _central_difference(mass_at, q, u) @ np.asarray(w)
+        - 0.5 * np.asarray(kinetic_gradient)
+        + np.asarray(rho)
+    )
+    _check_close(
+        system.fast_paths.inertial_torque(q, a, u, w, params),
+        expected,
+        "`inertial_torque(q, a, u, w, params)` must equal M a + M'[u] w - 1/2 d/dq "
+        "(u^T M u) + rho (of `mass_matrix` and `potential`)",
+        q,
+    )
