@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import phadapt
-from phadapt._cases import parse_uncertain
 from phadapt._robots import ROBOTS, robot_path, robot_spec
 from phadapt._robots._urdf import load_urdf, parse_chain
 from phadapt.cli import main
+from phadapt.cli._systems import parse_uncertain
 
 
 def test_default_case_is_the_paper():
@@ -75,7 +75,10 @@ def test_missing_extra_names_the_install_command(monkeypatch):
 
 
 def test_panda_case_with_first_joints_and_uncertain():
-    c = phadapt.case("panda:2", payload_mass=2.0, uncertain="payload.m,payload.mcz,d1=0:0.5")
+    uncertain = {"payload.m": None, "payload.mcz": None, "d1": (0.0, 0.5)}
+    with pytest.raises(ValueError, match="`uncertain` must be a mapping"):
+        phadapt.case("panda:2", uncertain="payload.m,payload.mcz,d1=0:0.5")
+    c = phadapt.case("panda:2", payload_mass=2.0, uncertain=uncertain)
     assert c.system.dof == 2 and c.name == "panda:2"
     assert c.system.parameter_names == ("payload.m", "payload.mcz", "d1")
     np.testing.assert_allclose(c.system.nominal, [0.0, 0.0, 0.0])

@@ -17,6 +17,7 @@ from ._montecarlo import (
     monte_carlo as monte_carlo,
 )
 from ._samplers import (
+    PayloadSampler as PayloadSampler,
     RadialSampler as RadialSampler,
     Sample as Sample,
     Sampler as Sampler,

@@ -10,6 +10,8 @@ import numpy as np
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, Int, ParamVector, Vector
 from .._misc import is_concrete, is_integer
+from .._robots import parameter_names
+from .._robots._parameters import pack
 from .._systems import MechanicalSystem
 
 
@@ -231,3 +233,62 @@ def member_inputs(sampler, key, index, system, controller):
         jnp.where(finite, sample.theta, system.real),
     )
     return sample, safe, finite
+
+
+def _point_payload(mass, com):
+    """The 10 parameters of a point mass at `com` (JAX, traceable)."""
+    inertia = mass * (jnp.dot(com, com) * jnp.eye(3) - jnp.outer(com, com))
+    return pack(mass, mass * com, inertia)
+
+
+class PayloadSampler(eqx.Module):
+    """A Monte Carlo sampler (as `Sampler`) of members carrying a random point-mass
+    payload: mass ``U(mass_range)``, centre of mass uniform in the cube
+    ``|c_i| <= com_offset`` of the payload frame, the payload's 10 parameters set
+    accordingly and all other parameters at their real values; the initial error
+    ``qbar(0)_i ~ U(-q0_spread, q0_spread)`` about ``q_d(0)``, and ``p0 = 0``.
+
+    **Fields:**
+
+    - `mass_range`: ``(low, high)`` of the payload mass (kg); default ``(0.0, 3.0)``.
+    - `com_offset`: half-width of the centre-of-mass cube (m); default 0.1.
+    - `q0_spread`: half-width of the initial position error (rad or m); default 0.05.
+    - `payload`: the payload's name; its 10 parameters (``"<payload>.m"``, ...) must all
+      be uncertain. Default ``"payload"``.
+
+    **Raises:** `ValueError`, when called, if some of the payload's parameters are not
+    uncertain parameters of the system.
+    """
+
+    mass_low: Float[Array, ""]
+    mass_high: Float[Array, ""]
+    com_offset: Float[Array, ""]
+    q0_spread: Float[Array, ""]
+    payload: str = eqx.field(static=True)
+
+    def __init__(
+        self, mass_range=(0.0, 3.0), com_offset=0.1, q0_spread=0.05, payload="payload"
+    ):
+        dtype = jnp.result_type(float)
+        self.mass_low, self.mass_high = (jnp.asarray(v, dtype) for v in mass_range)
+        self.com_offset = jnp.asarray(com_offset, dtype)
+        self.q0_spread = jnp.asarray(q0_spread, dtype)
+        self.payload = payload
+
+    def __call__(self, key, index, system, controller) -> Sample:
+        del index
+        names = list(system.parameter_names)
+        wanted = parameter_names(self.payload)
+        missing = [n for n in wanted if n not in names]
+        if missing:
+            raise ValueError(f"PayloadSampler: {missing} are not uncertain parameters.")
+        km, kc, kq = jax.random.split(key, 3)
+        dtype = system.real.dtype
+        mass = jax.random.uniform(km, (), dtype, self.mass_low, self.mass_high)
+        com = self.com_offset * jax.random.uniform(kc, (3,), dtype, -1.0, 1.0)
+        theta = system.real.at[jnp.asarray([names.index(n) for n in wanted])].set(
+            _point_payload(mass, com)
+        )
+        qd = controller.trajectory.derivatives(0.0)[0]
+        q0 = qd + self.q0_spread * jax.random.uniform(kq, (system.dof,), dtype, -1.0, 1.0)
+        return Sample(q0=q0, p0=jnp.zeros(system.dof, dtype), theta=theta)

@@ -4,27 +4,22 @@ Names: the paper's ``planar_2r`` (the default everywhere), ``vertical_2r``, ``pe
 ``chain:K`` (`planar_chain`), the catalog arms ``panda``, ``ur5``, ``kinova``
 (`phadapt._robots._catalog`), or any URDF serial chain (``urdf=PATH``).
 
-For robots, ``uncertain`` is the compact text of ``--uncertain`` (`parse_uncertain`):
-comma-separated ``NAME`` or ``NAME=NOMINAL:REAL``; a NAME is a parameter
-(``payload.m``, ``panda_link7.izz``, ``d3``) or a whole body (``payload``,
-``panda_link7``: its 10 inertial parameters). A bare payload name is unknown with
-nominal 0 (no payload) and the stated payload as real value; any other bare name keeps
-its model value for both (a Monte Carlo spread then varies the real one).
+For robots, ``uncertain`` is ``{NAME: None | (nominal, real)}`` (what the command line
+reads from ``--uncertain``); a NAME is a parameter (``payload.m``, ``panda_link7.izz``,
+``d3``) or a whole body (``payload``, ``panda_link7``: its 10 inertial parameters). A bare
+(``None``) payload name is unknown with nominal 0 (no payload) and the stated payload as
+real value; any other bare name keeps its model value for both (a Monte Carlo spread then
+varies the real one).
 """
 
 import dataclasses
+from collections.abc import Mapping
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from .._batch import Sample
 from .._controllers import Gains, Sinusoid, paper_gains, paper_trajectory
-from .._custom_types import Array, Float
 from .._robots import ROBOTS, Payload, RobotModel, load_robot, parameter_names, robot_spec
 from .._robots._catalog import robot_path
-from .._robots._parameters import pack
 from .._robots._urdf import load_urdf, parse_chain
 from .._systems import MechanicalSystem, pendulum, planar_2r, planar_chain, vertical_2r
 
@@ -79,29 +74,6 @@ class Case:
     build_seconds: float = 0.0
 
 
-def parse_uncertain(text: str | None) -> dict:
-    """``"payload,d1=0:0.5"`` -> ``{"payload": None, "d1": (0.0, 0.5)}`` (module
-    docstring). **Raises** `ValueError` naming the bad item."""
-    out = {}
-    for item in (text or "").split(","):
-        item = item.strip()
-        if not item:
-            continue
-        name, sep, values = item.partition("=")
-        if not sep:
-            out[name] = None
-            continue
-        try:
-            nominal, real = (float(v) for v in values.split(":"))
-        except ValueError:
-            raise ValueError(
-                f"--uncertain item {item!r}: write NAME or NAME=NOMINAL:REAL "
-                "(e.g. payload.m=0:1.5)."
-            ) from None
-        out[name.strip()] = (nominal, real)
-    return out
-
-
 def _ka(name: str) -> float:
     if "." not in name:
         return _KA_FRICTION
@@ -110,7 +82,7 @@ def _ka(name: str) -> float:
 
 
 def _robot_uncertain(uncertain: dict | None, payload: Payload | None) -> dict:
-    """`load_robot`'s ``uncertain`` from `parse_uncertain`'s dict."""
+    """`load_robot`'s ``uncertain`` from `case`'s."""
     if uncertain is None:
         uncertain = {} if payload is None else {payload.name: None}
     pairs = {}
@@ -152,7 +124,7 @@ def case(
     *,
     urdf=None,
     payload_mass: float | None = None,
-    uncertain: dict | str | None = None,
+    uncertain: Mapping[str, tuple[float, float] | None] | None = None,
     joints: int | None = None,
 ) -> Case:
     """The system called `name` (a key of `SYSTEMS`), or the URDF chain at `urdf`, with
@@ -168,9 +140,8 @@ def case(
       named ``"urdf:<path>"``); its payload is a point mass 5 cm along the tip frame's z.
     - `payload_mass`: robots only: the payload's mass (kg), replacing the default (the
       catalog spec's payload; 1 kg for `urdf`).
-    - `uncertain`: robots only: the unknown parameters, as the text of ``--uncertain``
-      (comma-separated ``NAME`` or ``NAME=NOMINAL:REAL``, e.g. ``"payload.m,d1=0:0.5"``)
-      or that text parsed, ``{name: None | (nominal, real)}``. A NAME is a parameter
+    - `uncertain`: robots only: the unknown parameters, ``{name: None | (nominal,
+      real)}`` (e.g. ``{"payload.m": None, "d1": (0.0, 0.5)}``). A name is a parameter
       (``payload.m``, ``panda_link7.izz``, ``d3``) or a whole body (its 10 inertial
       parameters); a bare payload name is unknown with nominal 0 (no payload) and the
       stated payload as real value, any other bare name keeps its model value for both.
@@ -183,12 +154,15 @@ def case(
     and the `phadapt.robots.RobotModel`.
 
     **Raises:** `ValueError` for an unknown name (or one that is not a string), a
-    malformed ``chain:K``, ``panda:K`` or `uncertain` item, robot arguments given to a
+    malformed ``chain:K`` or ``panda:K``, an `uncertain` that is not a mapping, robot arguments given to a
     built-in model, or a robot with nothing uncertain; `ModuleNotFoundError` naming
     ``pip install "phadapt[robots]"`` when a robot needs the missing extra.
     """
-    if isinstance(uncertain, str):
-        uncertain = parse_uncertain(uncertain)
+    if uncertain is not None and not isinstance(uncertain, Mapping):
+        raise ValueError(
+            "`uncertain` must be a mapping {name: None | (nominal, real)}, e.g. "
+            f"{{'payload.m': None, 'd1': (0.0, 0.5)}}; got {type(uncertain).__name__}."
+        )
     if urdf is not None:
         return _urdf_case(urdf, payload_mass, uncertain)
     if not isinstance(name, str):
@@ -280,62 +254,3 @@ def _urdf_case(path, payload_mass, uncertain) -> Case:
         [100.0] * k,
         [20.0] * k,
     )
-
-
-def _point_payload(mass, com):
-    """The 10 parameters of a point mass at `com` (JAX, traceable)."""
-    inertia = mass * (jnp.dot(com, com) * jnp.eye(3) - jnp.outer(com, com))
-    return pack(mass, mass * com, inertia)
-
-
-class PayloadSampler(eqx.Module):
-    """A Monte Carlo sampler (as `Sampler`) of members carrying a random point-mass
-    payload: mass ``U(mass_range)``, centre of mass uniform in the cube
-    ``|c_i| <= com_offset`` of the payload frame, the payload's 10 parameters set
-    accordingly and all other parameters at their real values; the initial error
-    ``qbar(0)_i ~ U(-q0_spread, q0_spread)`` about ``q_d(0)``, and ``p0 = 0``.
-
-    **Fields:**
-
-    - `mass_range`: ``(low, high)`` of the payload mass (kg); default ``(0.0, 3.0)``.
-    - `com_offset`: half-width of the centre-of-mass cube (m); default 0.1.
-    - `q0_spread`: half-width of the initial position error (rad or m); default 0.05.
-    - `payload`: the payload's name; its 10 parameters (``"<payload>.m"``, ...) must all
-      be uncertain. Default ``"payload"``.
-
-    **Raises:** `ValueError`, when called, if some of the payload's parameters are not
-    uncertain parameters of the system.
-    """
-
-    mass_low: Float[Array, ""]
-    mass_high: Float[Array, ""]
-    com_offset: Float[Array, ""]
-    q0_spread: Float[Array, ""]
-    payload: str = eqx.field(static=True)
-
-    def __init__(
-        self, mass_range=(0.0, 3.0), com_offset=0.1, q0_spread=0.05, payload="payload"
-    ):
-        dtype = jnp.result_type(float)
-        self.mass_low, self.mass_high = (jnp.asarray(v, dtype) for v in mass_range)
-        self.com_offset = jnp.asarray(com_offset, dtype)
-        self.q0_spread = jnp.asarray(q0_spread, dtype)
-        self.payload = payload
-
-    def __call__(self, key, index, system, controller) -> Sample:
-        del index
-        names = list(system.parameter_names)
-        wanted = parameter_names(self.payload)
-        missing = [n for n in wanted if n not in names]
-        if missing:
-            raise ValueError(f"PayloadSampler: {missing} are not uncertain parameters.")
-        km, kc, kq = jax.random.split(key, 3)
-        dtype = system.real.dtype
-        mass = jax.random.uniform(km, (), dtype, self.mass_low, self.mass_high)
-        com = self.com_offset * jax.random.uniform(kc, (3,), dtype, -1.0, 1.0)
-        theta = system.real.at[jnp.asarray([names.index(n) for n in wanted])].set(
-            _point_payload(mass, com)
-        )
-        qd = controller.trajectory.derivatives(0.0)[0]
-        q0 = qd + self.q0_spread * jax.random.uniform(kq, (system.dof,), dtype, -1.0, 1.0)
-        return Sample(q0=q0, p0=jnp.zeros(system.dof, dtype), theta=theta)

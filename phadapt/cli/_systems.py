@@ -32,9 +32,32 @@ def case_from(args):
     """The `phadapt._cases.Case` of the arguments `add_system_arguments` added."""
     from .._cases import case
 
-    return case(
-        args.system, urdf=args.urdf, payload_mass=args.payload, uncertain=args.uncertain
-    )
+    uncertain = None if args.uncertain is None else parse_uncertain(args.uncertain)
+    return case(args.system, urdf=args.urdf, payload_mass=args.payload, uncertain=uncertain)
+
+
+def parse_uncertain(text: str | None) -> dict:
+    """The text of ``--uncertain`` as `phadapt.case`'s ``uncertain``:
+    ``"payload,d1=0:0.5"`` -> ``{"payload": None, "d1": (0.0, 0.5)}`` (comma-separated
+    ``NAME`` or ``NAME=NOMINAL:REAL``). **Raises** `ValueError` naming the bad item."""
+    out = {}
+    for item in (text or "").split(","):
+        item = item.strip()
+        if not item:
+            continue
+        name, sep, values = item.partition("=")
+        if not sep:
+            out[name] = None
+            continue
+        try:
+            nominal, real = (float(v) for v in values.split(":"))
+        except ValueError:
+            raise ValueError(
+                f"--uncertain item {item!r}: write NAME or NAME=NOMINAL:REAL "
+                "(e.g. payload.m=0:1.5)."
+            ) from None
+        out[name.strip()] = (nominal, real)
+    return out
 
 
 def add_parser(sub) -> None:

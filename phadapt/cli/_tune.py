@@ -52,7 +52,7 @@ def _cost(args, chosen, horizon):
 
     if chosen.robot is None:
         return TuningCost(horizon=horizon, max_steps=args.max_steps)
-    from .._cases import PayloadSampler
+    from .._batch import PayloadSampler
 
     payload_mass = _payload_mass(chosen)
     low, high = args.payload_range or tuple(f * payload_mass for f in PAYLOAD_RANGE)

@@ -16,7 +16,7 @@ parameter combinations a motion can identify.
 Parsing needs the ``[robots]`` extra (``pip install "phadapt[robots]"``).
 """
 
-from .._cases import PayloadSampler as PayloadSampler
+from .._batch import PayloadSampler as PayloadSampler
 from .._robots import (
     INERTIAL_NAMES as INERTIAL_NAMES,
     ROBOTS as ROBOTS,
