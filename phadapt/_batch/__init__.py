@@ -12,10 +12,10 @@ from ._compare import (
 )
 from ._metrics import Metrics as Metrics, settling_time as settling_time
 from ._montecarlo import (
-    MonteCarloResult as MonteCarloResult,
     check_memory as check_memory,
     monte_carlo as monte_carlo,
 )
+from ._result import MonteCarloResult as MonteCarloResult
 from ._samplers import (
     PayloadSampler as PayloadSampler,
     RadialSampler as RadialSampler,

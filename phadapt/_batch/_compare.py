@@ -32,7 +32,8 @@ from .._controllers import (
 from .._io import write_json, write_text
 from .._sim import Deployment, SolverOptions, Status
 from .._systems import MechanicalSystem, planar_2r
-from ._montecarlo import MonteCarloResult, monte_carlo
+from ._montecarlo import monte_carlo
+from ._result import MonteCarloResult
 
 #: Controller name -> class, in table order.
 CONTROLLERS = {

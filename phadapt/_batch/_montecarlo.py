@@ -9,7 +9,6 @@ requested indices.
 """
 
 import os
-import pathlib
 import time
 from collections.abc import Sequence
 
@@ -21,10 +20,8 @@ import numpy as np
 from .._controllers import AbstractController
 from .._misc import as_numbers, is_integer
 from .._sim import (
-    ClosedLoopSolution,
     Deployment,
     SolverOptions,
-    Status,
     check_closed_loop,
     check_deployment,
     check_key,
@@ -35,72 +32,14 @@ from .._systems import MechanicalSystem
 from ._checkpoint import ChunkStore, fingerprint
 from ._engine import chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics
+from ._result import MonteCarloResult
 from ._samplers import RadialSampler, Sampler, UniformSampler
-from ._summary import save_results, summarize
 
 #: Members x simulated seconds from which a run unrolls the solver's stages: unrolled, the
 #: paper's 2R loop runs ~13 % faster per member but compiles ~2 s longer (and loads from
 #: the compilation cache ~0.3 s longer), which ~8192 members over 40 s pay back
 #: (benchmarks/README.md, "Unrolled stages where they pay").
 UNROLL_MIN_MEMBER_SECONDS = 8192 * 40.0
-
-
-class MonteCarloResult(eqx.Module):
-    """Per-member results of `monte_carlo` (numpy arrays, leading axis: member index).
-
-    Each field of `metrics` is also an attribute of the result (``result.settling_time``
-    is ``result.metrics.settling_time``); `summary()` gives the statistics of
-    summary.json (`summarize`) and `save(out)` writes ``results.npz`` and
-    ``summary.json``.
-
-    **Fields:**
-
-    - `ts`: the save times of ``||qbar||``.
-    - `metrics`: a `Metrics` of numpy arrays.
-    - `trajectory_indices`, `trajectories`: the members whose full `ClosedLoopSolution`
-      was kept (leading axis: `trajectory_indices`), or None.
-    - `parameter_names`: the columns of the parameter arrays.
-    - `settle_tol`: the settling tolerance used [rad].
-    - `info`: configuration and timings.
-    """
-
-    ts: np.ndarray
-    metrics: Metrics
-    trajectory_indices: np.ndarray
-    trajectories: ClosedLoopSolution | None
-    parameter_names: tuple[str, ...] = eqx.field(static=True)
-    settle_tol: float = eqx.field(static=True)
-    info: dict = eqx.field(static=True)
-
-    def __getattr__(self, name):
-        # Only reached when normal lookup fails: forward the per-member metrics.
-        if name.startswith("__") or name == "metrics":
-            raise AttributeError(name)
-        if name in Metrics.__dataclass_fields__:
-            return getattr(self.metrics, name)
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-
-    @property
-    def n(self) -> int:
-        return int(self.status.shape[0])
-
-    @property
-    def succeeded(self) -> np.ndarray:
-        return self.status == Status.SUCCESS
-
-    @property
-    def failed_indices(self) -> np.ndarray:
-        return np.flatnonzero(~self.succeeded)
-
-    def summary(self, max_listed: int = 1000) -> dict:
-        """n, n_failed, the failed members (index, status, inputs), percentiles of each
-        metric over the successful members only, and `info` (timings, configuration)."""
-        return summarize(self, max_listed)
-
-    def save(self, out) -> pathlib.Path:
-        """Write ``results.npz`` (per-member arrays) and ``summary.json`` into the folder
-        `out` (`save_results`; `ValueError` if `out` is empty or a file)."""
-        return save_results(self, out)
 
 
 def check_inputs(system, controller, n, chunk, ts, settle_tol):

@@ -2,7 +2,6 @@
 
 import os
 import pathlib
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -11,9 +10,7 @@ from .._misc import is_integer
 from .._sim import Status
 from ._metrics import Metrics
 
-if TYPE_CHECKING:
-    from ._montecarlo import MonteCarloResult
-
+# `result` below is a `MonteCarloResult`; `_result` imports this module, not the reverse.
 
 #: Scalar metrics whose percentiles go into summary.json.
 SCALAR_METRICS = (
@@ -35,7 +32,7 @@ SCALAR_METRICS = (
 PERCENTILES = (5, 25, 50, 75, 95)
 
 
-def _scalar_metric(result: "MonteCarloResult", name: str) -> np.ndarray:
+def _scalar_metric(result, name: str) -> np.ndarray:
     if name == "parameter_error_final_norm":
         return np.linalg.norm(result.parameter_error_final, axis=1)
     if name == "saturation_fraction_max":
@@ -57,7 +54,7 @@ def _json_list(values) -> list:
     return [json_number(x) for x in np.asarray(values, float)]
 
 
-def _failed_members(result: "MonteCarloResult", max_listed: int) -> list[dict]:
+def _failed_members(result, max_listed: int) -> list[dict]:
     """Index, status and inputs of each failed member (a non-finite input as None)."""
     return [
         {
@@ -73,7 +70,7 @@ def _failed_members(result: "MonteCarloResult", max_listed: int) -> list[dict]:
     ]
 
 
-def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
+def summarize(result, max_listed: int = 1000) -> dict:
     """The content of summary.json: n, n_failed, the failed members (index, status, inputs),
     percentiles of each metric over the successful members only, and `info`.
 
@@ -122,7 +119,7 @@ def summarize(result: "MonteCarloResult", max_listed: int = 1000) -> dict:
 NPZ_FIELDS = tuple(name for name in Metrics.__dataclass_fields__ if name != "qbar_norm")
 
 
-def envelope(result: "MonteCarloResult", quantiles=(5, 50, 95)) -> np.ndarray:
+def envelope(result, quantiles=(5, 50, 95)) -> np.ndarray:
     """Percentiles of ``||qbar||(t)`` over the successful members.
 
     **Arguments:**
@@ -138,7 +135,7 @@ def envelope(result: "MonteCarloResult", quantiles=(5, 50, 95)) -> np.ndarray:
     return np.percentile(norms, quantiles, axis=0)
 
 
-def save_results(result: "MonteCarloResult", out) -> pathlib.Path:
+def save_results(result, out) -> pathlib.Path:
     """Write results.npz and summary.json into `out`; returns the folder.
 
     **Arguments:**

@@ -8,7 +8,8 @@ import numpy as np
 from .._controllers import AbstractController
 from .._io import json_number
 from .._systems import MechanicalSystem
-from ._montecarlo import MonteCarloResult, monte_carlo
+from ._montecarlo import monte_carlo
+from ._result import MonteCarloResult
 from ._samplers import RadialSampler
 
 
