@@ -11,13 +11,9 @@ from helpers import regressor_2r
 
 import phadapt
 from phadapt import compare, format_table
-from phadapt._analysis._excitation import (
-    desired_excitation,
-    excitation,
-    solution_excitation,
-    study_references,
-)
+from phadapt._analysis._excitation import desired_excitation, excitation, solution_excitation
 from phadapt.cli import main
+from phadapt.paper._excitation_study import study_references
 
 CONTROLLERS = ("slotine_li", "computed_torque")
 # The CLI test reuses these shapes, so its solves hit the fixture's compiled code.

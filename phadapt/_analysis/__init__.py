@@ -5,6 +5,5 @@ from ._excitation import (
     Excitation as Excitation,
     desired_excitation as desired_excitation,
     excitation as excitation,
-    excitation_study as excitation_study,
     solution_excitation as solution_excitation,
 )

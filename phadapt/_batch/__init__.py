@@ -1,5 +1,5 @@
 """Batch layer: samplers, the chunk engine (vmapped, sharded over devices), Monte Carlo
-results and statistics, the controller comparison and the Sec. V sweep. Imports the
+results and statistics and the controller comparison. Imports the
 systems, controllers and simulation layers."""
 
 from ._compare import (
@@ -30,9 +30,4 @@ from ._summary import (
     percentiles as percentiles,
     save_results as save_results,
     summarize as summarize,
-)
-from ._sweep import (
-    SweepResult as SweepResult,
-    initial_error_sweep as initial_error_sweep,
-    sec5_finding as sec5_finding,
 )

@@ -5,13 +5,7 @@ the Sec. V initial-error sweep and the excitation study of the 2R arm.
     summary = phadapt.paper.reproduce("results")
 """
 
-from .._analysis import excitation_study as excitation_study
-from .._batch import (
-    RadialSampler as RadialSampler,
-    SweepResult as SweepResult,
-    initial_error_sweep as initial_error_sweep,
-    sec5_finding as sec5_finding,
-)
+from .._batch import RadialSampler as RadialSampler
 from .._controllers import (
     PAPER_KA as PAPER_KA,
     PAPER_KD as PAPER_KD,
@@ -26,10 +20,16 @@ from ._before_the_robot import (
     format_initialization_table as format_initialization_table,
     initialization_study as initialization_study,
 )
+from ._excitation_study import excitation_study as excitation_study
 from ._reproduce import (
     format_summary as format_summary,
     reproduce as reproduce,
     summarize as summarize,
+)
+from ._sweep import (
+    SweepResult as SweepResult,
+    initial_error_sweep as initial_error_sweep,
+    sec5_finding as sec5_finding,
 )
 
 __all__ = [

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from .._batch import MonteCarloResult, SweepResult, envelope
+from .._batch import MonteCarloResult, envelope
 from ._figure import figure, plt
 
 
@@ -102,14 +102,14 @@ def plot_final_estimates(result: MonteCarloResult, nominal=None, max_points: int
     return fig
 
 
-def plot_sweep(sweeps: dict[str, SweepResult]):
+def plot_sweep(sweeps: dict):
     """Sec. V: settling time, ``int ||qbar||^2`` and ``||qbar(t1)||`` against
     ``||qbar(0)||`` (median and 5-95 % over the directions), one line per sweep.
     Members not settled by ``t1`` are drawn at ``t1``.
 
     **Arguments:**
 
-    - `sweeps`: ``{label: SweepResult}``.
+    - `sweeps`: ``{label: phadapt.paper.SweepResult}``.
 
     **Returns:** a matplotlib ``Figure`` (save it with `phadapt.plot.save`).
     """

@@ -5,12 +5,10 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._batch import MonteCarloResult, RadialSampler, monte_carlo
 from .._controllers import AbstractController
 from .._io import json_number
 from .._systems import MechanicalSystem
-from ._montecarlo import monte_carlo
-from ._result import MonteCarloResult
-from ._samplers import RadialSampler
 
 
 class SweepResult(eqx.Module):
