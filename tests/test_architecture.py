@@ -157,3 +157,35 @@ def test_importing_phadapt_does_not_import_matplotlib():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+#: Modules allowed over `MAX_MODULE_LINES` for now, each with why; split them and empty it.
+LONG_MODULES = {
+    "_sim/_lanes.py": "being split in house plan round two (the lanes of a batch)",
+    "_tuning/_cost.py": "being split in house plan round two (the training cost)",
+}
+MAX_MODULE_LINES = 500
+
+
+def _long_modules(root: pathlib.Path, limit: int) -> dict[str, int]:
+    lengths = {
+        str(p.relative_to(root)): len(p.read_text().splitlines()) for p in root.rglob("*.py")
+    }
+    return {path: n for path, n in lengths.items() if n > limit}
+
+
+def test_modules_stay_short():
+    """One concept per module: none over `MAX_MODULE_LINES` lines but the listed ones,
+    and the list names only modules that are still long."""
+    long = _long_modules(ROOT, MAX_MODULE_LINES)
+    assert set(long) <= set(LONG_MODULES), (
+        f"over {MAX_MODULE_LINES} lines: {sorted(set(long) - set(LONG_MODULES))}; split them"
+    )
+    stale = [path for path in LONG_MODULES if path not in long]
+    assert not stale, f"{stale} are short now (or gone): remove them from LONG_MODULES"
+
+
+def test_the_length_check_can_fail(tmp_path):
+    (tmp_path / "short.py").write_text("x = 1\n" * 3)
+    (tmp_path / "long.py").write_text("x = 1\n" * 4)
+    assert _long_modules(tmp_path, 3) == {"long.py": 4}

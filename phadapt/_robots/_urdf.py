@@ -5,12 +5,9 @@ Parser: `yourdfpy <https://github.com/clemense/yourdfpy>`_, loaded with
 Python (lxml), and hands back the URDF's own fields (joint origins, axes, types, limits,
 mimic tags, link inertials with their ``<origin>``), so the chain below is built from the
 file as written and can be checked independently against Pinocchio's parser (which merges
-fixed joints itself and would make the comparison partly circular). Measured on this
-machine (2 shared cores): ``import yourdfpy`` 0.5-1.5 s once (it imports trimesh), then
-loading the Panda URDF about 2 ms and `parse_chain` about 14 ms (mostly the constant
-10 x 10 frame maps); Pinocchio's ``buildModelFromUrdf`` takes 0.4 ms after its import.
-`load_robot` as a whole takes 1.5-2.3 s, nearly all of it compiling ``M`` and ``rho``
-for `MechanicalSystem`'s eager validation.
+fixed joints itself and would make the comparison partly circular). Parsing is cheap
+beside compiling the model for `MechanicalSystem`'s eager checks (measured in
+benchmarks/README.md; docs/robots.md describes the chain).
 
 The reduction, after Featherstone's fixed-joint merging (as in Pinocchio):
 
