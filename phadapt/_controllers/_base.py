@@ -162,27 +162,13 @@ class AbstractController(eqx.Module):
     ) -> tuple[Scalar, Scalar]:
         """``(H, dH/dt)``: the `lyapunov` value and its rate along the closed loop's flow,
         `rates` being ``(q', p', zhat')`` there (``q' = M(q)^{-1} p``, real parameters).
-        By default `lyapunov_and_rate_by_jvp`."""
-        return lyapunov_and_rate_by_jvp(self, system, t, q, p, zhat, rates)
-
-
-def lyapunov_and_rate_by_jvp(
-    controller: AbstractController,
-    system: MechanicalSystem,
-    t: ScalarLike,
-    q: Vector,
-    p: Vector,
-    zhat: ParamVector,
-    rates: tuple[Vector, Vector, ParamVector],
-) -> tuple[Scalar, Scalar]:
-    """The controller's `lyapunov` and its rate along the flow, by one JVP of `lyapunov` in
-    the direction ``(1, q', p', zhat')`` (`rates` being ``(q', p', zhat')``)."""
-    t = jnp.asarray(t, q.dtype)
-    return jax.jvp(
-        lambda t_, q_, p_, z_: controller.lyapunov(system, t_, q_, p_, z_),
-        (t, q, p, zhat),
-        (jnp.ones((), q.dtype), *rates),
-    )
+        By default one JVP of `lyapunov` in the direction ``(1, q', p', zhat')``."""
+        t = jnp.asarray(t, q.dtype)
+        return jax.jvp(
+            lambda t_, q_, p_, z_: self.lyapunov(system, t_, q_, p_, z_),
+            (t, q, p, zhat),
+            (jnp.ones((), q.dtype), *rates),
+        )
 
 
 def ph_lyapunov(
@@ -278,7 +264,7 @@ class AbstractNominalLaw(AbstractController):
     the rate eq. (38) would give; with a wrong model neither is a guarantee. Subclasses
     implement `control`. `lyapunov_and_rate` is the written-out rate of (36)
     (`ph_lyapunov_and_rate`); a law that defines its own `lyapunov` defines its
-    `lyapunov_and_rate` too (e.g. as `lyapunov_and_rate_by_jvp`).
+    `lyapunov_and_rate` too (e.g. as ``AbstractController.lyapunov_and_rate``, a JVP).
 
     **Arguments:**
 
