@@ -1,5 +1,5 @@
 """Batch layer: samplers, the chunk engine (vmapped, sharded over devices), Monte Carlo
-results and statistics, the controller comparison and the Sec. V sweep. Imports the
+results and statistics and the controller comparison. Imports the
 systems, controllers and simulation layers."""
 
 from ._compare import (
@@ -12,11 +12,12 @@ from ._compare import (
 )
 from ._metrics import Metrics as Metrics, settling_time as settling_time
 from ._montecarlo import (
-    MonteCarloResult as MonteCarloResult,
     check_memory as check_memory,
     monte_carlo as monte_carlo,
 )
+from ._result import MonteCarloResult as MonteCarloResult
 from ._samplers import (
+    PayloadSampler as PayloadSampler,
     RadialSampler as RadialSampler,
     Sample as Sample,
     Sampler as Sampler,
@@ -29,9 +30,4 @@ from ._summary import (
     percentiles as percentiles,
     save_results as save_results,
     summarize as summarize,
-)
-from ._sweep import (
-    SweepResult as SweepResult,
-    initial_error_sweep as initial_error_sweep,
-    sec5_finding as sec5_finding,
 )
