@@ -1,5 +1,6 @@
 """The closed loop against scipy, the energy balance (38), and the exact-model case."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -195,19 +196,47 @@ def test_observed_members_sets_the_times_per_group(members, group):
     np.testing.assert_array_equal(saved["y"], 2.0 * ys)
 
 
+class _ThreeTimesTheEnergy(phadapt.AbstractNominalLaw):
+    """A user's nominal law with its own H (three times (36)) and no written-out rate."""
+
+    trajectory: phadapt.AbstractTrajectory
+    gains: phadapt.Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+
+    def __init__(self, system, trajectory, gains):
+        from phadapt._controllers._base import controller_fields
+
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+
+    def control(self, system, t, q, y, zhat):
+        u = phadapt.tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
+        return u, zhat
+
+    def lyapunov(self, system, t, q, p, zhat):
+        return 3.0 * super().lyapunov(system, t, q, p, zhat)
+
+
 def test_written_out_lyapunov_rate_equals_its_jvp():
     """The PH laws' H (36) and its rate along the field, written out
     (`ph_lyapunov_and_rate`: ``1/2 ybar^T M ybar``, no ``M^{-1}``), equal a JVP of
     `lyapunov` in the direction ``(1, f(t, x))``, for the adaptive law, the nominal
     law (30) and computed torque (through the mass action on a robot chain, through
-    ``M(q)`` here), and the law's own H (Slotine-Li) keeps the JVP."""
+    ``M(q)`` here), and a law's own H (a user's law here) keeps the JVP."""
     from phadapt._sim import initial_state
     from phadapt._sim._closed_loop import lyapunov, observe, vector_field
 
     case = phadapt.case("planar_2r")
     system = case.system
     rng = np.random.default_rng(4)
-    for law in (phadapt.AdaptivePH, phadapt.NominalTracking, phadapt.ComputedTorque):
+    laws = (
+        phadapt.AdaptivePH,
+        phadapt.NominalTracking,
+        phadapt.ComputedTorque,
+        _ThreeTimesTheEnergy,
+    )
+    for law in laws:
         controller = law(system, case.trajectory, case.gains)
         x0 = initial_state(system, controller, case.trajectory(0.0) + 0.05, None, None)
 

@@ -262,9 +262,8 @@ class AbstractNominalLaw(AbstractController):
 
     Its `lyapunov` is the error energy (36) without the estimation term and `dissipation`
     the rate eq. (38) would give; with a wrong model neither is a guarantee. Subclasses
-    implement `control`. `lyapunov_and_rate` is the written-out rate of (36)
-    (`ph_lyapunov_and_rate`); a law that defines its own `lyapunov` defines its
-    `lyapunov_and_rate` too (e.g. as ``AbstractController.lyapunov_and_rate``, a JVP).
+    implement `control`; their `lyapunov_and_rate` is the JVP of `lyapunov` unless they
+    write the rate out (the built-in laws do, with `ph_lyapunov_and_rate`).
 
     **Arguments:**
 
@@ -294,9 +293,6 @@ class AbstractNominalLaw(AbstractController):
 
     def lyapunov(self, system, t, q, p, zhat):
         return ph_lyapunov(self, system, t, q, p, zhat)
-
-    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
-        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
     def dissipation(self, system, t, q, y):
         return ph_dissipation(self, system, t, q, y)

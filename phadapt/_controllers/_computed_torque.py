@@ -12,7 +12,7 @@ from typing import Literal
 import equinox as eqx
 
 from .._systems import MechanicalSystem, coriolis
-from ._base import AbstractNominalLaw, controller_fields
+from ._base import AbstractNominalLaw, controller_fields, ph_lyapunov_and_rate
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
 
@@ -78,6 +78,9 @@ class ComputedTorque(AbstractNominalLaw):
         )
         return u, zhat
 
+    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
+        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
+
 
 class PDPlusFeedforward(AbstractNominalLaw):
     """PD plus model feedforward (Paden-Panja) with the nominal model::
@@ -120,3 +123,6 @@ class PDPlusFeedforward(AbstractNominalLaw):
             - self.gains.kd @ (y - qd1)
         )
         return u, zhat
+
+    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
+        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)

@@ -190,6 +190,9 @@ class NominalTracking(AbstractNominalLaw):
         u = tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
         return u, zhat
 
+    def lyapunov_and_rate(self, system, t, q, p, zhat, rates):
+        return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
+
 
 class AdaptivePH(AbstractAdaptiveLaw):
     """The adaptive tracking law (33) with the adaptation law (34)::
