@@ -5,27 +5,29 @@ The top level holds what a user needs to model, simulate, batch, compare and tun
 figures are in `phadapt.plot`, the paper's studies in `phadapt.paper`, URDF robots in
 `phadapt.robots` and the command line in `phadapt.cli`.
 
-Importing phadapt turns on JAX's float64 (``jax_enable_x64``) for the whole process,
-because the certificates (the energy balance (38), the bound (45)) are read to ~1e-10.
-To opt out, set the environment variable ``PHADAPT_ENABLE_X64=0`` before the import (or
-call ``jax.config.update("jax_enable_x64", False)`` after it); `simulate` then warns that
-its certificates are only as good as float32.
+Importing phadapt configures the process once (float64, one XLA host device per core,
+no XLA:CPU Eigen pool) unless the user chose otherwise: phadapt/_config.py says what and
+how to opt out (``PHADAPT_ENABLE_X64=0``, ``PHADAPT_CPU_DEVICES``). The command line
+(`phadapt.cli`) is imported on first use.
 """
 
-import os as _os
+from ._config import configure_process as _configure_process
 
-import jax as _jax
+_configure_process()  # before anything else computes: XLA reads it at backend start
 
-# Simulation accuracy needs float64 (the energy balance (38) is checked to ~1e-10).
-if _os.environ.get("PHADAPT_ENABLE_X64", "1").strip().lower() not in ("0", "false", "no"):
-    _jax.config.update("jax_enable_x64", True)
+from . import paper as paper, plot as plot, robots as robots  # noqa: E402
+from ._devices import use_cpu_devices as use_cpu_devices  # noqa: E402
 
-from ._devices import configure_at_import as _configure_devices, use_cpu_devices  # noqa: E402
 
-# One XLA host device per core (batches split over them); see phadapt/_devices.py.
-_configure_devices()
+def __getattr__(name: str):
+    # `phadapt.cli` is imported on first use, so that `import phadapt` does not load it.
+    if name == "cli":
+        import importlib
 
-from . import cli as cli, paper as paper, plot as plot, robots as robots
+        return importlib.import_module(f"{__name__}.cli")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 from ._analysis import (
     Excitation as Excitation,
     desired_excitation as desired_excitation,

@@ -1,24 +1,12 @@
-"""One XLA host device per CPU core, so that batches use the whole machine by default.
-
-XLA:CPU runs one compiled program on one host device; `monte_carlo` splits each chunk over
-``jax.devices()``. JAX's default is a single CPU device, which leaves all cores but one
-idle, so phadapt asks for one device per core through JAX's own ``jax_num_cpu_devices``
-setting, which only takes effect before the backend starts. It is left alone where the
-user chose already: ``jax_num_cpu_devices`` set, ``--xla_force_host_platform_device_count``
-in ``XLA_FLAGS``, or ``PHADAPT_CPU_DEVICES`` in the environment (a number; ``0`` keeps
-JAX's default).
-
-For the same reason (XLA reads its flags when the backend starts) importing phadapt also
-turns off XLA:CPU's multithreaded Eigen pool unless ``XLA_FLAGS`` names it: that pool has
-been seen to stall for good on these batches (every thread idle; benchmarks/README.md),
-and the closed loops are elementwise code that does not use it. The command line, the
-Python API and the benchmarks therefore run with the same configuration.
-"""
+"""The XLA host devices phadapt splits batches over: one per core by default (set at
+import, phadapt/_config.py), changeable before the first computation."""
 
 import os
 import warnings
 
 import jax
+
+from ._compat import backend_started
 
 #: Environment variable that overrides the device count phadapt asks for.
 ENV_VAR = "PHADAPT_CPU_DEVICES"
@@ -30,12 +18,6 @@ def cpu_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
-
-
-def _backend_started() -> bool:
-    from jax._src import xla_bridge
-
-    return bool(getattr(xla_bridge, "_backends", None))
 
 
 def use_cpu_devices(count: int | None = None) -> int | None:
@@ -59,7 +41,7 @@ def use_cpu_devices(count: int | None = None) -> int | None:
         raise ValueError(f"The device count must be a positive integer, got {count!r}.")
     if count is None:
         count = cpu_cores()
-    if _backend_started():
+    if backend_started():
         current = jax.local_device_count("cpu") if jax.default_backend() == "cpu" else None
         if current is not None and current != count:
             warnings.warn(
@@ -71,32 +53,3 @@ def use_cpu_devices(count: int | None = None) -> int | None:
         return None
     jax.config.update("jax_num_cpu_devices", count)
     return count
-
-
-def avoid_xla_cpu_stalls() -> None:
-    """``--xla_cpu_multi_thread_eigen=false`` in ``XLA_FLAGS`` unless the user set it, and
-    only before the backend starts (see the module docstring)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags and not _backend_started():
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
-
-
-def configure_at_import() -> None:
-    """One device per core and no Eigen pool, unless the user chose otherwise (see the
-    module docstring)."""
-    avoid_xla_cpu_stalls()
-    wanted = os.environ.get(ENV_VAR)
-    if wanted is not None:
-        try:
-            count = int(wanted)
-        except ValueError:
-            raise ValueError(f"{ENV_VAR} must be an integer, got {wanted!r}.") from None
-        if count > 0:
-            use_cpu_devices(count)
-        return
-    if jax.config.jax_num_cpu_devices >= 0:
-        return
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    if not _backend_started():
-        use_cpu_devices()

@@ -169,6 +169,7 @@ def compare(
     chunk: int = 64,
     deployment: Deployment | None = None,
     adaptation: AbstractAdaptation | None = None,
+    batching=None,
 ) -> Comparison:
     """Run several controllers on one shared Monte Carlo set.
 
@@ -195,6 +196,7 @@ def compare(
       actuators and noise draws (``None``: the continuous loop).
     - `adaptation`: e.g. `Projection`: modifies the update of the adaptive laws (PH and
       Slotine-Li).
+    - `batching`: as in `monte_carlo` (default: `automatic_batching`'s choice).
 
     **Returns:** a `Comparison`.
 
@@ -222,6 +224,7 @@ def compare(
     built = {name: _build(name, system, trajectory, gains, adaptation) for name in controllers}
     batch = dict(seed=seed, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
     batch |= dict(options=options, chunk=chunk, progress=False, deployment=deployment)
+    batch |= dict(batching=batching)
     metrics, timings, first = {}, {}, None
     for name, controller in built.items():
         result = monte_carlo(system, controller, n, **batch)

@@ -6,7 +6,7 @@ sharded over a `Mesh` of `jax.devices()` with ``shard_map`` (across hosts after
 chunk is padded, so one shape compiles once.
 """
 
-import contextlib
+import functools
 import threading
 
 import equinox as eqx
@@ -15,34 +15,79 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._misc import host_checked_jit, in_one_shot, jit, thread_setting
+from .._compile import host_checked_jit, jit
 from .._sim import (
     NOISE_STREAM,
     NotLaneable,
     SolverOptions,
     initial_state,
-    observed_members,
-    own_steps_apply,
     solve_batch,
     solve_deployed,
     solve_own_steps,
-    unrolled_stages,
 )
+from ._batching import AbstractBatching, OwnSteps, SharedStep
 from ._metrics import Metrics, member_metrics
-from ._samplers import Sample, member_inputs
+from ._samplers import Sample, Sampler, member_inputs
 
 _AXIS = "batch"
 
 
+class MemberProblem(eqx.Module):
+    """What every member of a batch shares: the closed loop, how members are drawn, the
+    save times, the solver options, the settling tolerance and the deployment."""
+
+    system: object
+    controller: object
+    sampler: Sampler | None
+    key: object
+    ts: object
+    options: SolverOptions
+    settle_tol: object
+    deployment: object
+
+    def draws_only(self) -> "MemberProblem":
+        """The parts the draws read (system, controller, sampler, key): another solver
+        option or deployment does not recompile them."""
+        return MemberProblem(
+            self.system, self.controller, self.sampler, self.key, None, None, None, None
+        )
+
+    def without_draws(self) -> "MemberProblem":
+        """The problem with the sampler and key left out (the chunk takes their draws
+        instead): another sampler then reuses the compiled chunk."""
+        return eqx.tree_at(
+            lambda p: (p.sampler, p.key), self, (None, None), is_leaf=lambda x: x is None
+        )
+
+
 def member_solution(
-    system, controller, sample: Sample, ts, options: SolverOptions, deployment=None, key=None
+    system,
+    controller,
+    sample: Sample,
+    ts,
+    options: SolverOptions,
+    deployment=None,
+    key=None,
+    *,
+    unroll_stages: bool = True,
+    observed_members: int = 1,
 ):
     """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes,
-    under `deployment` (`key`: the member's sensor and disturbance noise)."""
+    under `deployment` (`key`: the member's sensor and disturbance noise);
+    `unroll_stages` and `observed_members` as in `solve_on_lanes`."""
     plant = system.with_real(sample.theta)
     x0 = initial_state(plant, controller, sample.q0, sample.p0)
     return solve_deployed(
-        plant, controller, x0, ts, options=options, deployment=deployment, key=key, lanes=True
+        plant,
+        controller,
+        x0,
+        ts,
+        options=options,
+        deployment=deployment,
+        key=key,
+        lanes=True,
+        unroll_stages=unroll_stages,
+        observed_members=observed_members,
     )
 
 
@@ -52,42 +97,62 @@ def member_noise_key(key, index):
     return jax.random.fold_in(jax.random.fold_in(key, index), NOISE_STREAM)
 
 
-def _member(system, controller, drawn, ts, options, tol, deployment, full):
-    sample, safe, finite, noise = drawn
-    sol = member_solution(system, controller, safe, ts, options, deployment, noise)
-    metrics = member_metrics(sol, sample, safe, finite, tol)
-    return (metrics, sol) if full else metrics
+def _vmapped_members(problem: MemberProblem, drawn, full, unroll_stages: bool):
+    """The members of `drawn`, each its own solve, vmapped."""
+    members = jax.tree.leaves(drawn)[0].shape[0]
+
+    def one(drawn_):
+        sample, safe, finite, noise = drawn_
+        sol = member_solution(
+            problem.system,
+            problem.controller,
+            safe,
+            problem.ts,
+            problem.options,
+            problem.deployment,
+            noise,
+            unroll_stages=unroll_stages,
+            observed_members=members,
+        )
+        metrics = member_metrics(sol, sample, safe, finite, problem.settle_tol)
+        return (metrics, sol) if full else metrics
+
+    return jax.vmap(one)(drawn)
 
 
-def _batch_last_members(
-    system, controller, drawn, ts, options, tol, deployment, full, solve=solve_batch
-):
+def _batch_last_members(problem: MemberProblem, drawn, full, solve):
     """The members of `drawn` in one batch-last solve: `solve_batch` (one shared step)
     or `solve_own_steps` (each member's own steps)."""
-    del deployment
+    system, controller = problem.system, problem.controller
     sample, safe, finite, _ = drawn
 
     def x0(s):
         return initial_state(system.with_real(s.theta), controller, s.q0, s.p0)
 
     x0s = jax.vmap(x0)(safe)
-    sols = solve(system, controller, x0s, ts, safe.theta, options=options)
+    sols = solve(system, controller, x0s, problem.ts, safe.theta, options=problem.options)
     metrics = jax.vmap(member_metrics, in_axes=(0, 0, 0, 0, None))(
-        sols, sample, safe, finite, tol
+        sols, sample, safe, finite, problem.settle_tol
     )
     return (metrics, sols) if full else metrics
 
 
 def _draws(dynamic, static, indices, mesh):
     """Each member's `member_inputs` and noise key (`member_noise_key`), the batch axis
-    split over `mesh`; `dynamic` and `static` hold the system, controller, sampler and
-    key alone (`_draw_args`), so the solver options or a deployment do not recompile it.
+    split over `mesh`; `dynamic` and `static` hold the `MemberProblem.draws_only`, so the
+    solver options or a deployment do not recompile it.
 
-    A program of its own, compiled without LLVM's optimisation (`one_shot_compiles`):
-    inside the chunk, XLA compiled the random-bit generator with the solve at full
-    optimisation, a sizeable part of the chunk's compile, for draws that cost a few
-    microseconds per member either way. The values are the sampler's, to rounding."""
-    system, controller, sampler, key = eqx.combine(dynamic, static)
+    A program of its own, compiled for one evaluation (LLVM unoptimised): inside the
+    chunk, XLA compiled the random-bit generator with the solve at full optimisation, a
+    sizeable part of the chunk's compile, for draws that cost a few microseconds per
+    member either way. The values are the sampler's, to rounding."""
+    problem = eqx.combine(dynamic, static)
+    system, controller, sampler, key = (
+        problem.system,
+        problem.controller,
+        problem.sampler,
+        problem.key,
+    )
 
     def local(indices_):
         def one(i):
@@ -101,39 +166,34 @@ def _draws(dynamic, static, indices, mesh):
     )(indices)
 
 
-def _draw_args(args):
-    """What `_draws` reads of the batch's arguments: system, controller, sampler, key."""
-    return args[:4]
+def _members(problem: MemberProblem, drawn, full, batching: AbstractBatching):
+    """The members `drawn` solved as `batching` says."""
+    if isinstance(batching, SharedStep):
+        return _batch_last_members(problem, drawn, full, solve_batch)
+    vmapped = batching
+    if isinstance(batching, OwnSteps):
+        if problem.deployment is None:
+            own_steps = functools.partial(
+                solve_own_steps, members_per_loop=batching.members_per_loop
+            )
+            try:
+                return _batch_last_members(problem, drawn, full, own_steps)
+            except NotLaneable:
+                pass  # a right-hand side that needs vmap: `otherwise`
+        vmapped = batching.otherwise
+    # Unrolled stages pay in a vmapped solve that runs long, not in one compiled to run
+    # once, where compiling them is most of the cost.
+    unroll = vmapped.unroll_stages and not batching.compile_once
+    return _vmapped_members(problem, drawn, full, unroll)
 
 
-def _without_draws(args):
-    """The batch's arguments with the sampler and key left out (the chunk takes their
-    draws instead): another sampler then reuses the compiled chunk."""
-    return (*args[:2], None, None, *args[4:])
-
-
-def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=True):
-    """Solve the members `drawn` by `_draws`, the batch axis split over `mesh` by
-    shard_map: with each member's own steps on lanes (`solve_own_steps`) where it
-    applies, else `_member` vmapped (`unroll`: its solver's stages, `unrolled_stages`),
-    or as one shared-step solve. The sampler and key in `dynamic` and `static` are None
-    (`_without_draws`)."""
+def _chunk(dynamic, static, drawn, mesh, full, batching: AbstractBatching):
+    """Solve the members `drawn` by `_draws` as `batching` says, the batch axis split
+    over `mesh` by shard_map. `dynamic` and `static` hold the
+    `MemberProblem.without_draws`."""
 
     def local(dynamic_, drawn_):
-        system, controller, _, _, *rest = eqx.combine(dynamic_, static)
-        if batching == "shared-step":
-            return _batch_last_members(system, controller, drawn_, *rest, full)
-        ts, options, _, deployment = rest
-        if deployment is None and own_steps_apply(options):
-            try:
-                return _batch_last_members(
-                    system, controller, drawn_, *rest, full, solve=solve_own_steps
-                )
-            except NotLaneable:
-                pass  # a right-hand side that needs vmap: the vmapped solve below
-        members = jax.tree.leaves(drawn_)[0].shape[0]
-        with unrolled_stages(unroll), observed_members(members):
-            return jax.vmap(lambda d: _member(system, controller, d, *rest, full))(drawn_)
+        return _members(eqx.combine(dynamic_, static), drawn_, full, batching)
 
     sharded = jax.shard_map(
         local,
@@ -142,25 +202,27 @@ def _chunk(dynamic, static, drawn, mesh, full, batching="per-member", unroll=Tru
         out_specs=PartitionSpec(_AXIS),
         check_vma=False,
     )
-    out = sharded(dynamic, drawn)
-    traced = getattr(_thread_state, "traced", None)
-    if traced is not None:  # this runs while tracing: the lowering comes next
-        _thread_state.lowering = traced
-    return out
+    return sharded(dynamic, drawn)
 
 
 #: The event JAX records in the thread that lowered a program to MLIR, once it has.
 LOWERED_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 
 
+#: Thread id -> the event `run_chunks` sets once that thread has lowered its chunk.
+_awaiting_lowering: dict[int, threading.Event] = {}
+_awaiting_lock = threading.Lock()
+
+
 def _on_duration(event: str, duration: float, **kwargs) -> None:
-    """Sets this thread's pending `signal_traced` event once its chunk is lowered: the
-    lowering, like the trace, holds the GIL; XLA's compile after it does not."""
+    """Sets the `traced` event of the `run_chunks` in this thread once its chunk is
+    lowered: the lowering, like the trace, holds the GIL; XLA's compile after it does
+    not."""
     if event != LOWERED_EVENT:
         return
-    pending = getattr(_thread_state, "lowering", None)
+    with _awaiting_lock:
+        pending = _awaiting_lowering.pop(threading.get_ident(), None)
     if pending is not None:
-        _thread_state.lowering = None
         pending.set()
 
 
@@ -170,7 +232,7 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 # One compiled entry point per chunk shape; trace counting lets the tests prove it.
 _traced_chunk = eqx.debug.assert_max_traces(_chunk, max_traces=None)
 _chunk_jit = host_checked_jit(_traced_chunk)
-_draws_jit = in_one_shot(jit(_draws))
+_draws_jit = jit(_draws, one_shot=True)
 
 
 def mesh_of(devices) -> Mesh:
@@ -206,62 +268,42 @@ def _host_part(out, count: int):
 
 
 class Stopped(Exception):
-    """A batch run in a thread was asked to stop (`stop_when`) between two chunks."""
-
-
-_thread_state = threading.local()
-
-
-def stop_when(event: threading.Event):
-    """Within this context, this thread's `run_chunks` raise `Stopped` before dispatching
-    a chunk once `event` is set (the chunk in flight finishes, its checkpoint is written)."""
-    return thread_setting(_thread_state, "stop", event)
-
-
-@contextlib.contextmanager
-def signal_traced(event: threading.Event):
-    """Within this context, `event` is set as soon as this thread has traced and lowered
-    a chunk, and in any case when the context ends (tracing and lowering hold the GIL:
-    another thread that waits for `event` does not slow them down, and its own trace
-    overlaps this chunk's XLA compile instead)."""
-    try:
-        with thread_setting(_thread_state, "traced", event):
-            yield
-    finally:
-        _thread_state.lowering = None
-        event.set()
-
-
-def _raise_if_stopped() -> None:
-    event = getattr(_thread_state, "stop", None)
-    if event is not None and event.is_set():
-        raise Stopped("stopped between chunks")
+    """A batch run was asked to stop (`run_chunks`'s `stop`) between two chunks."""
 
 
 def run_chunks(
-    dynamic,
-    static,
+    problem: MemberProblem,
     indices,
-    chunk,
+    *,
+    chunk: int,
     mesh,
-    full,
-    progress,
-    batching="per-member",
+    batching: AbstractBatching,
+    full: bool = False,
+    progress: bool = False,
     saved=None,
     on_chunk=None,
-    unroll=True,
+    stop: threading.Event | None = None,
+    traced: threading.Event | None = None,
 ):
-    """Solve `indices` chunk by chunk. The next chunk is dispatched before the previous
-    one is copied to the host, so host work overlaps the solve. `saved` maps a chunk's
-    first position to its output from an earlier run (not solved again); `on_chunk(start,
-    output)` is called with each newly solved chunk as soon as it is on the host;
-    `unroll` as in `_chunk`."""
+    """Solve the members `indices` of `problem`, `chunk` at a time, as `batching` says;
+    per-member metrics, and with `full` their solutions too.
+
+    The next chunk is dispatched before the previous one is copied to the host, so host
+    work overlaps the solve. `saved` maps a chunk's first position to its output from an
+    earlier run (not solved again); `on_chunk(start, output)` is called with each newly
+    solved chunk as soon as it is on the host. `stop`: once set, `Stopped` is raised
+    before the next chunk is dispatched (the chunk in flight finishes, its checkpoint is
+    written). `traced`: set as soon as the first chunk has been traced and lowered, and in
+    any case when this returns (tracing and lowering hold the GIL: another thread that
+    waits for it does not slow them down, and its own trace overlaps this XLA compile).
+    """
     from tqdm.auto import tqdm
 
     saved = {} if saved is None else saved
     pending, assembled = None, {}
-    draw_args = _draw_args(dynamic), _draw_args(static)
-    solve_args = _without_draws(dynamic), _without_draws(static)
+    draw_args = eqx.partition(problem.draws_only(), eqx.is_array)
+    solve_args = eqx.partition(problem.without_draws(), eqx.is_array)
+    chunk_jit = _chunk_jit.one_shot if batching.compile_once else _chunk_jit
 
     def store(start, part):
         # Into one preallocated array per output (filled chunk by chunk), not a list of
@@ -285,26 +327,45 @@ def run_chunks(
             bar.set_postfix_str("", refresh=False)
         bar.update(count)
 
-    with tqdm(total=len(indices), disable=not progress, unit="traj", desc="monte carlo") as bar:
-        for start in range(0, len(indices), chunk):
-            _raise_if_stopped()
-            part = indices[start : start + chunk]
-            if start in saved:
-                store(start, saved[start])
-                bar.update(len(part))
-                continue
-            batch = _global_indices(_padded(part, chunk), mesh)
-            if pending is None:
-                # The first call traces and compiles (seconds to minutes, for a robot arm):
-                # say so rather than sit at 0 %.
-                bar.set_postfix_str("tracing and compiling")
-            drawn = _draws_jit(*draw_args, batch, mesh)
-            out = _chunk_jit(*solve_args, drawn, mesh, full, batching, unroll)
+    def solve(drawn):
+        if traced is None or traced.is_set():
+            return chunk_jit(*solve_args, drawn, mesh, full, batching)
+        with _awaiting_lock:
+            _awaiting_lowering[threading.get_ident()] = traced
+        try:
+            return chunk_jit(*solve_args, drawn, mesh, full, batching)
+        finally:
+            with _awaiting_lock:
+                _awaiting_lowering.pop(threading.get_ident(), None)
+            traced.set()
+
+    try:
+        with tqdm(
+            total=len(indices), disable=not progress, unit="traj", desc="monte carlo"
+        ) as bar:
+            for start in range(0, len(indices), chunk):
+                if stop is not None and stop.is_set():
+                    raise Stopped("stopped between chunks")
+                part = indices[start : start + chunk]
+                if start in saved:
+                    store(start, saved[start])
+                    bar.update(len(part))
+                    continue
+                batch = _global_indices(_padded(part, chunk), mesh)
+                if pending is None:
+                    # The first call traces and compiles (seconds to minutes, for a robot
+                    # arm): say so rather than sit at 0 %.
+                    bar.set_postfix_str("tracing and compiling")
+                drawn = _draws_jit(*draw_args, batch, mesh)
+                out = solve(drawn)
+                if pending is not None:
+                    finish(*pending)
+                pending = (start, out, len(part))
             if pending is not None:
                 finish(*pending)
-            pending = (start, out, len(part))
-        if pending is not None:
-            finish(*pending)
+    finally:
+        if traced is not None:
+            traced.set()
     return assembled["out"]
 
 

@@ -10,6 +10,7 @@ requested indices.
 
 import os
 import pathlib
+import threading
 import time
 from collections.abc import Sequence
 
@@ -18,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_integer
 from .._controllers import AbstractController
-from .._misc import as_numbers, is_integer
 from .._sim import (
     ClosedLoopSolution,
     Deployment,
@@ -29,20 +30,24 @@ from .._sim import (
     check_deployment,
     check_key,
     check_save_grid,
+    own_steps_apply,
     solver_options,
 )
 from .._systems import MechanicalSystem
+from ._batching import (
+    BATCHING_NAMES,
+    AbstractBatching,
+    OwnSteps,
+    SharedStep,
+    automatic_batching,
+    batching_name,
+    with_rolled_stages,
+)
 from ._checkpoint import ChunkStore, fingerprint
-from ._engine import chunk_size, mesh_of, run_chunks
+from ._engine import MemberProblem, chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics
 from ._samplers import RadialSampler, Sampler, UniformSampler
 from ._summary import save_results, summarize
-
-#: Members x simulated seconds from which a run unrolls the solver's stages: unrolled, the
-#: paper's 2R loop runs ~13 % faster per member but compiles ~2 s longer (and loads from
-#: the compilation cache ~0.3 s longer), which ~8192 members over 40 s pay back
-#: (benchmarks/README.md, "Unrolled stages where they pay").
-UNROLL_MIN_MEMBER_SECONDS = 8192 * 40.0
 
 
 class MonteCarloResult(eqx.Module):
@@ -180,89 +185,131 @@ def monte_carlo(
     trajectories: Sequence[int] = (),
     devices=None,
     progress: bool = True,
-    batching: str = "per-member",
+    batching: AbstractBatching | str | None = None,
     checkpoint_dir=None,
     deployment: Deployment | None = None,
+    stop: threading.Event | None = None,
+    traced: threading.Event | None = None,
 ) -> MonteCarloResult:
-    """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states.
+    """Solve the closed loop of `controller` on `n` randomly drawn plants and initial states
+    (see docs/monte_carlo.md for the batching, chunks, devices and determinism).
 
     **Main arguments:**
 
     - `system`: any `MechanicalSystem`; its nominal values are what the controller knows,
       each member's plant is ``system.with_real(theta)`` with ``theta`` from the sampler.
     - `controller`: any `AbstractController` (e.g. `AdaptivePH`, `NominalTracking`).
-    - `n`: the number of members. Member ``i`` is drawn from
-      ``jax.random.fold_in(key, i)``, so the draws do not depend on `chunk` or `devices`
-      (the numbers only to rounding, see Determinism below).
+    - `n`: the number of members; member ``i`` is drawn from
+      ``jax.random.fold_in(key, i)``, whatever `chunk` and `devices`.
     - `seed` or `key`: the randomness (`key`, a ``jax.random.key``, wins if given).
-    - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``, a
-      traceable function for one member; default ``UniformSampler()`` (qbar(0) within
-      +-0.5 rad, p0 = 0, real parameters within +-20 % of ``system.real``).
+    - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``;
+      default ``UniformSampler()``.
 
     **Other arguments:**
 
     - `t1`, `num_save` or `ts`: the horizon from 0 and the grid on which ``||qbar||`` is
-      saved for `qbar_max`, `settling_time` and envelopes (integrals are exact, in-ODE).
+      saved (integrals are exact, in-ODE).
     - `settle_tol`: the settling tolerance on ``||qbar||`` [rad].
-    - `options`: a `SolverOptions`; default ``solver_options("batch")`` (Tsit5 + PID, rtol
-      1e-6, atol 1e-8, dt0 0.01, 16384 steps; ``solver_options(fixed_step=h)`` for
-      constant steps).
-    - `chunk`: members per compiled call (rounded up to a multiple of the device count;
-      the last chunk is padded, so one shape compiles once). Memory grows with
-      ``chunk * len(ts)``; under vmap every member of a chunk steps until the slowest
-      one finishes, so very large chunks waste work.
+    - `options`: a `SolverOptions`; default ``solver_options("batch")``.
+    - `chunk`: members per compiled call (rounded up to a multiple of the device count).
     - `trajectories`: member indices whose full `ClosedLoopSolution` is kept.
-    - `devices`: devices to split each chunk over (default: all, ``jax.devices()``;
-      across hosts after ``jax.distributed.initialize()``).
+    - `devices`: devices to split each chunk over (default ``jax.devices()``).
     - `progress`: show a tqdm bar over chunks.
-    - `batching`: ``"per-member"`` (default): each member its own adaptive solve. Where
-      the closed loop's right-hand side runs on lanes and the options allow
-      (`phadapt._sim.own_steps_apply`: an explicit Runge-Kutta solver, a PID controller,
-      a given `dt0`; the defaults do), the members of a device's share take their own
-      steps together in batch-last loops of up to 256 members (`solve_own_steps`): the
-      steps and numbers of the vmapped solve to rounding, faster; otherwise the solve
-      is vmapped.
-      ``"shared-step"``: each device's share of a chunk as ONE solve with a batch-last
-      state and the step set by the worst finite member's error
-      (`phadapt.solve_batch`, the right-hand side unrolled on batch-last lanes; faster on
-      CPU, see benchmarks/README.md; no member less accurate). A member whose state
-      becomes non-finite is flagged on its own, but the members of a shard share the step
-      count: one very stiff member slows its shard, and reaching `max_steps` fails the
-      whole shard. `num_steps` is the shared count; kept `trajectories` come from their
-      own solve (equal within tolerance). Where per-member solves are vmapped, a run
-      of at least 8192 members x 40 s (counted as members x simulated seconds) unrolls
-      the solver's stages, which runs faster and compiles longer; smaller runs keep
-      diffrax's stage loop (the results differ by rounding).
-    - `deployment`: a `Deployment` (sampled-data control, sensors, actuators, trajectory
-      initialization from each member's initial state); ``None``: the continuous loop.
-      Member ``i``'s noise comes from ``fold_in(fold_in(key, i), NOISE_STREAM)``, so it
-      too is independent of `chunk` and `devices`. Needs ``batching="per-member"``.
+    - `batching`: an `OwnSteps`, `Vmapped` or `SharedStep`; ``None`` (default) or
+      ``"per-member"``: `automatic_batching`'s choice; ``"shared-step"``: `SharedStep()`.
+    - `checkpoint_dir`: a folder where each chunk is saved as it finishes; a later call
+      with the same folder and configuration solves only the missing chunks.
+    - `deployment`: a `Deployment` (sampled-data control, sensors, actuators); ``None``:
+      the continuous loop. Not with `SharedStep`.
+    - `stop`, `traced`: ``threading.Event`` objects for runs in threads: once `stop` is
+      set, `Stopped` is raised between two chunks; `traced` is set once the first chunk
+      is traced and lowered (another thread's trace can then overlap its compile).
 
-    - `checkpoint_dir`: a folder where each completed chunk is saved as it finishes
-      (`phadapt._batch._checkpoint`); a later call with the same folder and the same
-      configuration solves only the missing chunks and returns a result bitwise equal
-      to an uninterrupted run (another configuration raises `ValueError`).
+    **Returns:** a `MonteCarloResult`; failed members (``status != 0``) are kept with
+    their status and left out of its statistics.
 
-    **Determinism.** Member ``i`` always gets the same draw. With the same chunk size
-    and device count (the same per-device batch) results are bitwise equal from run to
-    run and across resumes; another per-device batch size can let XLA vectorise the
-    lanes differently, which moves results by rounding only (relative differences up to
-    ~1e-11 in the statistics; the tests check 1e-9).
-
-    **Returns:** a `MonteCarloResult`. Failed members (``status != 0``: max steps reached,
-    solver failure, non-finite input or state) are kept with their status and excluded
-    from `MonteCarloResult.summary` statistics, which counts and lists them.
-
-    **Raises:** `ValueError` for a `system` or `controller` of the wrong type or a
-    controller built for a system of other sizes, a non-positive `n` or `chunk`, a
-    non-positive `t1`, `num_save` not an integer >= 2, save times that do not start at 0
-    and increase, a non-positive `settle_tol`, an unknown `batching`, `options` that are
-    not a `SolverOptions`, a `sampler` that is not callable (or a `RadialSampler` with
-    fewer than `n` members), a `seed` that is not an integer or a `key` that is not a
-    ``jax.random.key``, a `deployment` that does not fit the system, or `trajectories`
-    that are not a sequence of indices in ``[0, n)``.
+    **Raises:** `ValueError` for arguments of the wrong type or out of range (see
+    docs/monte_carlo.md), a `batching` that is none of the above, `OwnSteps` with solver
+    options it does not take, or a `deployment` with `SharedStep`.
     """
     start = time.perf_counter()
+    try:
+        return _monte_carlo(
+            system,
+            controller,
+            n,
+            seed=seed,
+            key=key,
+            sampler=sampler,
+            t1=t1,
+            num_save=num_save,
+            ts=ts,
+            settle_tol=settle_tol,
+            options=options,
+            chunk=chunk,
+            trajectories=trajectories,
+            devices=devices,
+            progress=progress,
+            batching=batching,
+            checkpoint_dir=checkpoint_dir,
+            deployment=deployment,
+            stop=stop,
+            traced=traced,
+            start=start,
+        )
+    finally:
+        if traced is not None:  # also where this failed before any trace
+            traced.set()
+
+
+def _batching(batching, options, deployment, n, ts) -> AbstractBatching:
+    """`monte_carlo`'s `batching` as a strategy object, checked against the run."""
+    if batching is None or batching == "per-member":
+        return automatic_batching(options, deployment, n, float(ts[-1] - ts[0]))
+    if batching == "shared-step":
+        batching = SharedStep()
+    if not isinstance(batching, AbstractBatching):
+        names = " or ".join(f'"{name}"' for name in BATCHING_NAMES)
+        raise ValueError(
+            f"`batching` must be OwnSteps(), Vmapped(), SharedStep(), {names} or None, got "
+            f"{batching!r}."
+        )
+    if isinstance(batching, SharedStep) and deployment is not None:
+        raise ValueError(
+            'A `deployment` needs each member its own solve, not batching="shared-step".'
+        )
+    if isinstance(batching, OwnSteps) and not own_steps_apply(options):
+        raise ValueError(
+            "OwnSteps needs an explicit Runge-Kutta solver, a PIDController without dtmin "
+            "or dtmax, and a first step dt0 (own_steps_apply); use Vmapped() otherwise."
+        )
+    return batching
+
+
+def _monte_carlo(
+    system,
+    controller,
+    n,
+    *,
+    seed,
+    key,
+    sampler,
+    t1,
+    num_save,
+    ts,
+    settle_tol,
+    options,
+    chunk,
+    trajectories,
+    devices,
+    progress,
+    batching,
+    checkpoint_dir,
+    deployment,
+    stop,
+    traced,
+    start,
+) -> MonteCarloResult:
     if ts is None:
         check_save_grid(0.0, t1, num_save)
         ts = np.linspace(0.0, float(t1), int(num_save))
@@ -270,7 +317,7 @@ def monte_carlo(
         ts = as_numbers(ts, message=f"`ts` must be an array of times, got {ts!r}.")
     check_inputs(system, controller, n, chunk, ts, settle_tol)
     check_memory(system, n, ts.shape[0])
-    if batching not in ("per-member", "shared-step"):
+    if isinstance(batching, str) and batching not in BATCHING_NAMES:
         raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
     sampler = UniformSampler() if sampler is None else sampler
     check_batch_arguments(sampler, n, seed, key, trajectories)
@@ -279,47 +326,68 @@ def monte_carlo(
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
     deployment = check_deployment(deployment, ts, system)
-    if deployment is not None and batching != "per-member":
-        raise ValueError('A `deployment` needs batching="per-member".')
+    batching = _batching(batching, options, deployment, n, ts)
     mesh = mesh_of(devices)
     size = chunk_size(chunk, n, mesh.size)
-    tol = jnp.asarray(settle_tol)
-    args = (system, controller, sampler, key, jnp.asarray(ts), options, tol, deployment)
-    dynamic, static = eqx.partition(args, eqx.is_array)
+    problem = MemberProblem(
+        system,
+        controller,
+        sampler,
+        key,
+        jnp.asarray(ts),
+        options,
+        jnp.asarray(settle_tol),
+        deployment,
+    )
     keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
     if keep.size and (keep.min() < 0 or keep.max() >= n):
         raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
     store = saved = None
     if checkpoint_dir is not None:
-        config = fingerprint(args, n, size, mesh.size, batching)
+        args = (
+            system,
+            controller,
+            sampler,
+            key,
+            problem.ts,
+            options,
+            problem.settle_tol,
+            deployment,
+        )
+        config = fingerprint(args, n, size, mesh.size, repr(batching))
         store = ChunkStore(checkpoint_dir, config)
         saved = store.load()
     metrics = run_chunks(
-        dynamic,
-        static,
+        problem,
         np.arange(n),
-        size,
-        mesh,
-        False,
-        progress,
-        batching,
+        chunk=size,
+        mesh=mesh,
+        batching=batching,
+        progress=progress,
         saved=saved,
         on_chunk=None if store is None else store.save,
-        unroll=n * float(ts[-1] - ts[0]) >= UNROLL_MIN_MEMBER_SECONDS,
+        stop=stop,
+        traced=traced,
     )
     wall = time.perf_counter() - start
     sols = None
     if keep.size:
-        tsize = chunk_size(keep.size, keep.size, mesh.size)
+        # A few members: their solve's compile outweighs what unrolled stages save.
         _, sols = run_chunks(
-            dynamic, static, keep, tsize, mesh, True, False, batching, unroll=False
+            problem,
+            keep,
+            chunk=chunk_size(keep.size, keep.size, mesh.size),
+            mesh=mesh,
+            batching=with_rolled_stages(batching),
+            full=True,
+            stop=stop,
         )
     info = {
         "n": int(n),
         "controller": type(controller).__name__,
         "chunk": int(size),
         "devices": int(mesh.size),
-        "batching": batching,
+        "batching": batching_name(batching),
         "deployment": describe(deployment),
         "balance": _balance(controller, deployment),
         "t1": float(ts[-1]),

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete, is_integer
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, Int, ParamVector, Vector
-from .._misc import is_concrete, is_integer
 from .._systems import MechanicalSystem
 
 

@@ -6,8 +6,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .._checks import is_integer
 from .._io import json_number, write_atomic, write_json
-from .._misc import is_integer
 from .._sim import Status
 from ._metrics import Metrics
 

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete
 from .._custom_types import ParamVector, Scalar, ScalarLike, Vector
-from .._misc import is_concrete
 from .._systems import MechanicalSystem, check_affine, matvec, quadratic, solve_spd
 from ._gains import Gains
 from ._robust import AbstractAdaptation, PlainAdaptation, Projection

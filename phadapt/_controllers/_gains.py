@@ -4,8 +4,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_concrete
 from .._custom_types import Array, Float
-from .._misc import as_numbers, is_concrete
 
 
 class Gains(eqx.Module):

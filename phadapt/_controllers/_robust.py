@@ -24,8 +24,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_concrete
 from .._custom_types import Matrix, ParamVector, Vector
-from .._misc import as_numbers, is_concrete
 
 
 def _as_number(value) -> float:

@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete
 from .._custom_types import Array, Float, ScalarLike, Vector
-from .._misc import is_concrete
 
 
 class AbstractTrajectory(eqx.Module):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import jit
+from .._compile import jit
 from .._systems import MechanicalSystem
 from ._kinematics import (
     _add,

@@ -23,7 +23,7 @@ import importlib.metadata
 
 import numpy as np
 
-from .._misc import is_integer
+from .._checks import is_integer
 from ._build import RobotModel, load_robot
 from ._parameters import Payload
 

@@ -12,7 +12,6 @@ from ._closed_loop import (
     initial_state as initial_state,
     lyapunov as lyapunov,
     observe as observe,
-    observed_members as observed_members,
     rates_and_input as rates_and_input,
     solution_from_states as solution_from_states,
     status_code as status_code,
@@ -59,7 +58,6 @@ from ._solve import (
     solve as solve,
     solve_deployed as solve_deployed,
     solve_on_lanes as solve_on_lanes,
-    unrolled_stages as unrolled_stages,
 )
 from ._solvers import (
     ClassicalRK4 as ClassicalRK4,

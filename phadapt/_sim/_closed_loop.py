@@ -1,7 +1,6 @@
 """The closed loop: plant (12)-(13) + control law, its state, observations and solution."""
 
 import enum
-import threading
 
 import diffrax
 import equinox as eqx
@@ -9,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_concrete
 from .._controllers import AbstractController
 from .._custom_types import Array, Bool, Float, Int, Vector
-from .._misc import as_numbers, is_concrete, thread_setting
 from .._systems import MechanicalSystem, smallest_eigenvalue
 
 #: Integrals accumulated inside the ODE: int ||qbar||^2, int ||ybar||^2, int ||u||^2.
@@ -180,24 +179,14 @@ class Observation(eqx.Module):
 OBSERVE_TIMES_PER_STEP = 32
 
 #: (time, member) pairs observed together, where the members observed at once are known
-#: (`observed_members`): fewer times per group for a large vmap of members, whose
+#: (`observe_saved`'s `observed_members`): fewer times per group for a large vmap, whose
 #: intermediates (a robot's 7 x 7 matrices per pair) would leave the cache otherwise
 #: (benchmarks/README.md, "The observation in groups of pairs").
 OBSERVED_PAIRS = 128
 
-_observed = threading.local()
 
-
-def observed_members(count: int):
-    """Within this context, this thread's traces of `observe_saved` observe `count`
-    members together (a vmap of that many solves around them): each group of saved times
-    is then about ``OBSERVED_PAIRS / count`` times, at least one and at most
-    `OBSERVE_TIMES_PER_STEP`. Outside it, `OBSERVE_TIMES_PER_STEP`."""
-    return thread_setting(_observed, "members", max(int(count), 1))
-
-
-def _times_per_group() -> int:
-    members = getattr(_observed, "members", 1)
+def _times_per_group(observed_members: int) -> int:
+    members = max(int(observed_members), 1)
     return max(1, min(OBSERVE_TIMES_PER_STEP, OBSERVED_PAIRS // members))
 
 
@@ -240,9 +229,11 @@ def _observe_and_rate(t, x, system, controller):
     return obs, xdot
 
 
-def observe_saved(observation, ts, ys, extra=None):
+def observe_saved(observation, ts, ys, extra=None, *, observed_members: int = 1):
     """``observation(t, y)`` at every saved ``(ts[i], ys[i])``, in a loop over groups of
-    `OBSERVE_TIMES_PER_STEP` times, fewer within `observed_members` (leaves time first).
+    `OBSERVE_TIMES_PER_STEP` times (leaves time first); fewer where a vmap around it
+    observes `observed_members` members together: about ``OBSERVED_PAIRS /
+    observed_members`` times per group, at least one.
 
     The times are padded to a whole number of groups: ``lax.map``'s remainder would be
     a second compiled copy of the observation (for a robot arm, seconds of compile).
@@ -251,7 +242,7 @@ def observe_saved(observation, ts, ys, extra=None):
     """
     count = ts.shape[0]
     needed = count + (extra is not None)
-    group = min(_times_per_group(), needed)
+    group = min(_times_per_group(observed_members), needed)
     padded = -(-needed // group) * group
     pad_t, pad_y = (ts[0], ys[0]) if extra is None else extra
     pad_ts = jnp.broadcast_to(jnp.asarray(pad_t, ts.dtype), (padded - count,))

@@ -11,8 +11,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_concrete
 from .._custom_types import Array, Float, Vector
-from .._misc import as_numbers, is_concrete
 
 #: Velocity estimates the controller can use.
 VELOCITIES = ("exact", "difference", "filtered")

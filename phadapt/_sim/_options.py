@@ -18,7 +18,7 @@ import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._misc import is_concrete
+from .._checks import is_concrete
 
 
 class JobDefaults(eqx.Module):

@@ -9,7 +9,7 @@ per member, the step-size controller's own ``adapt_step_size`` vmapped over the 
 (so each member's error norm, acceptance and next step are its own), and the solver's
 own dense output at the save times each member's step crosses. Only the loop around
 them is written here: members that are done stop changing, and the loop ends when the
-last one is; a device's share runs as groups of `MEMBERS_PER_LOOP` members, one loop
+last one is; a device's share runs as groups of members (`MEMBERS_PER_LOOP`), one loop
 after another. Results equal the vmapped solve's to rounding.
 """
 
@@ -89,8 +89,7 @@ def _member_interpolation(interpolation_cls):
 #: Members per loop: a device's share of a chunk runs its members in groups of this many,
 #: one group after another (`lax.map`). A group's working set (its stages, state and
 #: save buffer rows) stays in cache, and each group waits only for its own slowest
-#: member: 2R, chunk 1024 on 2 devices, groups of 256 ran ~15 % faster than one loop of
-#: 512 (benchmarks/README.md, "Own steps").
+#: member (benchmarks/README.md, "Own steps").
 MEMBERS_PER_LOOP = 256
 
 
@@ -102,10 +101,11 @@ def solve_own_steps(
     real_params: Float[Array, "N m"],
     *,
     options: SolverOptions,
+    members_per_loop: int = MEMBERS_PER_LOOP,
 ) -> ClosedLoopSolution:
     """Solve the closed loops of ``N`` members, each with its own adaptive steps, in
-    batch-last loops of up to `MEMBERS_PER_LOOP` members: the steps of
-    ``jax.vmap(solve)`` over the members, to rounding.
+    batch-last loops of up to `members_per_loop` members, one loop after another: the
+    steps of ``jax.vmap(solve)`` over the members, to rounding.
 
     **Arguments:** as `solve_batch`; `options` must pass `own_steps_apply`.
 
@@ -120,7 +120,7 @@ def solve_own_steps(
     x0s = jnp.asarray(x0s)
     real_params = jnp.asarray(real_params, x0s.dtype)
     num_members = x0s.shape[0]
-    group = min(MEMBERS_PER_LOOP, num_members)
+    group = min(int(members_per_loop), num_members)
     count = -(-num_members // group)
     if count == 1:
         return _solve_loop(system, controller, x0s, ts, real_params, options)

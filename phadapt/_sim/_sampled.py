@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete
 from .._controllers import AbstractController, BlendedTrajectory
 from .._custom_types import Array, Float
-from .._misc import is_concrete
 from .._systems import MechanicalSystem, smallest_eigenvalue
 from ._closed_loop import (
     Observation,

@@ -2,7 +2,6 @@
 batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."""
 
 import math
-import threading
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -10,17 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_numbers, is_concrete, is_integer, warn_if_float32
+from .._compile import host_checked_jit
 from .._controllers import AbstractController
 from .._custom_types import Array, Float, ScalarLike
-from .._misc import (
-    as_numbers,
-    host_checked_jit,
-    in_one_shot_compiles,
-    is_concrete,
-    is_integer,
-    thread_setting,
-    warn_if_float32,
-)
 from .._systems import MechanicalSystem
 from ._closed_loop import (
     ClosedLoopSolution,
@@ -67,18 +59,9 @@ def solve(
     `x0` of the wrong shape, `ts` not a non-empty 1-D array or not increasing, `options`
     not a `SolverOptions`.
     """
-    return _solve(system, controller, x0, ts, options, vector_field, observe_and_check, False)
-
-
-_stages = threading.local()
-
-
-def unrolled_stages(unroll: bool):
-    """Within this context, this thread's traces of `solve_on_lanes` unroll the solver's
-    stages (`UnrolledERK`) or not. Unrolled, the vmapped solve runs faster but compiles a
-    copy of the right-hand side per stage: it pays for long runs (the Monte Carlo engine
-    decides by the run's size). Outside the context they are unrolled."""
-    return thread_setting(_stages, "unroll", bool(unroll))
+    return _solve(
+        system, controller, x0, ts, options, vector_field, observe_and_check, False, 1
+    )
 
 
 #: The right-hand side and the observation evaluated on batch-last lanes when vmapped
@@ -87,23 +70,43 @@ _lane_vector_field = lane_batched(vector_field, per_member=(0,))
 _lane_observe = lane_batched(observe_and_check)
 
 
-def solve_on_lanes(system, controller, x0, ts, *, options: SolverOptions) -> ClosedLoopSolution:
+def solve_on_lanes(
+    system,
+    controller,
+    x0,
+    ts,
+    *,
+    options: SolverOptions,
+    unroll_stages: bool = True,
+    observed_members: int = 1,
+) -> ClosedLoopSolution:
     """`solve`, for batches that are vmapped over members (Monte Carlo, comparisons,
     tuning): equal to it, but under ``jax.vmap`` the right-hand side and the
     observations run on batch-last lanes, elementwise over the members. Reverse mode works
     (on lanes too); forward mode (``jax.jvp``) through it does not: use `solve` for that.
 
-    **Arguments:** as `solve`.
+    **Arguments:** as `solve`, and
+
+    - `unroll_stages`: unroll the solver's stages (`UnrolledERK`): the vmapped solve
+      runs faster but compiles a copy of the right-hand side per stage, which pays for
+      long runs, not for a program compiled to run once.
+    - `observed_members`: how many members a vmap around this solve observes together
+      (`observe_saved` groups its saved times by it).
 
     **Returns:** a `ClosedLoopSolution`.
 
     **Raises:** `ValueError` as `solve`.
     """
-    # Unrolled stages pay in a vmapped solve that runs long, not in one compiled to run
-    # once (a comparison's single chunk), where compiling them is most of the cost.
-    unroll = getattr(_stages, "unroll", True) and not in_one_shot_compiles()
     return _solve(
-        system, controller, x0, ts, options, _lane_vector_field, _lane_observe, unroll
+        system,
+        controller,
+        x0,
+        ts,
+        options,
+        _lane_vector_field,
+        _lane_observe,
+        unroll_stages,
+        observed_members,
     )
 
 
@@ -125,14 +128,20 @@ def _check_solve_inputs(system, controller, x0, ts, options) -> None:
         raise ValueError(f"`ts` must be strictly increasing, got {np.asarray(ts)}.")
 
 
-def _solve(system, controller, x0, ts, options: SolverOptions, field, observation, unroll):
+def _solve(
+    system, controller, x0, ts, options: SolverOptions, field, observation, unroll, members
+):
     _check_solve_inputs(system, controller, x0, ts, options)
     sol = integrate(field, x0, ts, (system, controller), options, unroll=unroll)
     # A NaN or inf rate at the start makes diffrax reject every step and report
     # max_steps_reached after 0 steps; name the real cause. The start is observed in
     # the padding of the saved times' last group, with no extra copy of the field.
     (obs, _), (_, rate0_finite) = observe_saved(
-        lambda t, x: observation(t, x, system, controller), ts, sol.ys, (ts[0], x0)
+        lambda t, x: observation(t, x, system, controller),
+        ts,
+        sol.ys,
+        (ts[0], x0),
+        observed_members=members,
     )
     out = solution_from_states(
         system, controller, ts, sol.ys, sol.result, sol.stats["num_accepted_steps"], obs
@@ -143,20 +152,45 @@ def _solve(system, controller, x0, ts, options: SolverOptions, field, observatio
 
 
 def solve_deployed(
-    system, controller, x0, ts, *, options: SolverOptions, deployment, key, lanes=False
+    system,
+    controller,
+    x0,
+    ts,
+    *,
+    options: SolverOptions,
+    deployment,
+    key,
+    lanes=False,
+    unroll_stages: bool = True,
+    observed_members: int = 1,
 ) -> ClosedLoopSolution:
-    """`solve` (or `solve_on_lanes` with ``lanes=True``) under a `Deployment`
-    (``None``: the continuous loop): trajectory initialization from `x0` if asked, then
-    the sampled-data loop (`solve_sampled`, on the deployment's grid) or the continuous
-    one. Pure and traceable."""
+    """`solve` (or `solve_on_lanes` with ``lanes=True``, `unroll_stages` and
+    `observed_members` as there) under a `Deployment` (``None``: the continuous loop):
+    trajectory initialization from `x0` if asked, then the sampled-data loop
+    (`solve_sampled`, on the deployment's grid) or the continuous one. Pure and
+    traceable."""
+
+    def continuous(controller_):
+        if not lanes:
+            return solve(system, controller_, x0, ts, options=options)
+        return solve_on_lanes(
+            system,
+            controller_,
+            x0,
+            ts,
+            options=options,
+            unroll_stages=unroll_stages,
+            observed_members=observed_members,
+        )
+
     if deployment is None:
-        return (solve_on_lanes if lanes else solve)(system, controller, x0, ts, options=options)
+        return continuous(controller)
     controller = initialized(controller, system, x0, deployment.blend_time)
     if deployment.sampled:
         return solve_sampled(
             system, controller, x0, ts, deployment=deployment, key=key, lanes=lanes
         )
-    return (solve_on_lanes if lanes else solve)(system, controller, x0, ts, options=options)
+    return continuous(controller)
 
 
 def check_deployment(deployment, ts, system=None):
@@ -330,13 +364,16 @@ def simulate_each(
     deployment: Deployment | None = None,
     key=None,
     throw: bool = True,
+    compile_once: bool = False,
 ) -> tuple[ClosedLoopSolution, ...]:
     """`simulate` of each of `controllers` on `system` from the same initial state, the
     solves compiled together as one program (one compile for all the laws, as
     `phadapt reproduce` runs the nominal (30) and adaptive (33)-(34) laws).
 
     **Arguments:** as `simulate`, with `controllers` a non-empty sequence of controllers
-    built for `system` (each starts with a zero estimate error).
+    built for `system` (each starts with a zero estimate error), and `compile_once`:
+    compile the program for one evaluation (LLVM unoptimised), for a script that runs
+    it once, where the compile is most of the cost (the numbers agree to rounding).
 
     **Returns:** one `ClosedLoopSolution` per controller, in order.
 
@@ -356,7 +393,8 @@ def simulate_each(
     ]
     _, ts, options, deployment, key = inputs[0]
     x0s = tuple(x0 for x0, *_ in inputs)
-    sols = _solve_each_jit(
+    solve_each = _solve_each_jit.one_shot if compile_once else _solve_each_jit
+    sols = solve_each(
         system, controllers, x0s, ts, options=options, deployment=deployment, key=key
     )
     if throw:

@@ -7,7 +7,9 @@ import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import CALL_JAXPR_PARAM, BoundedCache, is_concrete, jit, one_shot_compiles
+from .._checks import is_concrete
+from .._compile import jit
+from .._tracing import CALL_JAXPR_PARAM, BoundedCache
 from ._system import MechanicalSystem, sample_points
 
 _TERMS = ("mass_matrix M(q)", "damping D(q, q')", "potential gradient rho(q) = dV/dq")
@@ -190,8 +192,8 @@ def check_by_hessians(system: MechanicalSystem, *, rtol: float = 1e-9) -> None:
             rows.append(jnp.max(hess, axis=(0, 2)) / scale)
         return jnp.stack(rows)  # (terms, m)
 
-    with one_shot_compiles():  # evaluated once: compiled for one evaluation
-        curvature = np.asarray(jit(jax.vmap(relative_curvature))(qs, qdots))
+    # Evaluated once: compiled for one evaluation.
+    curvature = np.asarray(jit(jax.vmap(relative_curvature), one_shot=True)(qs, qdots))
     for t, label in enumerate(_TERMS):
         for s in range(qs.shape[0]):
             row = curvature[s, t]

@@ -1,6 +1,7 @@
 """Fully actuated port-Hamiltonian mechanical systems, eq. (12)-(13)."""
 
 import concurrent.futures
+import functools
 from collections.abc import Mapping
 
 import equinox as eqx
@@ -8,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete
+from .._compile import jit, one_shot_functions
 from .._custom_types import (
     DampingFn,
     InertiaCovectorFn,
@@ -22,7 +25,6 @@ from .._custom_types import (
     Scalar,
     Vector,
 )
-from .._misc import in_one_shot, is_concrete, jit, one_shot_compiles
 from ._linalg import matvec, quadratic, solve_spd
 
 
@@ -293,7 +295,7 @@ def _model_terms(system: MechanicalSystem, qs, qdots) -> dict:
     return jax.tree.map(np.asarray, _model_terms_jit(system, qs, qdots))
 
 
-@jit
+@functools.partial(jit, one_shot=True)  # checked once: compiled for one evaluation
 def _model_terms_jit(system: MechanicalSystem, qs, qdots):
     def at(q, qdot, theta):
         params = system.params(theta)
@@ -320,8 +322,7 @@ def _validate(system: MechanicalSystem) -> None:
         if not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
-    with one_shot_compiles():  # checked once: compiled for one evaluation
-        terms = _model_terms(system, qs, qdots)
+    terms = _model_terms(system, qs, qdots)
     points = np.asarray(qs)
     for name, key, shape, what in (
         ("mass_matrix", "mass", (k, k), f"a ({k}, {k}) array"),
@@ -387,7 +388,9 @@ def _validate(system: MechanicalSystem) -> None:
     # Each check compiles its function (a robot arm's: about a second each), and XLA
     # compiles without the GIL: side by side on the cores. The first failure is raised.
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(checks))) as pool:
-        futures = [pool.submit(in_one_shot(check), system, qs[1], qdots) for check in checks]
+        # Each calls the system's compiled functions once: compiled for one evaluation.
+        once = one_shot_functions(system)
+        futures = [pool.submit(check, once, qs[1], qdots) for check in checks]
     for future in futures:
         future.result()
 

@@ -6,7 +6,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import is_integer
+from .._checks import is_integer
 from ._cost import as_members, batch_cost
 from ._parameters import AbstractGainParameters, flat_parameters
 

@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._batch import member_inputs
+from .._checks import is_integer
+from .._compile import host_checked_jit
 from .._controllers import AbstractController
 from .._custom_types import Array, Float
-from .._misc import host_checked_jit, is_integer
 from .._sim import (
     JOB_DEFAULTS,
     Actuator,

@@ -5,8 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_integer
+from .._compile import host_checked_jit
 from .._controllers import Gains
-from .._misc import host_checked_jit, is_integer
 from .._sim import solve_on_lanes
 from ._cost import TuningCost, as_members
 

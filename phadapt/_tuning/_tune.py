@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._checks import is_integer
+from .._compile import jit
 from .._controllers import AbstractController
-from .._misc import is_integer, jit
 from .._sim import Status, check_closed_loop, check_deployment
 from .._systems import MechanicalSystem
 from ._checkpoint import closed_loop_identity, load_checkpoint, save_checkpoint

@@ -1,6 +1,5 @@
 """``phadapt compare``: the controllers on one shared Monte Carlo set, table and figure."""
 
-import contextlib
 import time
 
 from ._args import (
@@ -49,8 +48,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from .. import UniformSampler, compare, format_table
-    from .._batch import check_memory, write_comparison
-    from .._misc import one_shot_compiles
+    from .._batch import automatic_batching, check_memory, write_comparison
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()
@@ -67,20 +65,22 @@ def run(args) -> int:
     sampler = UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread)
     # One chunk per law (the default): each law's program runs once, so it is compiled
     # for one evaluation; with more chunks, optimised.
-    single = one_shot_compiles() if args.n <= args.chunk else contextlib.nullcontext()
-    with single:
-        comparison = compare(
-            chosen.system,
-            chosen.trajectory,
-            chosen.gains,
-            controllers=tuple(args.controllers),
-            sampler=sampler,
-            chunk=args.chunk,
-            options=options,
-            deployment=deployment,
-            adaptation=adaptation,
-            **grid,
-        )
+    batching = None
+    if args.n <= args.chunk:
+        batching = automatic_batching(options, deployment, args.n, args.t1, compile_once=True)
+    comparison = compare(
+        chosen.system,
+        chosen.trajectory,
+        chosen.gains,
+        controllers=tuple(args.controllers),
+        sampler=sampler,
+        chunk=args.chunk,
+        options=options,
+        deployment=deployment,
+        adaptation=adaptation,
+        batching=batching,
+        **grid,
+    )
     write_comparison(comparison, folder.dir, run_id=folder.run_id)
     save(plot_comparison(comparison), folder.path("compare.png"))
     final = folder.commit()

@@ -138,7 +138,6 @@ def run(args) -> int:
     import sys
 
     from .. import monte_carlo, summarize
-    from .._batch._engine import signal_traced
     from .._io import write_json
     from ..plot import plot_envelope, plot_final_estimates, plot_settling_histogram, save
 
@@ -185,15 +184,15 @@ def run(args) -> int:
             **(common | dict(progress=False)),
         )
     try:
-        with signal_traced(main_traced):
-            result = monte_carlo(
-                system,
-                laws[main_law],
-                args.n,
-                trajectories=range(min(args.trajectories, args.n)),
-                checkpoint_dir=out / "chunks" / main_law,
-                **common,
-            )
+        result = monte_carlo(
+            system,
+            laws[main_law],
+            args.n,
+            trajectories=range(min(args.trajectories, args.n)),
+            checkpoint_dir=out / "chunks" / main_law,
+            traced=main_traced,
+            **common,
+        )
         result.save(out)
         other = None if comparison is None else comparison.result()
     except BaseException:
@@ -232,16 +231,16 @@ def run(args) -> int:
 
 
 class _Alongside:
-    """``fn(*args, **kwargs)`` in a thread that starts once `after` is set; `result`
-    waits for it and re-raises what it raised, `stop` makes it stop between two chunks
-    and waits. The comparison runs alongside the main Monte Carlo: it starts once the
+    """``fn(*args, stop=event, **kwargs)`` in a thread that starts once `after` is set;
+    `result` waits for it and re-raises what it raised, `stop` sets the event (`fn`
+    stops between two chunks) and waits. The comparison runs alongside the main Monte Carlo: it starts once the
     main one has traced and lowered its chunk (two traces at once share the GIL and both
     finish late), then its trace and compile overlap the main one's compile, and its
     chunks interleave with the main run's on the devices. Its checkpoints are its own
     (written atomically), and it has stopped before the command ends, however it ends."""
 
     def __init__(self, after: threading.Event, fn, *args, **kwargs):
-        from .._batch._engine import Stopped, stop_when
+        from .._batch._engine import Stopped
 
         self._outcome = {}
         self._stop = threading.Event()
@@ -252,8 +251,7 @@ class _Alongside:
                 after.wait()
                 if self._stop.is_set():
                     raise Stopped("stopped before it started")
-                with stop_when(self._stop):
-                    self._outcome["value"] = fn(*args, **kwargs)
+                self._outcome["value"] = fn(*args, stop=self._stop, **kwargs)
             except BaseException as error:  # re-raised in the caller's thread
                 self._outcome["error"] = error
 

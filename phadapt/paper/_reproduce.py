@@ -15,7 +15,6 @@ from .._controllers import (
     paper_trajectory,
 )
 from .._io import save_figure, write_json
-from .._misc import one_shot_compiles
 from .._sim import ClosedLoopSolution, simulate_each
 from .._systems import planar_2r
 from ..plot import plot_estimates, plot_tracking_errors
@@ -95,8 +94,7 @@ def reproduce(
     # Both laws in one program, compiled once for one evaluation (LLVM unoptimised): the
     # compile saves more than the slower run costs; the same numbers to rounding.
     laws = NominalTracking(system, trajectory, gains), AdaptivePH(system, trajectory, gains)
-    with one_shot_compiles():
-        nominal, adaptive = simulate_each(system, laws, **kwargs)
+    nominal, adaptive = simulate_each(system, laws, compile_once=True, **kwargs)
     save_figure(
         plot_tracking_errors(nominal, "Fig. 2: tracking errors without adaptation"),
         out / "fig2.png",
