@@ -84,6 +84,6 @@ def check_jit(fn):
     own checks): a test's compile is most of its time, and the values are the same."""
     import jax
 
-    from phadapt._misc import one_shot_compiler_options
+    from phadapt._compile import one_shot_compiler_options
 
     return jax.jit(fn, compiler_options=one_shot_compiler_options())

@@ -14,7 +14,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "phadapt"
 
 #: Lower layers first; a module may import its own package and any layer before its own.
 LAYERS = [
-    {"_custom_types", "_misc", "_io", "_devices"},
+    {"_custom_types", "_checks", "_compat", "_io", "_tracing"},
+    {"_compile", "_devices"},
+    {"_config"},
     {"_systems"},
     {"_controllers", "_robots"},
     {"_sim"},
@@ -157,3 +159,56 @@ def test_importing_phadapt_does_not_import_matplotlib():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def _source_nodes():
+    for path in MODULES:
+        yield path, ast.walk(ast.parse(path.read_text()))
+
+
+def test_no_thread_local_state():
+    """No ``threading.local`` anywhere in phadapt: what a thread set must never change
+    what another call traces (execution choices are arguments, e.g. `OwnSteps`)."""
+    found = []
+    for path, nodes in _source_nodes():
+        for node in nodes:
+            if isinstance(node, ast.Attribute) and node.attr == "local":
+                if isinstance(node.value, ast.Name) and node.value.id == "threading":
+                    found.append(str(path.relative_to(ROOT)))
+            if isinstance(node, ast.ImportFrom) and node.module == "threading":
+                if any(alias.name == "local" for alias in node.names):
+                    found.append(str(path.relative_to(ROOT)))
+    assert not found, f"threading.local in {sorted(set(found))}"
+
+
+def _private_import(node) -> str | None:
+    """The private JAX or equinox module `node` imports (``jax._src``, ``equinox._x``),
+    or None."""
+    names = []
+    if isinstance(node, ast.Import):
+        names = [alias.name for alias in node.names]
+    elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+        names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+    for name in names:
+        parts = name.split(".")
+        if parts[0] in ("jax", "equinox") and any(p.startswith("_") for p in parts[1:]):
+            return name
+    return None
+
+
+def test_private_jax_and_equinox_only_in_compat():
+    """Only phadapt/_compat.py imports ``jax._src`` or a private equinox module, so that a
+    new release breaks one module (tests/test_compat.py names what it uses)."""
+    found = []
+    for path, nodes in _source_nodes():
+        if path == ROOT / "_compat.py":
+            continue
+        found += [
+            f"{path.relative_to(ROOT)}: {name}"
+            for node in nodes
+            if (name := _private_import(node)) is not None
+        ]
+    assert not found, found
+    assert _private_import(ast.parse("from jax._src import core").body[0]) == "jax._src"
+    assert _private_import(ast.parse("import equinox._errors").body[0]) == "equinox._errors"
+    assert _private_import(ast.parse("from jax import lax").body[0]) is None

@@ -467,14 +467,14 @@ def test_compare_compiles_each_law_for_one_evaluation_when_it_is_one_chunk(
     n, one_shot, tmp_path, monkeypatch
 ):
     """With ``--n <= --chunk`` each law's program runs once: it is compiled for one
-    evaluation (`one_shot_compiles`); with more chunks, optimised."""
-    from phadapt import _misc
+    evaluation (the automatic batching with ``compile_once``); with more chunks,
+    optimised (the automatic batching)."""
 
     class Recorded(Exception):
         pass
 
-    def spy(*args, **kwargs):
-        raise Recorded(getattr(_misc._one_shot, "active", False))
+    def spy(*args, batching=None, **kwargs):
+        raise Recorded(batching is not None and batching.compile_once)
 
     monkeypatch.setattr(phadapt, "compare", spy)
     argv = ["compare", "--out", str(tmp_path / "cmp"), *CMP]

@@ -1,4 +1,4 @@
-"""One XLA host device per core by default, unless the user chose (phadapt/_devices.py).
+"""One XLA host device per core by default, unless the user chose (phadapt/_config.py).
 
 Each case runs in a fresh interpreter: the device count is fixed when JAX's backend starts.
 """
@@ -86,10 +86,23 @@ def test_too_late_is_a_warning_not_a_silent_change():
 
 def test_bad_counts_are_refused(monkeypatch):
     import phadapt
-    from phadapt import _devices
+    from phadapt import _config, _devices
 
     with pytest.raises(ValueError, match="positive integer"):
         phadapt.use_cpu_devices(0)
     monkeypatch.setenv(_devices.ENV_VAR, "many")
     with pytest.raises(ValueError, match="must be an integer"):
-        _devices.configure_at_import()
+        _config.configure_process()
+
+
+def test_import_configures_the_process_and_loads_no_command_line():
+    """``import phadapt`` sets float64 and leaves `phadapt.cli` unloaded until it is used
+    (``phadapt.cli`` then imports on first access)."""
+    script = (
+        "import sys, jax, phadapt\n"
+        "print(jax.config.jax_enable_x64, 'phadapt.cli' in sys.modules, end=' ')\n"
+        "phadapt.cli.main\n"
+        "print('phadapt.cli' in sys.modules)"
+    )
+    assert _devices({}, script) == "True False True"
+    assert _devices({"PHADAPT_ENABLE_X64": "0"}, script) == "False False True"

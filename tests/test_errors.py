@@ -136,63 +136,65 @@ def test_jit_takes_compile_options_only_at_the_top_level(monkeypatch):
     import jax
     import jax.numpy as jnp
 
-    from phadapt import _misc
+    from phadapt import _compile
 
     expected = {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
-    assert _misc.compiler_options() == expected
+    assert _compile.compiler_options() == expected
     built = []
     filter_jit = eqx.filter_jit
     monkeypatch.setattr(
         eqx, "filter_jit", lambda fn, **kwargs: built.append(kwargs) or filter_jit(fn, **kwargs)
     )
-    f = _misc.jit(lambda x: jnp.sin(x) + x)
+    f = _compile.jit(lambda x: jnp.sin(x) + x)
     assert float(f(jnp.array(1.0))) == pytest.approx(np.sin(1.0) + 1.0, rel=1e-15)
     nested = jax.jit(lambda: f(jnp.array(1.0)))  # concrete argument, inside a trace
     assert float(nested()) == pytest.approx(np.sin(1.0) + 1.0, rel=1e-15)
     assert float(f(jnp.array(2.0))) == pytest.approx(np.sin(2.0) + 2.0, rel=1e-15)
     assert built == [{"compiler_options": expected or None}, {"compiler_options": None}]
-    _misc.jit(lambda x: x, xla_defaults=True)  # e.g. the gradient: no options anywhere
+    _compile.jit(lambda x: x, xla_defaults=True)  # e.g. the gradient: no options anywhere
     assert built[2:] == [{}]
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert _misc.compiler_options.__wrapped__() == {}
+    assert _compile.compiler_options.__wrapped__() == {}
 
 
 def test_one_shot_compiles_only_where_asked(monkeypatch):
-    """Under `one_shot_compiles` (a model's checks, the A.4 check) phadapt's programs
-    compile without LLVM's optimisation, cached apart from the optimised ones, in this
-    thread only (`in_one_shot` carries it into a worker); the numbers are the same."""
+    """A `jit` function's ``one_shot`` twin (a model's checks, the A.4 check) compiles
+    without LLVM's optimisation, cached apart from the optimised program, in any thread
+    that calls it; the function itself, in any thread, stays optimised; the numbers are
+    the same."""
     import concurrent.futures
 
     import equinox as eqx
     import jax
     import jax.numpy as jnp
 
-    from phadapt import _misc
-
     if jax.default_backend() != "cpu":
         pytest.skip("the one-shot option is XLA:CPU's")
-    usual = _misc.compiler_options()
-    assert _misc.one_shot_compiler_options() == usual | {"xla_backend_optimization_level": 0}
+    usual = _compile.compiler_options()
+    assert _compile.one_shot_compiler_options() == usual | {"xla_backend_optimization_level": 0}
     built = []
     filter_jit = eqx.filter_jit
     monkeypatch.setattr(
         eqx, "filter_jit", lambda fn, **kwargs: built.append(kwargs) or filter_jit(fn, **kwargs)
     )
-    f = _misc.jit(lambda x: jnp.sin(x) * x)
-    with _misc.one_shot_compiles():
-        once = float(f(jnp.array(0.7)))
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # another thread: not asked
-            other = pool.submit(f, jnp.array(0.7)).result()
+    f = _compile.jit(lambda x: jnp.sin(x) * x)
+    once = float(f.one_shot(jnp.array(0.7)))
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:  # another thread: not asked
+        other = pool.submit(f, jnp.array(0.7)).result()
     # The same arithmetic, optimised or not (to rounding: LLVM may contract differently).
     assert float(f(jnp.array(0.7))) == pytest.approx(once, rel=1e-14)
     assert float(other) == pytest.approx(once, rel=1e-14)
     options = [b["compiler_options"] for b in built]
-    assert options == [_misc.one_shot_compiler_options(), usual or None]
+    assert options == [_compile.one_shot_compiler_options(), usual or None]
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        assert float(pool.submit(_misc.in_one_shot(f), jnp.array(0.7)).result()) == once
+        assert float(pool.submit(f.one_shot, jnp.array(0.7)).result()) == once
     assert len(built) == 2  # the one-shot program was reused
+    assert f.one_shot is f.one_shot.one_shot
+    g = _compile.jit(lambda x: jnp.cos(x), one_shot=True)
+    assert float(g(jnp.array(0.7))) == pytest.approx(np.cos(0.7), rel=1e-15)
+    assert built[2:] == [{"compiler_options": _compile.one_shot_compiler_options()}]
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=2")
-    assert _misc.one_shot_compiler_options.__wrapped__() == usual
+    assert _compile.one_shot_compiler_options.__wrapped__() == usual
 
 
 def test_host_checked_jit_keeps_checks_without_host_callbacks():
@@ -203,7 +205,7 @@ def test_host_checked_jit_keeps_checks_without_host_callbacks():
     import jax.numpy as jnp
     import numpy as np
 
-    from phadapt._misc import host_checked_jit
+    from phadapt._compile import host_checked_jit
 
     checked = host_checked_jit(lambda x: eqx.error_if(x, x > 0, "x must not be positive"))
     assert float(checked(jnp.array(-1.0))) == -1.0

@@ -67,11 +67,11 @@ def solvers_seen(monkeypatch):
 def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper, solvers_seen):
     """`UnrolledERK` reaches diffrax in `solve_on_lanes` under vmap (a Monte Carlo chunk,
     the tuning cost), and diffrax's own Tsit5 in a single `solve`, in the shared-step
-    solve and in programs compiled to run once (`one_shot_compiles`)."""
+    solve and where asked not to (``unroll_stages=False``: programs compiled to run
+    once)."""
     import jax
 
     import phadapt
-    from phadapt._misc import one_shot_compiles
     from phadapt._sim import UnrolledERK, solve_batch, solve_on_lanes
 
     system, gains, trajectory = paper
@@ -102,8 +102,15 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
     assert solver_of(one, x0) is diffrax.Tsit5
     assert solver_of(lanes, x0s) is UnrolledERK
     assert solver_of(shared, x0s) is diffrax.Tsit5
-    with one_shot_compiles():
-        assert solver_of(lanes, x0s) is diffrax.Tsit5
+    def rolled(xs):
+        def one(x):
+            return solve_on_lanes(
+                system, controller, x, ts, options=options, unroll_stages=False
+            ).q
+
+        return jax.vmap(one)(xs)
+
+    assert solver_of(rolled, x0s) is diffrax.Tsit5
 
 
 def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
@@ -114,7 +121,7 @@ def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     solves with `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same
     numbers to rounding."""
     import phadapt
-    from phadapt._batch import _montecarlo
+    from phadapt._batch import _batching
     from phadapt._sim import UnrolledERK
 
     system, gains, trajectory = paper
@@ -124,7 +131,7 @@ def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     probed = phadapt.solver_options("batch", dt0=None)
     # 4 members over 2 s are 8 member-seconds: below the threshold, then at it.
     for threshold, expected in ((9.0, diffrax.Tsit5), (8.0, UnrolledERK)):
-        monkeypatch.setattr(_montecarlo, "UNROLL_MIN_MEMBER_SECONDS", threshold)
+        monkeypatch.setattr(_batching, "UNROLL_MIN_MEMBER_SECONDS", threshold)
         seen.clear()
         runs[expected] = phadapt.monte_carlo(
             system, controller, 4, t1=2.0, num_save=5, progress=False, options=probed

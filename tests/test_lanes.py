@@ -1,4 +1,4 @@
-"""`phadapt._lanes.lane_vmap` (element-by-element batch-last evaluation) against ``jax.vmap``."""
+"""`phadapt._sim._lanes.lane_vmap` (element-by-element batch-last evaluation) against ``jax.vmap``."""
 
 import diffrax
 import equinox as eqx
@@ -141,7 +141,7 @@ def test_sin_and_cos_on_lanes_are_within_an_ulp():
     within 1 ulp of the result (numpy's own are within half an ulp of the true value),
     within 1e-20 absolute next to multiples of pi/2, and XLA's own past the limit, for
     NaN and for infinities."""
-    from phadapt._sim._lanes import _SINCOS_LIMIT, _sin_and_cos, _sincos
+    from phadapt._sim._lanes._transcendentals import _SINCOS_LIMIT, _sin_and_cos, _sincos
 
     rng = np.random.default_rng(3)
     xs = np.concatenate(
@@ -172,7 +172,12 @@ def test_a_known_sine_turned_by_a_small_shift_is_within_two_ulp():
     larger than the shift bound, within 1e-17 absolute elsewhere (the sine of ``a`` carries
     an ulp of its own); a lane past the bound, or NaN, sends every lane to `_sin_and_cos`
     of the sum, bit for bit."""
-    from phadapt._sim._lanes import _SMALL_SHIFT, _shifted_sin_and_cos, _sin_and_cos, _sincos
+    from phadapt._sim._lanes._transcendentals import (
+        _SMALL_SHIFT,
+        _shifted_sin_and_cos,
+        _sin_and_cos,
+        _sincos,
+    )
 
     if np.finfo(np.longdouble).eps >= np.finfo(np.float64).eps:
         pytest.skip("the reference needs a long double wider than float64")
@@ -206,12 +211,12 @@ def test_lanes_turn_a_known_sine_for_a_shifted_angle(monkeypatch):
     """Where the sine of ``a`` is known, ``sin(a + d)`` and ``cos(a - d)`` come from it
     (`_shifted_sin_and_cos`; an RK4 stage's ``M(q + dt k)`` after ``M(q)``), ``sin(2 a)``
     does not; the values equal ``jax.vmap``'s to rounding."""
-    from phadapt._sim import _lanes
+    from phadapt._sim._lanes import _interpreter
 
     calls = []
-    original = _lanes._shifted_sin_and_cos
+    original = _interpreter._shifted_sin_and_cos
     monkeypatch.setattr(
-        _lanes, "_shifted_sin_and_cos", lambda *a: calls.append(1) or original(*a)
+        _interpreter, "_shifted_sin_and_cos", lambda *a: calls.append(1) or original(*a)
     )
 
     def fn(x):

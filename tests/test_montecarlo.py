@@ -350,3 +350,67 @@ def test_cli_passes_batching_through(tmp_path, monkeypatch):
     assert seen["batching"] == "shared-step"
     with pytest.raises(SystemExit):
         main(["montecarlo", "--out", str(tmp_path), "--batching", "lanes"])
+
+
+def test_strategy_objects_give_the_numbers_of_the_names(batch, adaptive):
+    """Each batching object gives the numbers of the name that means it: ``None`` and
+    ``"per-member"`` are `automatic_batching`'s `OwnSteps` (bitwise), ``"shared-step"``
+    is `SharedStep()` (bitwise), and `Vmapped` takes the own steps' steps (to rounding)."""
+    from phadapt._batch import OwnSteps, SharedStep, Vmapped
+
+    def assert_equal(a, b):
+        for name in ("ise", "qbar_final", "num_steps", "status", "estimates_final"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+    own = OwnSteps(otherwise=Vmapped(unroll_stages=False))  # 8 x 3 s: stages rolled
+    assert_equal(run(adaptive, chunk=N, batching=own), batch)
+    assert_equal(run(adaptive, chunk=N, batching="per-member"), batch)
+    shared = run(adaptive, chunk=N, batching=SharedStep())
+    assert_equal(run(adaptive, chunk=N, batching="shared-step"), shared)
+    assert shared.info["batching"] == "shared-step" and batch.info["batching"] == "per-member"
+    vmapped = run(adaptive, chunk=N, batching=Vmapped(unroll_stages=False))
+    assert vmapped.info["batching"] == "per-member"
+    np.testing.assert_array_equal(vmapped.num_steps, batch.num_steps)
+    for name in ("ise", "qbar_final", "estimates_final"):
+        np.testing.assert_allclose(
+            getattr(vmapped, name), getattr(batch, name), rtol=1e-9, atol=1e-12, err_msg=name
+        )
+
+
+def test_automatic_batching_is_the_documented_choice():
+    """Own steps where the options allow and there is no deployment (their fallback's
+    stages unrolled from `UNROLL_MIN_MEMBER_SECONDS`), else the vmapped solve; wrong
+    strategies are refused before anything compiles."""
+    from phadapt._batch import OwnSteps, SharedStep, Vmapped, automatic_batching
+    from phadapt._batch._batching import UNROLL_MIN_MEMBER_SECONDS
+
+    assert UNROLL_MIN_MEMBER_SECONDS == 8192 * 40.0
+    batch = phadapt.solver_options("batch")
+    probed = phadapt.solver_options("batch", dt0=None)
+    fixed = phadapt.solver_options(fixed_step=0.01)
+    deployment = phadapt.Deployment(sample_rate=100.0)
+    assert automatic_batching(batch, None, 1024, 40.0) == OwnSteps(
+        otherwise=Vmapped(unroll_stages=False)
+    )
+    assert automatic_batching(batch, None, 8192, 40.0) == OwnSteps(
+        otherwise=Vmapped(unroll_stages=True)
+    )
+    assert automatic_batching(probed, None, 8191, 40.0) == Vmapped(unroll_stages=False)
+    assert automatic_batching(fixed, None, 16384, 20.0) == Vmapped(unroll_stages=True)
+    assert automatic_batching(batch, deployment, 64, 40.0) == Vmapped(unroll_stages=False)
+    once = automatic_batching(batch, None, 64, 40.0, compile_once=True)
+    assert once == OwnSteps(otherwise=Vmapped(False, compile_once=True), compile_once=True)
+    system = phadapt.planar_2r()
+    law = phadapt.NominalTracking(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+    for batching, match in (
+        ("lanes", "batching"),
+        (object(), "batching"),
+        (OwnSteps(), "OwnSteps needs"),
+    ):
+        options = probed if isinstance(batching, OwnSteps) else None
+        with pytest.raises(ValueError, match=match):
+            phadapt.monte_carlo(system, law, 4, batching=batching, options=options)
+    with pytest.raises(ValueError, match="deployment"):
+        phadapt.monte_carlo(system, law, 4, batching=SharedStep(), deployment=deployment)
+    with pytest.raises(ValueError, match="members_per_loop"):
+        OwnSteps(members_per_loop=0)

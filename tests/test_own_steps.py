@@ -41,11 +41,13 @@ def _vmapped(case, options, x0s=None):
     return check_jit(jax.vmap(member))(x0s, thetas)
 
 
-def _own(case, options, x0s=None):
+def _own(case, options, x0s=None, **kwargs):
     system, controller, thetas, x0 = case
     x0s = x0 if x0s is None else x0s
     run = eqx.filter_jit(
-        lambda x, th, opts: solve_own_steps(system, controller, x, TS, th, options=opts)
+        lambda x, th, opts: solve_own_steps(
+            system, controller, x, TS, th, options=opts, **kwargs
+        )
     )
     return run(x0s, thetas, options)
 
@@ -161,13 +163,10 @@ def test_a_monte_carlo_takes_own_steps_where_the_lanes_apply(paper, monkeypatch)
         )
 
 
-def test_members_in_groups_take_the_same_steps(case, monkeypatch):
+def test_members_in_groups_take_the_same_steps(case):
     """Five members in loops of two (three groups, the last padded): the same steps and
     numbers as the vmapped solve, each member in its own place."""
-    from phadapt._sim import _own_steps
-
-    monkeypatch.setattr(_own_steps, "MEMBERS_PER_LOOP", 2)
-    ref, sol = _vmapped(case, BATCH), _own(case, BATCH)
+    ref, sol = _vmapped(case, BATCH), _own(case, BATCH, members_per_loop=2)
     assert sol.q.shape == ref.q.shape
     np.testing.assert_array_equal(sol.num_steps, ref.num_steps)
     np.testing.assert_array_equal(sol.status, 0)

@@ -451,7 +451,7 @@ def test_nan_mode_checks_are_counted_across_threads():
 
     import equinox._errors as errors
 
-    from phadapt._misc import checks_without_callbacks
+    from phadapt._compile import checks_without_callbacks
 
     original = errors.branched_error_if_impl_jit
     inside, release = threading.Barrier(2), threading.Event()
@@ -475,7 +475,7 @@ def test_nan_mode_checks_are_counted_across_threads():
 
 
 def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
-    """`stop_when`: a Monte Carlo in a thread whose event is set (here once its first
+    """`monte_carlo(stop=event)`: a Monte Carlo in a thread whose event is set (here once its first
     chunk is on the host) raises `Stopped` before its next chunk; the finished chunk is
     checkpointed and a later run resumes from it, equal to an uninterrupted run."""
     import threading
@@ -499,8 +499,7 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
 
     def run():
         try:
-            with engine.stop_when(event):
-                phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, **kwargs)
+            phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, stop=event, **kwargs)
         except engine.Stopped as error:
             outcome["error"] = error
 
@@ -516,7 +515,7 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
 
 
 def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
-    """`signal_traced` sets its event once the main thread has traced and lowered its
+    """`monte_carlo(traced=event)` sets it once the main thread has traced and lowered its
     first chunk (not during the trace, and not only when the run ends); `_Alongside`
     starts its work only then, and a comparison stopped before it started returns at
     once, never running."""
@@ -551,9 +550,10 @@ def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
     try:
         with pytest.MonkeyPatch.context() as patch:
             patch.setattr(engine, "_chunk_jit", engine.host_checked_jit(chunk))
-            with engine.signal_traced(event):
-                phadapt.monte_carlo(system, law, 2, t1=0.2, num_save=3, progress=False)
-                assert event.is_set()
+            phadapt.monte_carlo(
+                system, law, 2, t1=0.2, num_save=3, progress=False, traced=event
+            )
+            assert event.is_set()
     finally:
         jax.monitoring.unregister_event_duration_listener(lowered)
     # Programs lowered while the chunk traces do not count; the chunk's own lowering,

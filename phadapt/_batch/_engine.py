@@ -6,6 +6,7 @@ sharded over a `Mesh` of `jax.devices()` with ``shard_map`` (across hosts after
 chunk is padded, so one shape compiles once.
 """
 
+import contextlib
 import functools
 import threading
 
@@ -202,28 +203,59 @@ def _chunk(dynamic, static, drawn, mesh, full, batching: AbstractBatching):
         out_specs=PartitionSpec(_AXIS),
         check_vma=False,
     )
-    return sharded(dynamic, drawn)
+    out = sharded(dynamic, drawn)
+    _lowering_signals.arm()  # this runs while tracing: the lowering comes next
+    return out
 
 
 #: The event JAX records in the thread that lowered a program to MLIR, once it has.
 LOWERED_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 
 
-#: Thread id -> the event `run_chunks` sets once that thread has lowered its chunk.
-_awaiting_lowering: dict[int, threading.Event] = {}
-_awaiting_lock = threading.Lock()
+class _LoweringSignals:
+    """The `traced` events of the `run_chunks` calls waiting for their first chunk to be
+    lowered, by thread: JAX reports a lowering in the thread that lowered, without
+    saying which program. A chunk's trace arms its thread's event as it ends (programs
+    lowered while it traces do not count); the lowering that follows sets it."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._expected, self._armed = {}, {}
+
+    @contextlib.contextmanager
+    def expect(self, event: threading.Event):
+        thread = threading.get_ident()
+        with self._lock:
+            self._expected[thread] = event
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._expected.pop(thread, None)
+                self._armed.pop(thread, None)
+
+    def arm(self) -> None:
+        thread = threading.get_ident()
+        with self._lock:
+            event = self._expected.pop(thread, None)
+            if event is not None:
+                self._armed[thread] = event
+
+    def lowered(self) -> None:
+        with self._lock:
+            event = self._armed.pop(threading.get_ident(), None)
+        if event is not None:
+            event.set()
+
+
+_lowering_signals = _LoweringSignals()
 
 
 def _on_duration(event: str, duration: float, **kwargs) -> None:
-    """Sets the `traced` event of the `run_chunks` in this thread once its chunk is
-    lowered: the lowering, like the trace, holds the GIL; XLA's compile after it does
-    not."""
-    if event != LOWERED_EVENT:
-        return
-    with _awaiting_lock:
-        pending = _awaiting_lowering.pop(threading.get_ident(), None)
-    if pending is not None:
-        pending.set()
+    """Sets a waiting `traced` event once its chunk is lowered: the lowering, like the
+    trace, holds the GIL; XLA's compile after it does not."""
+    if event == LOWERED_EVENT:
+        _lowering_signals.lowered()
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
@@ -330,14 +362,11 @@ def run_chunks(
     def solve(drawn):
         if traced is None or traced.is_set():
             return chunk_jit(*solve_args, drawn, mesh, full, batching)
-        with _awaiting_lock:
-            _awaiting_lowering[threading.get_ident()] = traced
         try:
-            return chunk_jit(*solve_args, drawn, mesh, full, batching)
+            with _lowering_signals.expect(traced):
+                return chunk_jit(*solve_args, drawn, mesh, full, batching)
         finally:
-            with _awaiting_lock:
-                _awaiting_lowering.pop(threading.get_ident(), None)
-            traced.set()
+            traced.set()  # a chunk found compiled was not lowered now: set all the same
 
     try:
         with tqdm(
