@@ -168,6 +168,8 @@ def test_one_shot_compiles_only_where_asked(monkeypatch):
     import jax
     import jax.numpy as jnp
 
+    from phadapt import _compile
+
     if jax.default_backend() != "cpu":
         pytest.skip("the one-shot option is XLA:CPU's")
     usual = _compile.compiler_options()

@@ -102,6 +102,7 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
     assert solver_of(one, x0) is diffrax.Tsit5
     assert solver_of(lanes, x0s) is UnrolledERK
     assert solver_of(shared, x0s) is diffrax.Tsit5
+
     def rolled(xs):
         def one(x):
             return solve_on_lanes(
