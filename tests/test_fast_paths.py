@@ -122,8 +122,7 @@ def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     solves with `UnrolledERK`, a smaller one with diffrax's Tsit5; both give the same
     numbers to rounding."""
     import phadapt
-    from phadapt._batch import _batching
-    from phadapt._sim import UnrolledERK
+    from phadapt._sim import UnrolledERK, _batching
 
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)

@@ -356,7 +356,7 @@ def test_strategy_objects_give_the_numbers_of_the_names(batch, adaptive):
     """Each batching object gives the numbers of the name that means it: ``None`` and
     ``"per-member"`` are `automatic_batching`'s `OwnSteps` (bitwise), ``"shared-step"``
     is `SharedStep()` (bitwise), and `Vmapped` takes the own steps' steps (to rounding)."""
-    from phadapt._batch import OwnSteps, SharedStep, Vmapped
+    from phadapt import OwnSteps, SharedStep, Vmapped
 
     def assert_equal(a, b):
         for name in ("ise", "qbar_final", "num_steps", "status", "estimates_final"):
@@ -381,8 +381,8 @@ def test_automatic_batching_is_the_documented_choice():
     """Own steps where the options allow and there is no deployment (their fallback's
     stages unrolled from `UNROLL_MIN_MEMBER_SECONDS`), else the vmapped solve; wrong
     strategies are refused before anything compiles."""
-    from phadapt._batch import OwnSteps, SharedStep, Vmapped, automatic_batching
-    from phadapt._batch._batching import UNROLL_MIN_MEMBER_SECONDS
+    from phadapt import OwnSteps, SharedStep, Vmapped, automatic_batching
+    from phadapt._sim._batching import UNROLL_MIN_MEMBER_SECONDS
 
     assert UNROLL_MIN_MEMBER_SECONDS == 8192 * 40.0
     batch = phadapt.solver_options("batch")

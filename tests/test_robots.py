@@ -679,7 +679,7 @@ def test_large_right_hand_sides_keep_the_stage_loop():
     loop for one of more than `UNROLL_MAX_EQUATIONS` equations (the Panda's adaptive loop)."""
     from phadapt._sim import UnrolledERK, fast_solver, initial_state
     from phadapt._sim._closed_loop import vector_field
-    from phadapt._sim._solvers import UNROLL_MAX_EQUATIONS, _num_equations
+    from phadapt._sim._integrators import UNROLL_MAX_EQUATIONS, _num_equations
 
     case = phadapt.case("panda")
     small = phadapt.case("planar_2r")

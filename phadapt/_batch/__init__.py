@@ -2,13 +2,6 @@
 results and statistics, the controller comparison and the Sec. V sweep. Imports the
 systems, controllers and simulation layers."""
 
-from ._batching import (
-    AbstractBatching as AbstractBatching,
-    OwnSteps as OwnSteps,
-    SharedStep as SharedStep,
-    Vmapped as Vmapped,
-    automatic_batching as automatic_batching,
-)
 from ._compare import (
     CONTROLLERS as CONTROLLERS,
     LABELS as LABELS,

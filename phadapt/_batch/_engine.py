@@ -26,7 +26,7 @@ from .._sim import (
     solve_deployed,
     solve_own_steps,
 )
-from ._batching import AbstractBatching, OwnSteps, SharedStep
+from .._sim._batching import AbstractBatching, OwnSteps, SharedStep
 from ._metrics import Metrics, member_metrics
 from ._samplers import Sample, Sampler, member_inputs
 

@@ -33,8 +33,7 @@ from .._sim import (
     own_steps_apply,
     solver_options,
 )
-from .._systems import MechanicalSystem
-from ._batching import (
+from .._sim._batching import (
     BATCHING_NAMES,
     AbstractBatching,
     OwnSteps,
@@ -43,6 +42,7 @@ from ._batching import (
     batching_name,
     with_rolled_stages,
 )
+from .._systems import MechanicalSystem
 from ._checkpoint import ChunkStore, fingerprint
 from ._engine import MemberProblem, chunk_size, mesh_of, run_chunks
 from ._metrics import Metrics

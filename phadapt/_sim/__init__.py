@@ -2,6 +2,13 @@
 shared-step solves and the lanes that evaluate right-hand sides elementwise. Imports
 the systems and controllers layers."""
 
+from ._batching import (
+    AbstractBatching as AbstractBatching,
+    OwnSteps as OwnSteps,
+    SharedStep as SharedStep,
+    Vmapped as Vmapped,
+    automatic_batching as automatic_batching,
+)
 from ._closed_loop import (
     NUM_INTEGRALS as NUM_INTEGRALS,
     ClosedLoopSolution as ClosedLoopSolution,
@@ -21,6 +28,12 @@ from ._hardware import (
     Actuator as Actuator,
     Disturbance as Disturbance,
     Sensor as Sensor,
+)
+from ._integrators import (
+    ClassicalRK4 as ClassicalRK4,
+    UnrolledERK as UnrolledERK,
+    fast_solver as fast_solver,
+    integrate as integrate,
 )
 from ._lanes import (
     NotLaneable as NotLaneable,
@@ -58,10 +71,4 @@ from ._solve import (
     solve as solve,
     solve_deployed as solve_deployed,
     solve_on_lanes as solve_on_lanes,
-)
-from ._solvers import (
-    ClassicalRK4 as ClassicalRK4,
-    UnrolledERK as UnrolledERK,
-    fast_solver as fast_solver,
-    integrate as integrate,
 )

@@ -50,8 +50,7 @@ def _member_vector_field(t, x, theta, system, controller):
 #: The right-hand side of every member at its own time: time, state and parameters on
 #: batch-last lanes (`phadapt._lanes`). Raises `NotLaneable` while tracing where lanes
 #: do not apply: there the vmapped solve is as fast (a vmapped right-hand side under this
-#: loop needs its output moved batch-last at every stage: measured 14 % slower on the
-#: 7-DoF Panda, benchmarks/README.md).
+#: loop needs its output moved batch-last at every stage; benchmarks/README.md).
 _lane_vector_field = lane_vmap(_member_vector_field, (-1, -1, -1, None, None))
 
 

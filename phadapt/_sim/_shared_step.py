@@ -24,9 +24,9 @@ from ._closed_loop import (
     solution_from_states,
     vector_field,
 )
+from ._integrators import integrate
 from ._lanes import lane_vmap_or_vmap
 from ._options import SolverOptions
-from ._solvers import integrate
 
 
 def worst_member_rms(scaled_error: Float[Array, "n N"]) -> Scalar:

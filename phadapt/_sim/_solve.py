@@ -25,10 +25,10 @@ from ._closed_loop import (
     solution_from_states,
     vector_field,
 )
+from ._integrators import integrate
 from ._lanes import lane_batched
 from ._options import SolverOptions, solver_options
 from ._sampled import Deployment, initialized, solve_sampled
-from ._solvers import integrate
 
 
 def solve(

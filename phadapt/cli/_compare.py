@@ -48,7 +48,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from .. import UniformSampler, compare, format_table
-    from .._batch import automatic_batching, check_memory, write_comparison
+    from .._batch import check_memory, write_comparison
+    from .._sim import automatic_batching
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()

@@ -122,8 +122,7 @@ def _materialise(lane: jax.Array) -> jax.Array:
     in each fusion that reads it, here once per output row of the right-hand side;
     ``lax.optimization_barrier`` is removed on CPU before fusion. A conditional whose
     predicate is always true but not provably so (``x == x or x != x``, NaN included)
-    is a boundary fusion cannot cross. On the 2R right-hand side: 68 -> 28 ns per
-    member (benchmarks/README.md). Other backends get `lane` as it is (a GPU
+    is a boundary fusion cannot cross (see benchmarks/README.md). Other backends get `lane` as it is (a GPU
     conditional would cost a device-to-host copy of the predicate).
     """
 

@@ -14,11 +14,10 @@ from ._elements import NotLaneable, _object_array
 from ._interpreter import _Lanes
 from ._rules import _check_per_member_primitives
 
-#: Above this many scalar operations per member, `lane_vmap` gives up (`NotLaneable`).
-#: Measured right-hand sides of the adaptive closed loop: planar_2r 163, chain:4 2890,
-#: chain:7 11769, a 2-joint Panda (URDF kinematics) 5136. Unrolled, that Panda chunk
-#: exhausted 8 GB while compiling (2 cores, load 6-9); under vmap it compiled at 1.4 GB.
-#: So the fast path is for small hand-sized models, where it wins most.
+#: Above this many scalar operations per member, `lane_vmap` gives up (`NotLaneable`):
+#: unrolled, a large model's chunk takes far more memory to compile than under vmap, so
+#: the fast path is for small hand-sized models, where it wins most (the right-hand
+#: sides measured: benchmarks/README.md).
 MAX_SCALAR_OPS = 4_000
 
 

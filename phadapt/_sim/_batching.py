@@ -1,4 +1,4 @@
-"""How a batch of members is solved: the batching strategies `monte_carlo` takes.
+"""How a batch of members is solved: the batching strategies of `monte_carlo`.
 
 Each is an equinox module passed in, as diffrax passes a solver or a step-size
 controller: its fields say how the chunk is traced and compiled, and nothing else
@@ -9,8 +9,9 @@ import dataclasses
 
 import equinox as eqx
 
-from .._sim import Deployment, SolverOptions, own_steps_apply
-from .._sim._own_steps import MEMBERS_PER_LOOP
+from ._options import SolverOptions
+from ._own_steps import MEMBERS_PER_LOOP, own_steps_apply
+from ._sampled import Deployment
 
 #: Members x simulated seconds from which the automatic choice unrolls the solver's
 #: stages of a vmapped solve: it runs faster per member but compiles longer, which runs
