@@ -170,14 +170,12 @@ def test_observe_saved_traces_the_observation_once(count):
     ("members", "group"), [(None, 32), (1, 32), (16, 8), (100, 1), (4096, 1)]
 )
 def test_observed_members_sets_the_times_per_group(members, group):
-    """Within `observed_members(N)` the saved times are observed about OBSERVED_PAIRS / N
+    """With ``observed_members=N`` the saved times are observed about OBSERVED_PAIRS / N
     at a time (the scan over groups has that many fewer steps), with the same values."""
-    import contextlib
-
     import jax
     import jax.numpy as jnp
 
-    from phadapt._sim._closed_loop import observe_saved, observed_members
+    from phadapt._sim._closed_loop import observe_saved
 
     ts = jnp.linspace(0.0, 1.0, 41)
     ys = jnp.cos(jnp.arange(3.0 * 41)).reshape(41, 3)
@@ -185,10 +183,13 @@ def test_observed_members_sets_the_times_per_group(members, group):
     def observation(t, y):
         return {"sum": t + jnp.sum(jnp.sin(y)), "y": 2.0 * y}
 
-    context = contextlib.nullcontext() if members is None else observed_members(members)
-    with context:
-        jaxpr = jax.make_jaxpr(lambda a, b: observe_saved(observation, a, b))(ts, ys)
-        saved = jax.jit(lambda a, b: observe_saved(observation, a, b))(ts, ys)
+    kwargs = {} if members is None else dict(observed_members=members)
+
+    def observed(a, b):
+        return observe_saved(observation, a, b, **kwargs)
+
+    jaxpr = jax.make_jaxpr(observed)(ts, ys)
+    saved = jax.jit(observed)(ts, ys)
     (scan,) = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
     assert scan.params["length"] == -(-41 // group)
     np.testing.assert_allclose(saved["sum"], ts + np.sum(np.sin(ys), axis=1), rtol=1e-15)

@@ -173,14 +173,13 @@ def _members(problem: MemberProblem, drawn, full, batching: AbstractBatching):
         return _batch_last_members(problem, drawn, full, solve_batch)
     vmapped = batching
     if isinstance(batching, OwnSteps):
-        if problem.deployment is None:
-            own_steps = functools.partial(
-                solve_own_steps, members_per_loop=batching.members_per_loop
-            )
-            try:
-                return _batch_last_members(problem, drawn, full, own_steps)
-            except NotLaneable:
-                pass  # a right-hand side that needs vmap: `otherwise`
+        own_steps = functools.partial(
+            solve_own_steps, members_per_loop=batching.members_per_loop
+        )
+        try:
+            return _batch_last_members(problem, drawn, full, own_steps)
+        except NotLaneable:
+            pass  # a right-hand side that needs vmap: `otherwise`
         vmapped = batching.otherwise
     # Unrolled stages pay in a vmapped solve that runs long, not in one compiled to run
     # once, where compiling them is most of the cost.

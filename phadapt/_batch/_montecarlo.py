@@ -274,9 +274,9 @@ def _batching(batching, options, deployment, n, ts) -> AbstractBatching:
             f"`batching` must be OwnSteps(), Vmapped(), SharedStep(), {names} or None, got "
             f"{batching!r}."
         )
-    if isinstance(batching, SharedStep) and deployment is not None:
+    if isinstance(batching, OwnSteps | SharedStep) and deployment is not None:
         raise ValueError(
-            'A `deployment` needs each member its own solve, not batching="shared-step".'
+            f'A `deployment` needs batching="per-member" or Vmapped(), got {batching!r}.'
         )
     if isinstance(batching, OwnSteps) and not own_steps_apply(options):
         raise ValueError(

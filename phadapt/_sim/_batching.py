@@ -28,6 +28,8 @@ class Vmapped(AbstractBatching):
     """Each member its own adaptive solve, ``jax.vmap`` over the members (the
     right-hand side and the observation on batch-last lanes where they run there).
 
+    **Fields:**
+
     - `unroll_stages`: unroll the solver's stages (`UnrolledERK`): faster per member,
       longer to compile; pays for long runs.
     - `compile_once`: compile the chunk for one evaluation (LLVM unoptimised, stages not
@@ -44,6 +46,8 @@ class OwnSteps(AbstractBatching):
     to rounding, faster. Needs solver options that `own_steps_apply` takes and no
     deployment; where the right-hand side does not run on lanes, the members are solved
     as `otherwise` says.
+
+    **Fields:**
 
     - `members_per_loop`: members per loop; a device's share runs its loops one after
       another, each waiting only for its own slowest member.
@@ -72,6 +76,8 @@ class SharedStep(AbstractBatching):
     but the members of a shard share the step count, so one stiff member slows its
     shard and reaching ``max_steps`` fails the whole shard. No deployment.
 
+    **Fields:**
+
     - `compile_once`: as `Vmapped`'s.
     """
 
@@ -89,11 +95,19 @@ def automatic_batching(
     """The default of `monte_carlo` (``batching=None``): each member its own steps.
 
     `OwnSteps()` (falling back to `Vmapped` where the right-hand side does not run on
-    lanes) where there is no `deployment` and `own_steps_apply(options)` (an explicit
-    Runge-Kutta solver, a PID controller, a given ``dt0``: the default options do),
-    else `Vmapped`. The vmapped solve unrolls its solver's stages for a run of at least
-    `UNROLL_MIN_MEMBER_SECONDS` (``n * t1``, members x simulated seconds). `compile_once`
-    as in `Vmapped`.
+    lanes) where there is no deployment and the options allow it, else `Vmapped`; the
+    vmapped solve unrolls its solver's stages for a run of at least
+    `UNROLL_MIN_MEMBER_SECONDS` members x simulated seconds.
+
+    **Arguments:**
+
+    - `options`: the run's `SolverOptions`; `OwnSteps` needs `own_steps_apply` (an
+      explicit Runge-Kutta solver, a PID controller, a given ``dt0``: the defaults).
+    - `deployment`: the run's `Deployment`, or None (the continuous loop).
+    - `n`, `t1`: the number of members and the simulated seconds of each.
+    - `compile_once`: as in `Vmapped`.
+
+    **Returns:** an `OwnSteps` or a `Vmapped`.
     """
     vmapped = Vmapped(
         unroll_stages=n * float(t1) >= UNROLL_MIN_MEMBER_SECONDS, compile_once=compile_once
