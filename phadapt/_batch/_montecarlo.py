@@ -228,35 +228,109 @@ def monte_carlo(
     **Returns:** a `MonteCarloResult`; failed members (``status != 0``) are kept with
     their status and left out of its statistics.
 
-    **Raises:** `ValueError` for arguments of the wrong type or out of range (see
-    docs/monte_carlo.md), a `batching` that is none of the above, `OwnSteps` with solver
-    options it does not take, or a `deployment` with `SharedStep`.
+    **Raises:** `ValueError` for arguments of the wrong type or out of range (a
+    `system`, `controller`, `options`, `sampler`, `seed`, `key` or `deployment` that is
+    not one, a non-positive `n`, `chunk`, `t1` or `settle_tol`, save times that do not
+    start at 0 and increase, `trajectories` outside ``[0, n)``), a `batching` that is
+    none of the above, `OwnSteps` with options it does not take, or a `deployment` with
+    `OwnSteps` or `SharedStep`.
     """
     start = time.perf_counter()
     try:
-        return _monte_carlo(
+        if ts is None:
+            check_save_grid(0.0, t1, num_save)
+            ts = np.linspace(0.0, float(t1), int(num_save))
+        else:
+            ts = as_numbers(ts, message=f"`ts` must be an array of times, got {ts!r}.")
+        check_inputs(system, controller, n, chunk, ts, settle_tol)
+        check_memory(system, n, ts.shape[0])
+        if isinstance(batching, str) and batching not in BATCHING_NAMES:
+            raise ValueError(
+                f'`batching` must be "per-member" or "shared-step", got {batching!r}.'
+            )
+        sampler = UniformSampler() if sampler is None else sampler
+        check_batch_arguments(sampler, n, seed, key, trajectories)
+        key = jax.random.key(seed) if key is None else key
+        options = solver_options("batch") if options is None else options
+        if not isinstance(options, SolverOptions):
+            raise ValueError(
+                f"`options` must be a SolverOptions, got {type(options).__name__}."
+            )
+        deployment = check_deployment(deployment, ts, system)
+        batching = _batching(batching, options, deployment, n, ts)
+        mesh = mesh_of(devices)
+        size = chunk_size(chunk, n, mesh.size)
+        problem = MemberProblem(
             system,
             controller,
-            n,
-            seed=seed,
-            key=key,
-            sampler=sampler,
-            t1=t1,
-            num_save=num_save,
-            ts=ts,
-            settle_tol=settle_tol,
-            options=options,
-            chunk=chunk,
-            trajectories=trajectories,
-            devices=devices,
-            progress=progress,
+            sampler,
+            key,
+            jnp.asarray(ts),
+            options,
+            jnp.asarray(settle_tol),
+            deployment,
+        )
+        keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
+        if keep.size and (keep.min() < 0 or keep.max() >= n):
+            raise ValueError(
+                f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}."
+            )
+        store = saved = None
+        if checkpoint_dir is not None:
+            args = (
+                system,
+                controller,
+                sampler,
+                key,
+                problem.ts,
+                options,
+                problem.settle_tol,
+                deployment,
+            )
+            config = fingerprint(args, n, size, mesh.size, repr(batching))
+            store = ChunkStore(checkpoint_dir, config)
+            saved = store.load()
+        metrics = run_chunks(
+            problem,
+            np.arange(n),
+            chunk=size,
+            mesh=mesh,
             batching=batching,
-            checkpoint_dir=checkpoint_dir,
-            deployment=deployment,
+            progress=progress,
+            saved=saved,
+            on_chunk=None if store is None else store.save,
             stop=stop,
             traced=traced,
-            start=start,
         )
+        wall = time.perf_counter() - start
+        sols = None
+        if keep.size:
+            # A few members: their solve's compile outweighs what unrolled stages save.
+            _, sols = run_chunks(
+                problem,
+                keep,
+                chunk=chunk_size(keep.size, keep.size, mesh.size),
+                mesh=mesh,
+                batching=with_rolled_stages(batching),
+                full=True,
+                stop=stop,
+            )
+        info = {
+            "n": int(n),
+            "controller": type(controller).__name__,
+            "chunk": int(size),
+            "devices": int(mesh.size),
+            "batching": batching_name(batching),
+            "deployment": describe(deployment),
+            "balance": _balance(controller, deployment),
+            "t1": float(ts[-1]),
+            "num_save": int(ts.shape[0]),
+            "wall_time_s": wall,
+            "trajectories_per_second": n / wall,
+            "jax_version": jax.__version__,
+            "backend": jax.default_backend(),
+        }
+        return _result(metrics, ts, keep, sols, system, settle_tol, info)
     finally:
         if traced is not None:  # also where this failed before any trace
             traced.set()
@@ -284,120 +358,6 @@ def _batching(batching, options, deployment, n, ts) -> AbstractBatching:
             "or dtmax, and a first step dt0 (own_steps_apply); use Vmapped() otherwise."
         )
     return batching
-
-
-def _monte_carlo(
-    system,
-    controller,
-    n,
-    *,
-    seed,
-    key,
-    sampler,
-    t1,
-    num_save,
-    ts,
-    settle_tol,
-    options,
-    chunk,
-    trajectories,
-    devices,
-    progress,
-    batching,
-    checkpoint_dir,
-    deployment,
-    stop,
-    traced,
-    start,
-) -> MonteCarloResult:
-    if ts is None:
-        check_save_grid(0.0, t1, num_save)
-        ts = np.linspace(0.0, float(t1), int(num_save))
-    else:
-        ts = as_numbers(ts, message=f"`ts` must be an array of times, got {ts!r}.")
-    check_inputs(system, controller, n, chunk, ts, settle_tol)
-    check_memory(system, n, ts.shape[0])
-    if isinstance(batching, str) and batching not in BATCHING_NAMES:
-        raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
-    sampler = UniformSampler() if sampler is None else sampler
-    check_batch_arguments(sampler, n, seed, key, trajectories)
-    key = jax.random.key(seed) if key is None else key
-    options = solver_options("batch") if options is None else options
-    if not isinstance(options, SolverOptions):
-        raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")
-    deployment = check_deployment(deployment, ts, system)
-    batching = _batching(batching, options, deployment, n, ts)
-    mesh = mesh_of(devices)
-    size = chunk_size(chunk, n, mesh.size)
-    problem = MemberProblem(
-        system,
-        controller,
-        sampler,
-        key,
-        jnp.asarray(ts),
-        options,
-        jnp.asarray(settle_tol),
-        deployment,
-    )
-    keep = np.asarray(sorted(set(int(i) for i in trajectories)), dtype=np.int64)
-    if keep.size and (keep.min() < 0 or keep.max() >= n):
-        raise ValueError(f"`trajectories` indices must lie in [0, {n}), got {keep.tolist()}.")
-    store = saved = None
-    if checkpoint_dir is not None:
-        args = (
-            system,
-            controller,
-            sampler,
-            key,
-            problem.ts,
-            options,
-            problem.settle_tol,
-            deployment,
-        )
-        config = fingerprint(args, n, size, mesh.size, repr(batching))
-        store = ChunkStore(checkpoint_dir, config)
-        saved = store.load()
-    metrics = run_chunks(
-        problem,
-        np.arange(n),
-        chunk=size,
-        mesh=mesh,
-        batching=batching,
-        progress=progress,
-        saved=saved,
-        on_chunk=None if store is None else store.save,
-        stop=stop,
-        traced=traced,
-    )
-    wall = time.perf_counter() - start
-    sols = None
-    if keep.size:
-        # A few members: their solve's compile outweighs what unrolled stages save.
-        _, sols = run_chunks(
-            problem,
-            keep,
-            chunk=chunk_size(keep.size, keep.size, mesh.size),
-            mesh=mesh,
-            batching=with_rolled_stages(batching),
-            full=True,
-            stop=stop,
-        )
-    info = {
-        "n": int(n),
-        "controller": type(controller).__name__,
-        "chunk": int(size),
-        "devices": int(mesh.size),
-        "batching": batching_name(batching),
-        "deployment": describe(deployment),
-        "balance": _balance(controller, deployment),
-        "t1": float(ts[-1]),
-        "num_save": int(ts.shape[0]),
-        "wall_time_s": wall,
-        "trajectories_per_second": n / wall,
-        "jax_version": jax.__version__,
-        "backend": jax.default_backend(),
-    }
-    return _result(metrics, ts, keep, sols, system, settle_tol, info)
 
 
 def describe(deployment) -> dict | None:
