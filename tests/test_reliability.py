@@ -545,7 +545,7 @@ def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
 
     main = threading.current_thread()
     started = []
-    alongside = _Alongside(event, lambda: started.append(len(seen)) or "done")
+    alongside = _Alongside(event, lambda stop: started.append(len(seen)) or "done")
     jax.monitoring.register_event_duration_secs_listener(lowered)
     try:
         with pytest.MonkeyPatch.context() as patch:
@@ -565,7 +565,7 @@ def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
     assert alongside.result() == "done" and started[0] >= 2
 
     never = []
-    stopped = _Alongside(threading.Event(), lambda: never.append(1))
+    stopped = _Alongside(threading.Event(), lambda stop: never.append(1))
     stopped.stop()
     with pytest.raises(engine.Stopped):
         stopped.result()
