@@ -5,8 +5,8 @@ import pathlib
 
 import numpy as np
 
+from .._checks import is_integer
 from .._io import json_number, write_atomic, write_json
-from .._misc import is_integer
 from .._sim import Status
 from ._metrics import Metrics
 

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_concrete
 from .._custom_types import (
     DampingFn,
     MassMatrixFn,
@@ -17,7 +18,6 @@ from .._custom_types import (
     Scalar,
     Vector,
 )
-from .._misc import is_concrete
 from ._fast_paths import RobotDynamics
 from ._linalg import matvec, quadratic, solve_spd
 from ._validation import validate

@@ -4,12 +4,13 @@ differences of the system's own ``M`` and ``V``), run once when it is built with
 values. Each failure is a `ValueError` that says what to change."""
 
 import concurrent.futures
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import in_one_shot, jit, one_shot_compiles
+from .._compile import jit, one_shot_functions
 from ._linalg import quadratic
 
 
@@ -31,7 +32,7 @@ def _model_terms(system, qs, qdots) -> dict:
     return jax.tree.map(np.asarray, _model_terms_jit(system, qs, qdots))
 
 
-@jit
+@functools.partial(jit, one_shot=True)  # checked once: compiled for one evaluation
 def _model_terms_jit(system, qs, qdots):
     def at(q, qdot, theta):
         params = system.params(theta)
@@ -60,8 +61,7 @@ def validate(system) -> None:
         if not np.all(np.isfinite(np.asarray(value))):
             raise ValueError(f"The constant `{name}` is NaN or inf: {value}.")
     qs, qdots = sample_points(system)
-    with one_shot_compiles():  # checked once: compiled for one evaluation
-        terms = _model_terms(system, qs, qdots)
+    terms = _model_terms(system, qs, qdots)
     points = np.asarray(qs)
     for name, key, shape, what in (
         ("mass_matrix", "mass", (k, k), f"a ({k}, {k}) array"),
@@ -127,7 +127,9 @@ def validate(system) -> None:
     # Each check compiles its function (slow for a robot arm), and XLA
     # compiles without the GIL: side by side on the cores. The first failure is raised.
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(checks))) as pool:
-        futures = [pool.submit(in_one_shot(check), system, qs[1], qdots) for check in checks]
+        # Each calls the system's compiled functions once: compiled for one evaluation.
+        once = one_shot_functions(system)
+        futures = [pool.submit(check, once, qs[1], qdots) for check in checks]
     for future in futures:
         future.result()
 
