@@ -3,7 +3,6 @@ saves, the shared step and its fixed-step variants, the 1 kHz sampled loop, the 
 in fresh processes, the gradient, the chain, peak memory) and its competitors (numba's
 hand-written RK4 and its sampled twin, the scipy loop)."""
 
-import contextlib
 import json
 import os
 import re
@@ -21,23 +20,6 @@ from _cases import Reordered, chain_case
 from _common import ATOL, HERE, NUM_SAVE, RK4_STEP, RTOL, SAMPLE_RATE, T1, best_of
 
 import phadapt
-
-
-@contextlib.contextmanager
-def unrolled_stages():
-    """Inside it, `monte_carlo` unrolls its solver's stages at any size, as it does for
-    runs past its size threshold: its fastest continuous solve, timed beside the default
-    in the sampled-data row."""
-    # batching object: `monte_carlo` is to take a public `batching=` object that says
-    # this; until then the private size threshold is lowered for the call, here only.
-    from phadapt._batch import _montecarlo
-
-    threshold = _montecarlo.UNROLL_MIN_MEMBER_SECONDS
-    _montecarlo.UNROLL_MIN_MEMBER_SECONDS = 0.0
-    try:
-        yield
-    finally:
-        _montecarlo.UNROLL_MIN_MEMBER_SECONDS = threshold
 
 
 def bench_numba(x0, theta, sizes, repeats):
@@ -80,9 +62,15 @@ def bench_sampled(system, controller, x0, theta, n, repeats, t1=T1):
         return phadapt.monte_carlo(system, controller, n, options=options(), **common)
 
     def continuous_unrolled():
-        # The same run with the solver's stages unrolled (like for like).
-        with unrolled_stages():
-            return continuous()
+        # The same run, vmapped with the solver's stages unrolled (like for like).
+        return phadapt.monte_carlo(
+            system,
+            controller,
+            n,
+            options=options(),
+            batching=phadapt.Vmapped(unroll_stages=True),
+            **common,
+        )
 
     def numba_run():
         return numba_rk4.sampled_batch(

@@ -25,9 +25,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 BENCHMARKS = ROOT / "benchmarks"
 README_MAX_LINES = 300
 
-#: (script, private package) pairs allowed for now: `_methods.unrolled_stages` lowers
-#: `monte_carlo`'s private unrolling threshold until a public batching object says it.
-ALLOWED_PRIVATE = {("_methods.py", "phadapt._batch")}
+#: (script, private package) pairs allowed: none.
+ALLOWED_PRIVATE: set = set()
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +77,6 @@ def test_benchmarks_use_public_names_only():
         tree = ast.parse(path.read_text())
         found |= {(path.name, name) for name in _private_phadapt_names(tree)}
     assert found <= ALLOWED_PRIVATE, sorted(found - ALLOWED_PRIVATE)
-    # The exception stays in the one function that a batching object will replace.
-    methods = (BENCHMARKS / "_methods.py").read_text()
-    assert methods.count("phadapt._batch") == 1 and "# batching object:" in methods
 
 
 def test_benchmarks_readme_is_a_short_results_page():
