@@ -141,6 +141,9 @@ def frame_pose(chain: Chain, q, frame: str):
     """The 4 x 4 pose of any link frame of the chain (e.g. the flange) in the base frame."""
     if frame not in chain.frames:
         raise ValueError(f"Unknown frame {frame!r}; the chain has {sorted(chain.frames)}.")
+    q = jnp.asarray(q)
+    if q.shape != (chain.dof,):  # JAX would clamp an index past the end, not raise
+        raise ValueError(f"`q` must have shape ({chain.dof},), got {q.shape}.")
     body, offset = chain.frames[frame]
     if body < 0:
         return jnp.asarray(offset, q.dtype)

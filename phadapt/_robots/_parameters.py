@@ -124,6 +124,27 @@ def _inertia_matrix(inertia) -> np.ndarray:
     return inertia
 
 
+def rigid_body_problem(inertia) -> str | None:
+    """Why the symmetric 3 x 3 `inertia` cannot be a rigid body's, or ``None`` if it can.
+
+    A mass distribution has principal moments ``I_1, I_2, I_3 >= 0`` with each at most the
+    sum of the other two (``I_x + I_y - I_z = 2 int z^2 dm``, in any axes); a mass matrix
+    can stay positive definite without it, so `Payload` and the links of a URDF check it.
+    The triangle inequality allows a relative rounding of 1e-6, as URDF files print
+    inertias to a few digits (a thin disc or rod sits on its boundary).
+    """
+    moments = np.linalg.eigvalsh(np.asarray(inertia, float))
+    scale = float(np.max(np.abs(moments)))
+    if moments[0] < -1e-12 * scale:
+        return "must be positive semidefinite (a rigid body's)"
+    if moments[0] + moments[1] < moments[2] - 1e-6 * scale:
+        return (
+            "must satisfy the triangle inequality of a rigid body's principal moments (each at "
+            f"most the sum of the other two; they are {moments.tolist()})"
+        )
+    return None
+
+
 def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None) -> np.ndarray:
     """The 10 inertial parameters ``pi`` of a body (Pinocchio's ``toDynamicParameters``
     order, about the body frame origin).
@@ -212,8 +233,8 @@ class Payload:
 
     **Raises:** `ValueError` for a `frame` or `name` that is not a non-empty string, a
     `mass` that is not a finite number >= 0, a `com` that is not 3 finite numbers, an
-    `inertia` of the wrong shape, not finite or not positive semidefinite, or an `origin`
-    that is not a finite 4 x 4 pose.
+    `inertia` of the wrong shape, not finite or not a rigid body's (`rigid_body_problem`),
+    or an `origin` that is not a finite 4 x 4 pose.
     """
 
     frame: str
@@ -232,12 +253,9 @@ class Payload:
         if self.inertia is not None:
             # the symmetric inertia of the upper triangle, the entries `pack` keeps
             inertia = rotational_inertia(pack(0.0, np.zeros(3), _inertia_matrix(self.inertia)))
-            scale = float(np.max(np.abs(inertia)))
-            if float(np.linalg.eigvalsh(inertia)[0]) < -1e-12 * scale:
-                raise ValueError(
-                    f"`inertia` must be positive semidefinite (a rigid body's), got "
-                    f"{inertia.tolist()}."
-                )
+            problem = rigid_body_problem(inertia)
+            if problem:
+                raise ValueError(f"`inertia` {problem}, got {inertia.tolist()}.")
         if self.origin is not None:
             origin = np.asarray(self.origin, float)
             if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):

@@ -27,10 +27,12 @@ The reduction, after Featherstone's fixed-joint merging (as in Pinocchio):
 
 import dataclasses
 import difflib
+import io
 
 import numpy as np
 
-from ._parameters import from_com, transform_matrix
+from ._parameters import from_com, rigid_body_problem, transform_matrix
+from ._validation import URDFError, read_urdf_xml
 
 MOVABLE = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
 
@@ -100,20 +102,32 @@ def _unknown(kind: str, name: str, known) -> ValueError:
 
 
 def load_urdf(path):
-    """The URDF as a ``yourdfpy.URDF``, without meshes or scene graph."""
+    """The URDF as a ``yourdfpy.URDF``, without meshes or scene graph.
+
+    The file is parsed strictly and checked first (`read_urdf_xml`): yourdfpy would
+    recover a damaged file as a smaller robot, expand entities and default what is missing.
+
+    **Raises:** `URDFError` (a `ValueError`), one line naming the file and the line, for a
+    file that is not a well-formed, complete URDF.
+    """
     try:
         import yourdfpy
+        from lxml import etree
     except ImportError as error:  # pragma: no cover - depends on the environment
         raise ImportError(
             'Reading a URDF needs yourdfpy: pip install "phadapt[robots]" (or yourdfpy).'
         ) from error
-    return yourdfpy.URDF.load(
-        str(path),
-        build_scene_graph=False,
-        build_collision_scene_graph=False,
-        load_meshes=False,
-        load_collision_meshes=False,
-    )
+    checked = etree.tostring(read_urdf_xml(path))
+    try:
+        return yourdfpy.URDF.load(
+            io.BytesIO(checked),
+            build_scene_graph=False,
+            build_collision_scene_graph=False,
+            load_meshes=False,
+            load_collision_meshes=False,
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise URDFError(f"{path}: yourdfpy cannot read it: {error!r}.") from None
 
 
 def parse_chain(
@@ -260,7 +274,8 @@ def _root_to_base(base_link, parent_joint, locked) -> np.ndarray:
 
 
 def _serial_path(movable, tip_link, base_link, links, parent_joint, order):
-    """The movable joints base to tip; raises if any movable joint is off that path."""
+    """The movable joints base to tip; raises if there are none, or if any movable joint
+    is off that path."""
     if tip_link is not None:
         if tip_link not in links:
             raise _unknown("`tip_link`", tip_link, links)
@@ -275,18 +290,19 @@ def _serial_path(movable, tip_link, base_link, links, parent_joint, order):
         on_path = [j for j in reversed(path) if j in movable]
     else:
         # The deepest movable joint must have every other one among its ancestors.
-        on_path = []
-        for j in movable:
-            ancestors, link = [], j.child
-            while link != base_link:
-                ancestors.append(parent_joint[link])
-                link = parent_joint[link].parent
-            if all(m in ancestors for m in movable):
-                on_path = [m for m in reversed(ancestors) if m in movable]
-                break
+        paths = [_movable_above(j.child, base_link, parent_joint, movable) for j in movable]
+        on_path = next((p for p in paths if len(p) == len(movable)), [])
+        if movable and not on_path:
+            raise _choose_tip(base_link, order, parent_joint, movable)
+    if not on_path:
+        tip = base_link if tip_link is None else tip_link
+        raise ValueError(
+            f"The chain has no movable joint between `base_link` {base_link!r} and "
+            f"`tip_link` {tip!r}: a robot needs at least one revolute, continuous or prismatic "
+            "joint there that is not fixed or locked."
+        )
     off = [j.name for j in movable if j not in on_path]
-    if off or (movable and not on_path):
-        off = off or [j.name for j in movable]
+    if off:
         lock = ", ".join(f"{n!r}: 0.0" for n in off)
         raise ValueError(
             f"Not a serial chain: joint(s) {off} branch off the path from {base_link!r} to "
@@ -294,6 +310,31 @@ def _serial_path(movable, tip_link, base_link, links, parent_joint, order):
             "`tip_link`."
         )
     return on_path
+
+
+def _movable_above(link, base_link, parent_joint, movable) -> list:
+    """The movable joints from `base_link` down to `link`, in that order."""
+    above = []
+    while link != base_link:
+        above.append(parent_joint[link])
+        link = parent_joint[link].parent
+    return [j for j in reversed(above) if j in movable]
+
+
+def _choose_tip(base_link, order, parent_joint, movable) -> ValueError:
+    """The error for a tree without `tip_link`: its leaves, and what to lock for one."""
+    parents = {j.parent for j in order}
+    leaves = [j.child for j in order if j.child not in parents]
+    paths = {leaf: _movable_above(leaf, base_link, parent_joint, movable) for leaf in leaves}
+    candidates = sorted(leaf for leaf in leaves if paths[leaf])
+    deepest = max(candidates, key=lambda leaf: len(paths[leaf]))  # the first of the longest
+    lock = ", ".join(f"{j.name!r}: 0.0" for j in movable if j not in paths[deepest])
+    return ValueError(
+        f"The URDF below `base_link` {base_link!r} branches, so the chain is not serial: "
+        f"choose `tip_link` first, one of the leaf links {candidates} or a link above one; "
+        f"then lock the movable joints off its path (for tip_link={deepest!r}: "
+        f"locked_joints={{{lock}}})."
+    )
 
 
 def _axis(joint) -> np.ndarray:
@@ -321,4 +362,7 @@ def _link_parameters(link) -> np.ndarray:
         return np.zeros(10)
     origin = np.eye(4) if inertial.origin is None else np.asarray(inertial.origin, float)
     inertia = np.zeros((3, 3)) if inertial.inertia is None else inertial.inertia
+    problem = rigid_body_problem(inertia)
+    if problem:
+        raise URDFError(f"The inertia of link {link.name!r} {problem}, got {inertia.tolist()}.")
     return from_com(float(inertial.mass), origin[:3, 3], inertia, origin[:3, :3])

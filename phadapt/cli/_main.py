@@ -7,6 +7,7 @@ import os
 import re
 import sys
 
+from .._robots._validation import URDFError
 from . import _compare, _montecarlo, _reproduce, _systems, _tune
 
 #: The subcommand modules, in the order shown by ``phadapt --help``.
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     - `argv`: the arguments (default ``sys.argv[1:]``).
 
     **Returns:** the exit status: 0 on success, 1 on an error, 2 for a usage error (from
-    argparse, which exits).
+    argparse, which exits) or a refused ``--urdf`` file.
     """
     args = build_parser().parse_args(argv)
     try:
@@ -89,6 +90,9 @@ def main(argv=None) -> int:
 
             use_cpu_devices(args.devices)
         return args.handler(args)
+    except URDFError as err:  # the --urdf file is refused: bad input, as argparse's
+        print(f"phadapt: error: {err}", file=sys.stderr)
+        return 2
     except (ValueError, RuntimeError, OSError, ImportError) as err:
         print(f"phadapt: error: {err}", file=sys.stderr)
         return 1
