@@ -256,6 +256,7 @@ def test_a_tree_without_tip_link_asks_for_tip_link_first(tmp_path):
     with pytest.raises(ValueError, match="choose `tip_link`") as info:
         parse_chain(load_urdf(write(tmp_path, text)))
     message = str(info.value)
+    assert message.startswith("Not a serial chain: the movable joints ['j2', 'j3']"), message
     assert "['l2', 'l3']" in message, message
     assert "'j3': 0.0" in message and "'j1'" not in message.split("locked_joints")[1], message
     chosen = parse_chain(

@@ -150,7 +150,9 @@ def parse_chain(
     **Raises:** `ValueError` for unknown link or joint names, joint types other than
     revolute, continuous, prismatic and fixed on the modelled part, locked joints that are
     not movable or held at a position that is not a finite number, a `gravity` that is
-    not 3 finite numbers, zero joint axes, mimic joints left free, and non-serial trees.
+    not 3 finite numbers, zero joint axes, mimic joints left free, no movable joint
+    between base and tip, non-serial trees (without `tip_link`: which leaf links it can
+    be), and a moving link whose inertia is not a rigid body's.
     """
     locked = dict(locked_joints or {})
     joints = {j.name: j for j in robot.robot.joints}
@@ -329,11 +331,14 @@ def _choose_tip(base_link, order, parent_joint, movable) -> ValueError:
     candidates = sorted(leaf for leaf in leaves if paths[leaf])
     deepest = max(candidates, key=lambda leaf: len(paths[leaf]))  # the first of the longest
     lock = ", ".join(f"{j.name!r}: 0.0" for j in movable if j not in paths[deepest])
+    branching = sorted(
+        j.name for j in movable if not all(j in paths[leaf] for leaf in candidates)
+    )
     return ValueError(
-        f"The URDF below `base_link` {base_link!r} branches, so the chain is not serial: "
-        f"choose `tip_link` first, one of the leaf links {candidates} or a link above one; "
-        f"then lock the movable joints off its path (for tip_link={deepest!r}: "
-        f"locked_joints={{{lock}}})."
+        f"Not a serial chain: the movable joints {branching} lie on separate branches below "
+        f"`base_link` {base_link!r}: choose `tip_link` first, one of the leaf links "
+        f"{candidates} or a link above one; then lock the movable joints off its path (for "
+        f"tip_link={deepest!r}: locked_joints={{{lock}}})."
     )
 
 
