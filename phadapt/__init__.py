@@ -40,6 +40,7 @@ from ._batch import (
     Sampler as Sampler,
     UniformSampler as UniformSampler,
     compare as compare,
+    default_controllers as default_controllers,
     envelope as envelope,
     format_table as format_table,
     monte_carlo as monte_carlo,
@@ -74,15 +75,7 @@ from ._controllers import (
     tracking_input as tracking_input,
 )
 from ._io import package_version as _package_version
-from ._robots import (
-    Friction as Friction,
-    Payload as Payload,
-    from_urdf as from_urdf,
-    identifiability as identifiability,
-    load_robot as load_robot,
-)
 from ._sim import (
-    JOB_DEFAULTS as JOB_DEFAULTS,
     Actuator as Actuator,
     ClassicalRK4 as ClassicalRK4,
     ClosedLoopSolution as ClosedLoopSolution,
@@ -95,8 +88,6 @@ from ._sim import (
     lyapunov as lyapunov,
     simulate as simulate,
     solve as solve,
-    solve_batch as solve_batch,
-    solve_on_lanes as solve_on_lanes,
     solver_options as solver_options,
     vector_field as vector_field,
 )
@@ -124,11 +115,6 @@ from ._tuning import (
     sample_members as sample_members,
     tune as tune,
 )
-from .plot import (
-    plot_energy as plot_energy,
-    plot_estimates as plot_estimates,
-    plot_tracking_errors as plot_tracking_errors,
-)
 
 __version__ = _package_version()
 
@@ -146,12 +132,6 @@ __all__ = [
     "SYSTEMS",
     "Case",
     "case",
-    # robots from URDF (all robot names: phadapt.robots)
-    "Friction",
-    "Payload",
-    "from_urdf",
-    "identifiability",
-    "load_robot",
     # controllers: gains, desired motions, the laws (30), (33)-(34) and classical ones
     "AbstractAdaptiveLaw",
     "AbstractController",
@@ -183,7 +163,6 @@ __all__ = [
     "Sensor",
     "SigmaModification",
     # simulation: solver options, the closed loop, solves
-    "JOB_DEFAULTS",
     "ClassicalRK4",
     "ClosedLoopSolution",
     "SolverOptions",
@@ -192,8 +171,6 @@ __all__ = [
     "lyapunov",
     "simulate",
     "solve",
-    "solve_batch",
-    "solve_on_lanes",
     "solver_options",
     "vector_field",
     # batches: Monte Carlo and the comparison of controllers
@@ -204,6 +181,7 @@ __all__ = [
     "Sampler",
     "UniformSampler",
     "compare",
+    "default_controllers",
     "envelope",
     "format_table",
     "monte_carlo",
@@ -228,13 +206,10 @@ __all__ = [
     "sample_initial_states",
     "sample_members",
     "tune",
-    # figures of one solution (all figures: phadapt.plot)
-    "plot_energy",
-    "plot_estimates",
-    "plot_tracking_errors",
     # machine
     "use_cpu_devices",
-    # namespaces
+    # namespaces: robots from URDF (phadapt.robots), figures (phadapt.plot), the paper's
+    # studies (phadapt.paper), the command line (phadapt.cli); each name has one home
     "cli",
     "paper",
     "plot",

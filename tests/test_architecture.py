@@ -157,3 +157,62 @@ def test_importing_phadapt_does_not_import_matplotlib():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+NAMESPACES = ("phadapt", "phadapt.robots", "phadapt.plot", "phadapt.paper", "phadapt.cli")
+
+
+def _public_names(module) -> dict[str, object]:
+    """The public names of a namespace: its ``__all__`` and every attribute not named
+    privately, modules (the namespaces themselves) aside."""
+    import inspect
+
+    names = {n for n in dir(module) if not n.startswith("_")} | set(module.__all__)
+    return {
+        n: getattr(module, n, None)
+        for n in names
+        if not inspect.ismodule(getattr(module, n, None))
+    }
+
+
+def _one_home_problems(namespaces: dict) -> list[str]:
+    """Every way `namespaces` (``{qualified name: module}``) break "one home per name": a
+    name in two ``__all__``s, an ``__all__`` entry the module lacks, or one name for two
+    different objects in two namespaces."""
+    problems, homes = [], {}
+    for ns, module in namespaces.items():
+        for name in module.__all__:
+            if not hasattr(module, name):
+                problems.append(f"{ns}.__all__ lists {name!r}, which {ns} lacks")
+            homes.setdefault(name, []).append(ns)
+    problems += [
+        f"{name!r} is exported from {' and '.join(where)}"
+        for name, where in sorted(homes.items())
+        if len(where) > 1
+    ]
+    seen = {}
+    for ns, module in namespaces.items():
+        for name, obj in sorted(_public_names(module).items()):
+            for other_ns, other in seen.get(name, []):
+                if other is not obj:
+                    problems.append(f"{ns}.{name} and {other_ns}.{name} are different objects")
+            seen.setdefault(name, []).append((ns, obj))
+    return problems
+
+
+def test_every_public_name_has_one_home():
+    """Robot names live in phadapt.robots, figures in phadapt.plot, the paper's studies in
+    phadapt.paper; a name is exported once, and one name means one object."""
+    import importlib
+    import types
+
+    namespaces = {ns: importlib.import_module(ns) for ns in NAMESPACES}
+    assert _one_home_problems(namespaces) == []
+    # The check can fail: each kind of problem is found.
+    a = types.SimpleNamespace(__all__=["f", "g", "lost"], f=len, g=abs)
+    b = types.SimpleNamespace(__all__=["f"], f=len, g=min)
+    found = _one_home_problems({"a": a, "b": b})
+    assert "a.__all__ lists 'lost', which a lacks" in found
+    assert "'f' is exported from a and b" in found
+    assert "b.g and a.g are different objects" in found
+    assert len(found) == 3

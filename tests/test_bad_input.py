@@ -294,7 +294,6 @@ def test_case_name_must_be_a_string():
         (dict(num_save=3.5), r"`num_save` must be an integer >= 2, got 3\.5"),
         (dict(num_save=-3), "`num_save` must be an integer >= 2, got -3"),
         (dict(sampler="uniform"), "`sampler` must be a function sampler"),
-        (dict(seed=1.5), r"`seed` must be an integer, got 1\.5"),
         (dict(key=0), r"`key` must be a jax\.random\.key, got 0"),
         (dict(trajectories=5), "`trajectories` must be a sequence of member indices, got 5"),
     ],
@@ -356,14 +355,14 @@ def test_results_are_not_written_or_listed_wrongly(tmp_path, monkeypatch):
 
 
 def test_compare_refuses_a_string_and_an_unused_adaptation():
-    run = dict(n=1, t1=0.2, num_save=3)
-    with pytest.raises(
-        ValueError, match=r"`controllers` must be a sequence of names.*'nominal'"
-    ):
-        phadapt.compare(controllers="nominal", **run)
+    system = phadapt.planar_2r()
+    with pytest.raises(ValueError, match=r"`names` must be a sequence of names.*'nominal'"):
+        phadapt.default_controllers(system, names="nominal")
+    with pytest.raises(ValueError, match="`controllers` must be a sequence or a name"):
+        phadapt.compare(system, "nominal", n=1, t1=0.2, num_save=3)
     # With only non-adaptive laws the adaptation was ignored without a word.
     with pytest.raises(ValueError, match="`adaptation` must be an AbstractAdaptation"):
-        phadapt.compare(controllers=("nominal",), adaptation="projection", **run)
+        phadapt.default_controllers(system, names=("nominal",), adaptation="projection")
 
 
 # -- tuning -------------------------------------------------------------------------------
@@ -391,7 +390,7 @@ def test_tune_and_its_helpers_name_the_bad_argument(loop):
     run = dict(steps=1, train_batch=1, heldout_batch=1, cost=cost, progress=False)
     for changes, message in (
         (dict(cost={"horizon": 0.2}), "`cost` must be a TuningCost, got dict"),
-        (dict(seed=1.5), r"`seed` must be an integer, got 1\.5"),
+        (dict(key=1.5), r"`key` must be a jax\.random\.key, got 1\.5"),
         (dict(optimizer="adam"), "`optimizer` must be an optax GradientTransformation"),
         (dict(callback=1), r"`callback` must be callable\(step, J\), got int"),
         (dict(learning_rate="a"), "`learning_rate` must be a number, got 'a'"),
@@ -406,16 +405,18 @@ def test_tune_and_its_helpers_name_the_bad_argument(loop):
     states = r"`x0s` must be a batch of flat initial states, shape \(n, 11\) with n >= 1"
     with pytest.raises(ValueError, match=states + r".*got \(0, 11\)"):
         phadapt.batch_cost(params, system, law, x0s[:0], cost)  # was a ZeroDivisionError
-    for args, message in (
-        ((params, system, law, x0s, cost, 0), "`max_evals` must be a positive integer, got 0"),
-        (
-            (law.gains, system, law, x0s, cost, 3),
-            "`params0` must be a PositiveGains or NaturalFrequencyGains, got Gains",
-        ),
-        ((params, system, law, x0s[:, :5], cost, 3), states + r".*got \(2, 5\)"),
+    search = dict(train_batch=1, heldout_batch=1, cost=cost)
+    for changes, message in (
+        (dict(max_evals=0), "`max_evals` must be a positive integer, got 0"),
+        (dict(max_seconds=-1.0), "`max_seconds` must be a positive number, got -1.0"),
+        (dict(train_batch=0), "`train_batch` must be an integer >= 1, got 0"),
+        (dict(key=3), r"`key` must be a jax\.random\.key, got 3"),
+        (dict(parameterization="exp"), "`parameterization` must be one of"),
     ):
         with pytest.raises(ValueError, match=message):
-            phadapt.nelder_mead_tune(*args)
+            phadapt.nelder_mead_tune(system, law, **{**search, **changes})
+    with pytest.raises(TypeError, match="seed"):
+        phadapt.cma_es_tune(system, law, seed=0, **search)
     with pytest.raises(ValueError, match="`horizon` must be positive and finite, got 0.0"):
         phadapt.error_envelope(system, law, law.gains, x0s, 0.0, num=3)
     with pytest.raises(ValueError, match="`num` must be an integer >= 2, got 1"):
@@ -496,7 +497,7 @@ def test_excitation_paper_and_plots_name_the_bad_argument(paper, tmp_path, monke
     assert list(tmp_path.iterdir()) == []
     solution = types.SimpleNamespace(parameter_names=system.parameter_names)
     with pytest.raises(ValueError, match=r"`real` must hold one value per parameter"):
-        phadapt.plot_estimates(solution, system)  # `system` for `system.real`
+        phadapt.plot.plot_estimates(solution, system)  # `system` for `system.real`
 
 
 # -- what stays valid -------------------------------------------------------------------

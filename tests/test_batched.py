@@ -9,7 +9,8 @@ import pytest
 from helpers import check_jit
 
 import phadapt
-from phadapt import ClassicalRK4, SolverOptions, solve_batch
+from phadapt import ClassicalRK4, SolverOptions
+from phadapt._sim import solve_batch
 
 T1 = 4.0
 TS = jnp.linspace(0.0, T1, 5)

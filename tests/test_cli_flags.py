@@ -353,8 +353,11 @@ def test_model_selects_the_system_of_compare(tmp_path, nominal_run):
     (row,) = report["rows"]
     # The Python API on the arm in a vertical plane gives the same row.
     chosen = case("vertical_2r")
-    grid = dict(controllers=("nominal",), n=4, chunk=4, t1=1.0, num_save=11, settle_tol=0.5)
-    comparison = phadapt.compare(chosen.system, chosen.trajectory, chosen.gains, **grid)
+    grid = dict(n=4, chunk=4, t1=1.0, num_save=11, settle_tol=0.5)
+    laws = phadapt.default_controllers(
+        chosen.system, chosen.trajectory, chosen.gains, names=("nominal",)
+    )
+    comparison = phadapt.compare(chosen.system, laws, **grid)
     (vertical,) = comparison.rows()
     assert np.isfinite(vertical["settling_time_median"])
     # To rounding: the command compiles its one chunk per law for one evaluation.

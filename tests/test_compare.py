@@ -10,7 +10,7 @@ import pytest
 from helpers import regressor_2r
 
 import phadapt
-from phadapt import compare, format_table
+from phadapt import compare, default_controllers, format_table
 from phadapt._analysis._excitation import (
     desired_excitation,
     excitation,
@@ -21,12 +21,13 @@ from phadapt.cli import main
 
 CONTROLLERS = ("slotine_li", "computed_torque")
 # The CLI test reuses these shapes, so its solves hit the fixture's compiled code.
-SETUP = dict(n=3, seed=5, t1=6.0, num_save=61, chunk=2)
+SETUP = dict(n=3, key=jax.random.key(5), t1=6.0, num_save=61, chunk=2)
 
 
 @pytest.fixture(scope="module")
 def comparison():
-    return compare(controllers=CONTROLLERS, **SETUP)
+    system = phadapt.planar_2r()
+    return compare(system, default_controllers(system, names=CONTROLLERS), **SETUP)
 
 
 def test_compare_members_equal_single_solves(paper, comparison):
@@ -85,10 +86,30 @@ def test_compare_table_rows(comparison):
 
 
 def test_compare_rejects_bad_input():
+    system = phadapt.planar_2r()
     with pytest.raises(ValueError, match="Unknown controller"):
-        compare(controllers=("pid",), n=1)
+        default_controllers(system, names=("pid",))
+    laws = default_controllers(system, names=("nominal", "pd_plus"))
     with pytest.raises(ValueError, match="positive int"):
-        compare(n=0)
+        compare(system, laws, n=0)
+    with pytest.raises(ValueError, match="must be an AbstractController.*got str"):
+        compare(system, {"nominal": "nominal"}, n=1)
+    with pytest.raises(ValueError, match="got one NominalTracking; write \\[controller\\]"):
+        compare(system, laws["nominal"], n=1)
+    with pytest.raises(ValueError, match="both be called 'nominal'"):
+        compare(system, [laws["nominal"], laws["nominal"]], n=1)
+    with pytest.raises(TypeError, match="seed"):
+        compare(system, laws, n=1, seed=0)
+
+
+def test_compare_names_a_sequence_by_its_laws():
+    """A sequence is named as `CONTROLLERS` names the laws, other laws by class name."""
+    from phadapt._batch._compare import _named
+
+    system = phadapt.planar_2r()
+    laws = default_controllers(system, names=("slotine_li", "nominal"))
+    assert list(_named(list(laws.values()))) == ["slotine_li", "nominal"]
+    assert list(_named({"mine": laws["nominal"]})) == ["mine"]
 
 
 def test_compare_cli(tmp_path, capsys, comparison):

@@ -262,7 +262,7 @@ def _check_simulation(states, run):
     assert float(sol.ybar_l2_squared[-1]) <= float(sol.l2_bound)  # (45)
     # The table of JOB_DEFAULTS is what the code holds.
     text = (DOCS / "simulation.md").read_text()
-    for job, defaults in phadapt.JOB_DEFAULTS.items():
+    for job, defaults in phadapt._sim.JOB_DEFAULTS.items():
         row = re.search(
             rf'^\| `"{job}"`[^|]*\| (.+?) \| (.+?) \| (.+?) \| (.+?) \|', text, re.M
         )

@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ def run(controller, n=N, **kwargs):
     system = phadapt.planar_2r()
     kwargs.setdefault("sampler", phadapt.UniformSampler(**SPREADS, velocity="ybar"))
     return phadapt.monte_carlo(
-        system, controller, n, seed=7, t1=T1, num_save=NUM_SAVE, progress=False, **kwargs
+        system, controller, n, key=jax.random.key(7), t1=T1, num_save=NUM_SAVE, progress=False, **kwargs
     )
 
 
@@ -209,7 +210,7 @@ def test_four_devices_equal_one(batch, tmp_path):
         system = phadapt.planar_2r()
         ctrl = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
         res = phadapt.monte_carlo(
-            system, ctrl, {N}, seed=7, t1={T1}, num_save={NUM_SAVE}, progress=False,
+            system, ctrl, {N}, key=jax.random.key(7), t1={T1}, num_save={NUM_SAVE}, progress=False,
             sampler=phadapt.UniformSampler(**{SPREADS!r}, velocity="ybar"), chunk=6,
         )
         assert res.info["devices"] == 4 and res.info["chunk"] == 8, res.info

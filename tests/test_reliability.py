@@ -256,7 +256,7 @@ def test_run_folder_fault_at_every_write(tmp_path, monkeypatch):
 
 # -- 4, 9: Monte Carlo keeps its chunks and resumes bitwise ------------------------------
 
-MC = dict(seed=3, t1=2.0, num_save=11, progress=False)
+MC = dict(key=jax.random.key(3), t1=2.0, num_save=11, progress=False)
 
 
 def test_monte_carlo_resumes_bitwise(case, tmp_path, monkeypatch):
@@ -276,18 +276,18 @@ def test_monte_carlo_resumes_bitwise(case, tmp_path, monkeypatch):
     with pytest.raises(Killed):
         phadapt.monte_carlo(system, controller, 5, chunk=2, checkpoint_dir=chunks, **MC)
     monkeypatch.undo()
-    assert len(list(chunks.glob("chunk-*.npz"))) == 1
+    assert len(list(chunks.glob("chunk-*.ckpt"))) == 1
     resumed = phadapt.monte_carlo(system, controller, 5, chunk=2, checkpoint_dir=chunks, **MC)
     leaves_equal(resumed.metrics, whole.metrics)
-    assert len(list(chunks.glob("chunk-*.npz"))) == 3
+    assert len(list(chunks.glob("chunk-*.ckpt"))) == 3
     # Another configuration is refused, naming what differs; a damaged chunk names its file.
     with pytest.raises(ValueError, match="another chunk"):
         phadapt.monte_carlo(system, controller, 5, chunk=3, checkpoint_dir=chunks, **MC)
     with pytest.raises(ValueError, match="arrays_sha256"):
         phadapt.monte_carlo(
-            system, controller, 5, chunk=2, checkpoint_dir=chunks, **{**MC, "seed": 4}
+            system, controller, 5, chunk=2, checkpoint_dir=chunks, **{**MC, "key": jax.random.key(4)}
         )
-    last = sorted(chunks.glob("chunk-*.npz"))[-1]
+    last = sorted(chunks.glob("chunk-*.ckpt"))[-1]
     last.write_bytes(b"PK broken")
     with pytest.raises(ValueError, match=last.name):
         phadapt.monte_carlo(system, controller, 5, chunk=2, checkpoint_dir=chunks, **MC)
@@ -424,7 +424,7 @@ def test_envelope_of_failed_runs_says_so():
 
 
 def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
-    import phadapt._tuning._tune as tuning
+    import phadapt._tuning._run as tuning
 
     def failing(labelled, *args):
         return {"initial": 0.1, "failed_initial": 0, "final": None, "failed_final": 1}
@@ -484,7 +484,7 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
 
     system = phadapt.planar_2r()
     law = phadapt.AdaptivePH(
-        system, phadapt.paper.paper_trajectory(), phadapt.paper.paper_gains()
+        system, phadapt.paper_trajectory(), phadapt.paper_gains()
     )
     kwargs = dict(t1=0.5, num_save=3, chunk=2, progress=False)
     reference = phadapt.monte_carlo(system, law, 6, **kwargs)
@@ -529,7 +529,7 @@ def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
 
     system = phadapt.planar_2r()
     law = phadapt.AdaptivePH(
-        system, phadapt.paper.paper_trajectory(), phadapt.paper.paper_gains()
+        system, phadapt.paper_trajectory(), phadapt.paper_gains()
     )
     event, seen = threading.Event(), []
     original = engine._chunk

@@ -32,7 +32,7 @@ def test_gradient_matches_central_differences(paper_case):
     """jax.grad through diffrax against central differences, paper case, T = 20 s."""
     system, controller = paper_case
     cost = TuningCost()
-    x0s = sample_initial_states(system, controller, cost, 4, jax.random.PRNGKey(3))
+    x0s = sample_initial_states(system, controller, cost, 4, jax.random.key(3))
     params = PositiveGains.from_gains(controller.gains)
     _, _, grads = batch_cost_and_grad(params, system, controller, x0s, cost)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
@@ -60,7 +60,7 @@ def test_positive_gains_round_trip_and_stay_positive(parameterization):
     for name in ("kp", "kd", "ka"):
         np.testing.assert_allclose(getattr(back, name), getattr(gains, name), rtol=1e-12)
     noisy = jax.tree_util.tree_map(
-        lambda x: x + 3.0 * jax.random.normal(jax.random.PRNGKey(0), x.shape), params
+        lambda x: x + 3.0 * jax.random.normal(jax.random.key(0), x.shape), params
     )
     for g in (noisy.to_gains().kp, noisy.to_gains().kd, noisy.to_gains().ka):
         assert np.all(np.linalg.eigvalsh(np.asarray(g)) > 0)
@@ -69,7 +69,7 @@ def test_positive_gains_round_trip_and_stay_positive(parameterization):
 def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     system, controller = paper_case
     kwargs = dict(
-        train_batch=4, heldout_batch=4, seed=5, cost=SHORT, progress=False, checkpoint_every=2
+        train_batch=4, heldout_batch=4, key=jax.random.key(5), cost=SHORT, progress=False, checkpoint_every=2
     )
     full = tune(system, controller, steps=4, checkpoint_dir=tmp_path / "full", **kwargs)
     tune(system, controller, steps=2, checkpoint_dir=tmp_path / "split", **kwargs)
@@ -84,15 +84,17 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     ):
         np.testing.assert_array_equal(a, b)
     assert resumed.heldout == full.heldout
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(ValueError, match="another key"):
         tune(
             system,
             controller,
             steps=4,
             checkpoint_dir=tmp_path / "split",
             resume=True,
-            **{**kwargs, "seed": 6},
+            **{**kwargs, "key": jax.random.key(6)},
         )
+    with pytest.raises(TypeError, match="seed"):
+        tune(system, controller, steps=1, seed=5)
 
 
 def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
@@ -103,7 +105,7 @@ def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
         steps=8,
         train_batch=4,
         heldout_batch=8,
-        seed=1,
+        key=jax.random.key(1),
         cost=SHORT,
         progress=False,
     )
@@ -173,7 +175,7 @@ def test_natural_frequency_gains_round_trip_and_stay_positive(paper_case):
     for name in ("kp", "kd", "ka"):
         np.testing.assert_allclose(getattr(back, name), getattr(gains, name), rtol=1e-12)
     for seed in range(5):
-        key = jax.random.PRNGKey(seed)
+        key = jax.random.key(seed)
         noisy = jax.tree_util.tree_map(
             lambda x, key=key: x + 3.0 * jax.random.normal(key, x.shape), params
         )
@@ -316,7 +318,7 @@ def test_limit_penalty_keeps_the_tuned_gains_inside_the_limits(paper_case):
         steps=6,
         train_batch=2,
         heldout_batch=2,
-        seed=3,
+        key=jax.random.key(3),
         cost=LIMITED,
         progress=False,
         learning_rate=0.1,
@@ -336,7 +338,7 @@ def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
         steps=3,
         train_batch=2,
         heldout_batch=2,
-        seed=0,
+        key=jax.random.key(0),
         cost=SHORT,
         progress=False,
         parameterization="natural",
@@ -349,22 +351,31 @@ def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
 
 @pytest.mark.parametrize("search", ["nelder_mead_tune", "cma_es_tune"])
 def test_gradient_free_baselines_keep_their_budgets(paper_case, search):
+    """Keyword-based as `tune`, on its members: the same key draws the same batches; the
+    result is a `TuningResult` whose histories follow the best cost met."""
     system, controller = paper_case
-    x0s = sample_initial_states(system, controller, SHORT, 2, jax.random.PRNGKey(0))
+    key = jax.random.key(4)
+    run = dict(train_batch=2, heldout_batch=2, key=key, cost=SHORT)
+    train = phadapt.sample_members(system, controller, SHORT, 2, jax.random.split(key)[0])
     params0 = PositiveGains.from_gains(controller.gains)
-    j0 = float(batch_cost(params0, system, controller, x0s, SHORT)[0])
-    params, history = getattr(phadapt, search)(
-        params0, system, controller, x0s, SHORT, max_evals=25
-    )
-    assert 1 <= len(history) <= 25
+    j0 = float(batch_cost(params0, system, controller, train, SHORT)[0])
+    result = getattr(phadapt, search)(system, controller, max_evals=25, **run)
+    assert isinstance(result, phadapt.TuningResult)
+    history = result.evaluations
+    assert 1 <= len(history) == result.steps <= 25
     best = [row[2] for row in history]
+    assert best == result.loss_history
     assert best == sorted(best, reverse=True) and best[-1] <= j0
-    assert float(batch_cost(params, system, controller, x0s, SHORT)[0]) == pytest.approx(
-        best[-1]
+    assert float(batch_cost(result.params, system, controller, train, SHORT)[0]) == (
+        pytest.approx(best[-1])
     )
-    _, timed = getattr(phadapt, search)(
-        params0, system, controller, x0s, SHORT, max_evals=10**6, max_seconds=1.0
-    )
+    assert history[result.tuned["best_step"] - 1][2] == best[-1]
+    assert result.optimizer["name"] == search.removesuffix("_tune").replace("_", "-")
+    assert result.final_gains == result.params.to_gains().diagonals()
+    assert result.heldout["initial"] is not None and "evaluations" in result.to_json()
+    timed = getattr(phadapt, search)(
+        system, controller, max_evals=10**6, max_seconds=1.0, **run
+    ).evaluations
     assert timed[-1][1] < 1.0 + 2.0  # one evaluation past the budget at most
 
 
@@ -374,7 +385,7 @@ def test_resume_refuses_another_system_and_an_edited_history(paper_case, tmp_pat
     from phadapt._tuning._checkpoint import checkpoint_path
 
     system, controller = paper_case
-    kwargs = dict(train_batch=2, heldout_batch=2, seed=5, cost=SHORT, progress=False)
+    kwargs = dict(train_batch=2, heldout_batch=2, key=jax.random.key(5), cost=SHORT, progress=False)
     tune(system, controller, steps=2, checkpoint_dir=tmp_path, **kwargs)
     heavier = system.with_real(system.real * 1.1)
     with pytest.raises(ValueError, match="closed_loop"):
@@ -507,7 +518,7 @@ def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, m
         return value, status, grads
 
     monkeypatch.setattr(tuning, "batch_cost_and_grad", flaky)
-    kwargs = dict(train_batch=2, heldout_batch=2, seed=0, cost=SHORT, progress=False)
+    kwargs = dict(train_batch=2, heldout_batch=2, key=jax.random.key(0), cost=SHORT, progress=False)
     result = tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
     assert len(calls) == 4 and len(result.loss_history) == 3
     full = np.asarray(calls[1].kp_raw - calls[0].kp_raw)  # the update taken back

@@ -2,14 +2,23 @@
 results and statistics, the controller comparison and the Sec. V sweep. Imports the
 systems, controllers and simulation layers."""
 
+from ._checkpoint import (
+    arrays_sha256 as arrays_sha256,
+    key_json as key_json,
+    read_sealed as read_sealed,
+    refuse_other as refuse_other,
+    write_sealed as write_sealed,
+)
 from ._compare import (
     CONTROLLERS as CONTROLLERS,
     LABELS as LABELS,
     Comparison as Comparison,
     compare as compare,
+    default_controllers as default_controllers,
     format_table as format_table,
     write_comparison as write_comparison,
 )
+from ._engine import member_noise_key as member_noise_key
 from ._metrics import Metrics as Metrics, settling_time as settling_time
 from ._montecarlo import (
     MonteCarloResult as MonteCarloResult,

@@ -7,12 +7,14 @@ and PD+ feed back ``-Kp qbar - Kd ybar`` in torque units. Each controller is one
 `monte_carlo` run with the same key and sampler: member ``i`` is drawn from
 ``jax.random.fold_in(key, i)`` (the sampler sees the controller only through its desired
 trajectory, which all of them share), so the set is the one ``phadapt.monte_carlo`` draws
-for the same seed and sampler.
+for the same key and sampler.
 """
 
 import pathlib
+from collections.abc import Mapping, Sequence
 
 import equinox as eqx
+import jax
 import numpy as np
 
 from .._controllers import (
@@ -25,6 +27,7 @@ from .._controllers import (
     Gains,
     NominalTracking,
     PDPlusFeedforward,
+    PlainAdaptation,
     SlotineLi,
     paper_gains,
     paper_trajectory,
@@ -32,6 +35,7 @@ from .._controllers import (
 from .._io import write_json, write_text
 from .._sim import Deployment, SolverOptions, Status
 from .._systems import MechanicalSystem, planar_2r
+from ._checkpoint import key_json
 from ._montecarlo import MonteCarloResult, monte_carlo
 
 #: Controller name -> class, in table order.
@@ -144,23 +148,106 @@ def _row(name: str, m: dict) -> dict:
     }
 
 
-def _build(name: str, system, trajectory, gains, adaptation=None) -> AbstractController:
-    if name not in CONTROLLERS:
-        raise ValueError(f"Unknown controller {name!r}; choose from {list(CONTROLLERS)}.")
-    law = CONTROLLERS[name]
-    if adaptation is not None and issubclass(law, AbstractAdaptiveLaw):
-        return law(system, trajectory, gains, adaptation)
-    return law(system, trajectory, gains)
-
-
-def compare(
+def default_controllers(
     system: MechanicalSystem | None = None,
     trajectory: AbstractTrajectory | None = None,
     gains: Gains | None = None,
     *,
-    controllers=tuple(CONTROLLERS),
+    names=tuple(CONTROLLERS),
+    adaptation: AbstractAdaptation | None = None,
+) -> dict[str, AbstractController]:
+    """The controllers of `CONTROLLERS` with matched gains (module docstring), by name.
+
+    **Arguments:**
+
+    - `system`, `trajectory`, `gains`: default the paper's 2R arm, sinusoid and gains.
+    - `names`: which of ``CONTROLLERS`` (``"nominal"``, ``"ph_adaptive"``,
+      ``"slotine_li"``, ``"computed_torque"``, ``"pd_plus"``; all by default), in order.
+    - `adaptation`: e.g. `Projection`: modifies the update of the adaptive laws (PH and
+      Slotine-Li).
+
+    **Returns:** ``{name: controller}``, what `compare` takes.
+
+    **Raises:** `ValueError` for an unknown name, `names` given as one string or empty,
+    or an `adaptation` that is not an `AbstractAdaptation`.
+    """
+    system = planar_2r() if system is None else system
+    trajectory = paper_trajectory() if trajectory is None else trajectory
+    gains = paper_gains() if gains is None else gains
+    if isinstance(names, str):
+        raise ValueError(
+            f"`names` must be a sequence of names, got the string {names!r}; "
+            f"write ({names!r},)."
+        )
+    if not names:
+        raise ValueError("`names` is empty.")
+    if adaptation is not None and not isinstance(adaptation, AbstractAdaptation):
+        raise ValueError(
+            "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
+            f"DeadZone), got {type(adaptation).__name__}."
+        )
+    built = {}
+    for name in names:
+        if name not in CONTROLLERS:
+            raise ValueError(f"Unknown controller {name!r}; choose from {list(CONTROLLERS)}.")
+        law = CONTROLLERS[name]
+        adaptive = adaptation is not None and issubclass(law, AbstractAdaptiveLaw)
+        built[name] = (
+            law(system, trajectory, gains, adaptation)
+            if adaptive
+            else law(system, trajectory, gains)
+        )
+    return built
+
+
+def _named(controllers) -> dict[str, AbstractController]:
+    """`controllers` as ``{name: controller}``: a mapping as given, a sequence named by
+    `CONTROLLERS` (or the class name where it is not there)."""
+    if isinstance(controllers, AbstractController) or isinstance(controllers, str):
+        raise ValueError(
+            "`controllers` must be a sequence or a name -> controller mapping of "
+            f"AbstractControllers, got one {type(controllers).__name__}; write [controller]."
+        )
+    if isinstance(controllers, Mapping):
+        named = dict(controllers)
+    else:
+        names_of = {law: name for name, law in CONTROLLERS.items()}
+        named = {}
+        for controller in controllers:
+            name = names_of.get(type(controller), type(controller).__name__)
+            if name in named:
+                raise ValueError(
+                    f"Two controllers would both be called {name!r}; pass a mapping "
+                    "{name: controller} to name them."
+                )
+            named[name] = controller
+    if not named:
+        raise ValueError("`controllers` is empty.")
+    for name, controller in named.items():
+        if not isinstance(controller, AbstractController):
+            raise ValueError(
+                f"`controllers[{name!r}]` must be an AbstractController (e.g. from "
+                f"`default_controllers`), got {type(controller).__name__}."
+            )
+    return named
+
+
+def _adaptation_name(controllers) -> str | None:
+    """The adaptation of the adaptive laws, by type name (None: all plain)."""
+    kinds = {
+        type(c.adaptation).__name__
+        for c in controllers.values()
+        if isinstance(c, AbstractAdaptiveLaw) and not isinstance(c.adaptation, PlainAdaptation)
+    }
+    return None if not kinds else ", ".join(sorted(kinds))
+
+
+def compare(
+    system: MechanicalSystem,
+    controllers: Sequence[AbstractController] | Mapping[str, AbstractController],
+    *,
     n: int = 64,
-    seed: int = 0,
+    key: jax.Array | None = None,
     sampler=None,
     t1: float = 40.0,
     num_save: int = 401,
@@ -168,7 +255,6 @@ def compare(
     options: SolverOptions | None = None,
     chunk: int = 64,
     deployment: Deployment | None = None,
-    adaptation: AbstractAdaptation | None = None,
 ) -> Comparison:
     """Run several controllers on one shared Monte Carlo set.
 
@@ -178,49 +264,34 @@ def compare(
 
     **Main arguments:**
 
-    - `system`, `trajectory`, `gains`: default the paper's 2R arm, sinusoid and gains.
-    - `controllers`: names of ``CONTROLLERS`` (``"nominal"``, ``"ph_adaptive"``,
-      ``"slotine_li"``, ``"computed_torque"``, ``"pd_plus"``; all by default).
+    - `system`: the `MechanicalSystem` the controllers were built for.
+    - `controllers`: `AbstractController`s, as `monte_carlo` takes one: a
+      ``{name: controller}`` mapping, or a sequence (named as in ``CONTROLLERS``, other
+      laws by their class name). `default_controllers` builds the matched set.
     - `n`: the number of members (64).
 
     **Other arguments:**
 
-    - `seed`, `sampler`: the draws (default `UniformSampler()`: ``qbar(0)`` within +-0.5
-      rad, ``p0 = 0``, real parameters within +-20 % of Table I).
+    - `key`, `sampler`: the draws (`key` a ``jax.random.key``, ``None``:
+      ``jax.random.key(0)``; default `UniformSampler()`: ``qbar(0)`` within +-0.5 rad,
+      ``p0 = 0``, real parameters within +-20 % of Table I).
     - `t1`, `num_save`: 40 s saved at 401 points.
     - `settle_tol`: [rad] (0.01).
     - `options`: a `SolverOptions` (default ``solver_options("batch")``).
     - `chunk`: members per compiled call.
     - `deployment`: a `Deployment`: every controller runs sampled, with the same sensors,
       actuators and noise draws (``None``: the continuous loop).
-    - `adaptation`: e.g. `Projection`: modifies the update of the adaptive laws (PH and
-      Slotine-Li).
 
     **Returns:** a `Comparison`.
 
-    **Raises:** `ValueError` for an unknown controller name, `controllers` given as one
-    string or empty, a non-positive `n`, an `adaptation` that is not an
-    `AbstractAdaptation`, and as `monte_carlo`.
+    **Raises:** `ValueError` for `controllers` that are empty, one controller or not
+    `AbstractController`s, two controllers of one name, a non-positive `n`, and as
+    `monte_carlo`.
     """
-    system = planar_2r() if system is None else system
-    trajectory = paper_trajectory() if trajectory is None else trajectory
-    gains = paper_gains() if gains is None else gains
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"`n` must be a positive int, got {n!r}.")
-    if isinstance(controllers, str):
-        raise ValueError(
-            f"`controllers` must be a sequence of names, got the string {controllers!r}; "
-            f"write ({controllers!r},)."
-        )
-    if not controllers:
-        raise ValueError("`controllers` is empty.")
-    if adaptation is not None and not isinstance(adaptation, AbstractAdaptation):
-        raise ValueError(
-            "`adaptation` must be an AbstractAdaptation (Projection, SigmaModification, "
-            f"DeadZone), got {type(adaptation).__name__}."
-        )
-    built = {name: _build(name, system, trajectory, gains, adaptation) for name in controllers}
-    batch = dict(seed=seed, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
+    built = _named(controllers)
+    batch = dict(key=key, sampler=sampler, t1=t1, num_save=num_save, settle_tol=settle_tol)
     batch |= dict(options=options, chunk=chunk, progress=False, deployment=deployment)
     metrics, timings, first = {}, {}, None
     for name, controller in built.items():
@@ -228,18 +299,20 @@ def compare(
         first = result if first is None else first
         metrics[name] = _comparison_metrics(result, system.nominal)
         timings[name] = result.info["wall_time_s"]
+    gains = {name: c.gains.diagonals() for name, c in built.items()}
+    matched = all(g == next(iter(gains.values())) for g in gains.values())
     info = {
         "n": n,
-        "seed": seed,
+        "key": key_json(jax.random.key(0) if key is None else key),
         "t1": float(t1),
         "num_save": int(num_save),
         "settle_tol": float(settle_tol),
-        "gains": gains.diagonals(),
+        "gains": next(iter(gains.values())) if matched else gains,
         "parameter_names": list(system.parameter_names),
         "devices": first.info["devices"],
         "wall_time_s": timings,
         "deployment": first.info["deployment"],
-        "adaptation": None if adaptation is None else type(adaptation).__name__,
+        "adaptation": _adaptation_name(built),
     }
     return Comparison(
         names=tuple(built),
@@ -291,13 +364,16 @@ def format_table(comparison: Comparison, markdown: bool = False) -> str:
     return "\n".join(fmt_row.format(*row) for row in [head, *body])
 
 
-def write_comparison(comparison: Comparison, out, run_id: str | None = None) -> pathlib.Path:
+def write_comparison(
+    comparison: Comparison, out, run_id: str | None = None, extra: dict | None = None
+) -> pathlib.Path:
     """Write compare.json and compare.md (the table) into `out`; returns the folder.
     (The figure, `phadapt.plot.comparison`, is drawn by the caller.) `run_id`, if given,
-    is recorded in compare.json (`phadapt._io.RunFolder`)."""
+    is recorded in compare.json (`phadapt._io.RunFolder`), and so are the fields of
+    `extra` (the command line's ``seed``)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    extra = {} if run_id is None else {"run_id": run_id}
+    extra = dict(extra or {}) | ({} if run_id is None else {"run_id": run_id})
     write_json(out / "compare.json", {"rows": comparison.rows(), **comparison.info, **extra})
     write_text(out / "compare.md", format_table(comparison, markdown=True) + "\n")
     return out

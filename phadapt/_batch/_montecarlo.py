@@ -123,10 +123,10 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         raise ValueError(f"`settle_tol` must be positive, got {settle_tol}.")
 
 
-def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
+def check_batch_arguments(sampler, n, key, trajectories) -> None:
     """`monte_carlo`'s sampler and randomness: a callable sampler (a `RadialSampler` with
-    at least `n` distinct members), an integer `seed`, a JAX `key`, and a sequence of
-    `trajectories` indices."""
+    at least `n` distinct members), a JAX `key`, and a sequence of `trajectories`
+    indices."""
     if not callable(sampler):
         raise ValueError(
             "`sampler` must be a function sampler(key, index, system, controller) -> "
@@ -138,8 +138,6 @@ def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
             f"({len(sampler.radii)} radii x {sampler.num_directions} directions): the rest "
             "would repeat its last radius."
         )
-    if not is_integer(seed):
-        raise ValueError(f"`seed` must be an integer, got {seed!r}.")
     check_key(key)
     if isinstance(trajectories, str) or not hasattr(trajectories, "__iter__"):
         raise ValueError(
@@ -159,7 +157,7 @@ def check_memory(system: MechanicalSystem, n: int, num_save: int) -> None:
         raise ValueError(
             f"n={n} members need about {int(n) * per_member / 1e9:.3g} GB for their "
             f"results ({per_member} bytes each) and this machine has "
-            f"{available / 1e9:.3g} GB: run fewer members (several runs with other seeds)."
+            f"{available / 1e9:.3g} GB: run fewer members (several runs with other keys)."
         )
 
 
@@ -168,8 +166,7 @@ def monte_carlo(
     controller: AbstractController,
     n: int,
     *,
-    seed: int = 0,
-    key=None,
+    key: jax.Array | None = None,
     sampler: Sampler | None = None,
     t1: float = 40.0,
     num_save: int = 401,
@@ -194,7 +191,7 @@ def monte_carlo(
     - `n`: the number of members. Member ``i`` is drawn from
       ``jax.random.fold_in(key, i)``, so the draws do not depend on `chunk` or `devices`
       (the numbers only to rounding, see Determinism below).
-    - `seed` or `key`: the randomness (`key`, a ``jax.random.key``, wins if given).
+    - `key`: the randomness, a ``jax.random.key`` (``None``: ``jax.random.key(0)``).
     - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``, a
       traceable function for one member; default ``UniformSampler()`` (qbar(0) within
       +-0.5 rad, p0 = 0, real parameters within +-20 % of ``system.real``).
@@ -258,8 +255,7 @@ def monte_carlo(
     non-positive `t1`, `num_save` not an integer >= 2, save times that do not start at 0
     and increase, a non-positive `settle_tol`, an unknown `batching`, `options` that are
     not a `SolverOptions`, a `sampler` that is not callable (or a `RadialSampler` with
-    fewer than `n` members), a `seed` that is not an integer or a `key` that is not a
-    ``jax.random.key``, a `deployment` that does not fit the system, or `trajectories`
+    fewer than `n` members), a `key` that is not a ``jax.random.key``, a `deployment` that does not fit the system, or `trajectories`
     that are not a sequence of indices in ``[0, n)``.
     """
     start = time.perf_counter()
@@ -273,8 +269,8 @@ def monte_carlo(
     if batching not in ("per-member", "shared-step"):
         raise ValueError(f'`batching` must be "per-member" or "shared-step", got {batching!r}.')
     sampler = UniformSampler() if sampler is None else sampler
-    check_batch_arguments(sampler, n, seed, key, trajectories)
-    key = jax.random.key(seed) if key is None else key
+    check_batch_arguments(sampler, n, key, trajectories)
+    key = jax.random.key(0) if key is None else key
     options = solver_options("batch") if options is None else options
     if not isinstance(options, SolverOptions):
         raise ValueError(f"`options` must be a SolverOptions, got {type(options).__name__}.")

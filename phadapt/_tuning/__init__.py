@@ -2,29 +2,31 @@
 the error envelope. Imports the systems, controllers, simulation and batch layers."""
 
 from ._baselines import cma_es_tune as cma_es_tune, nelder_mead_tune as nelder_mead_tune
-from ._checkpoint import CHECKPOINT_NAME as CHECKPOINT_NAME
-from ._cost import (
+from ._batch_cost import (
     MemberCost as MemberCost,
-    TuningCost as TuningCost,
-    TuningMembers as TuningMembers,
     batch_cost as batch_cost,
     batch_cost_and_grad as batch_cost_and_grad,
     batch_cost_parts as batch_cost_parts,
     default_adjoint as default_adjoint,
-    sample_initial_states as sample_initial_states,
-    sample_members as sample_members,
     training_deployment as training_deployment,
 )
+from ._checkpoint import CHECKPOINT_NAME as CHECKPOINT_NAME
+from ._cost import TuningCost as TuningCost
 from ._envelope import error_envelope as error_envelope
+from ._members import (
+    TuningMembers as TuningMembers,
+    sample_initial_states as sample_initial_states,
+    sample_members as sample_members,
+)
 from ._parameters import (
     AbstractGainParameters as AbstractGainParameters,
     NaturalFrequencyGains as NaturalFrequencyGains,
     PositiveGains as PositiveGains,
     parameter_kind as parameter_kind,
 )
-from ._tune import (
+from ._run import (
     PARAMETERIZATIONS as PARAMETERIZATIONS,
     TuningResult as TuningResult,
     start_parameters as start_parameters,
-    tune as tune,
 )
+from ._tune import tune as tune

@@ -1,14 +1,25 @@
-"""Gradient-free baselines for gain tuning, over the same flattened parameters and the
-same batch cost as `tune`: Nelder-Mead (scipy) and CMA-ES (pycma, ``phadapt[bench]``)."""
+"""Gradient-free baselines for gain tuning, over the same flattened parameters, the same
+members and the same batch cost as `tune`: Nelder-Mead (scipy) and CMA-ES (pycma,
+``phadapt[bench]``)."""
 
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._controllers import AbstractController
 from .._misc import is_integer
-from ._cost import as_members, batch_cost
-from ._parameters import AbstractGainParameters, flat_parameters
+from .._sim import Deployment
+from .._systems import MechanicalSystem
+from ._batch_cost import batch_cost, training_deployment
+from ._cost import TuningCost
+from ._parameters import flat_parameters
+from ._run import TuningResult, prepare_run
+
+#: Where CMA-ES's own random seed comes from: ``fold_in(key, SEARCH_STREAM)``, apart from
+#: the members' draws.
+SEARCH_STREAM = 0x636D6165
 
 
 class _Objective:
@@ -40,12 +51,7 @@ class _Objective:
         return bool(self.history) and limit is not None and spent >= limit
 
 
-def _check(params0, max_evals, max_seconds):
-    if not isinstance(params0, AbstractGainParameters):
-        raise ValueError(
-            f"`params0` must be a PositiveGains or NaturalFrequencyGains, got "
-            f"{type(params0).__name__}."
-        )
+def _check_budget(max_evals, max_seconds):
     if not (is_integer(max_evals) and max_evals >= 1):
         raise ValueError(f"`max_evals` must be a positive integer, got {max_evals!r}.")
     if max_seconds is not None and not (
@@ -58,31 +64,92 @@ class _OutOfTime(Exception):
     pass
 
 
+def _objective(system, controller, run, max_seconds) -> _Objective:
+    # Training as `tune` trains: the actuator's torque limit off, its penalty on.
+    trained_on = training_deployment(run.deployment)
+    return _Objective(
+        run.params0, system, controller, run.train, run.cost, trained_on, max_seconds
+    )
+
+
+def _result(system, controller, run, objective, method, parameterization, started):
+    flat0 = flat_parameters(run.params0)[0]
+    best_flat = flat0 if objective.best_flat is None else jnp.asarray(objective.best_flat)
+    best = objective.unravel(best_flat)
+    return run.result(
+        system,
+        controller,
+        best,
+        started=started,
+        tuned=best.describe() | {"best_step": _best_evaluation(objective.history)},
+        loss_history=[row[2] for row in objective.history],
+        steps=len(objective.history),
+        optimizer={
+            "name": method,
+            "learning_rate": None,
+            "parameterization": parameterization,
+            "gradient": None,
+        },
+        evaluations=[list(row) for row in objective.history],
+    )
+
+
+def _best_evaluation(history) -> int:
+    """The evaluation (counted from 1) that met the best cost; 0 for none finite."""
+    finite = [row for row in history if np.isfinite(row[2])]
+    if not finite:
+        return 0
+    best = min(row[2] for row in finite)
+    return next(row[0] for row in finite if row[2] == best)
+
+
 def nelder_mead_tune(
-    params0, system, controller, x0s, cost, max_evals: int, *, max_seconds=None, deployment=None
-):
-    """Minimize the same batch cost with scipy's Nelder-Mead (adaptive) over the flattened
+    system: MechanicalSystem,
+    controller: AbstractController,
+    *,
+    max_evals: int = 1000,
+    max_seconds: float | None = None,
+    train_batch: int = 64,
+    heldout_batch: int = 256,
+    key: jax.Array | None = None,
+    cost: TuningCost | None = None,
+    parameterization: str = "log",
+    deployment: Deployment | None = None,
+) -> TuningResult:
+    """Minimize `tune`'s batch cost with scipy's Nelder-Mead (adaptive) over the flattened
     parameters: a gradient-free baseline of `tune`. Each evaluation simulates the whole
-    batch once, as one forward pass of a gradient step.
+    training batch once, as one forward pass of a gradient step.
 
-    **Arguments:**
+    **Main arguments:** as `tune`: `system`, `controller` (its gains are the start),
+    `train_batch`, `heldout_batch`, `key` (with the same key, the same training and
+    held-out members as `tune`), `cost`, `parameterization` and `deployment` (trained
+    without the actuator's torque limit, evaluated with it, as `tune` does).
 
-    - `params0`: the start, a `PositiveGains` or `NaturalFrequencyGains`.
-    - `system`, `controller`, `x0s`, `cost`, `deployment`: as `batch_cost` (`x0s` the
-      members: a `TuningMembers` or flat initial states).
-    - `max_evals`: the budget of cost evaluations; `max_seconds`: a wall-time budget.
+    **Other arguments:** `max_evals`: the budget of cost evaluations (1000);
+    `max_seconds`: a wall-time budget (``None``: none), checked before each evaluation.
 
-    **Returns:** ``(params, history)``: the best parameters met; `history` has one
-    ``(evaluations, seconds, best J)`` row per cost evaluation.
+    **Returns:** a `TuningResult`: `steps` counts the cost evaluations, `loss_history`
+    and `evaluations` (rows ``(evaluations, seconds, best J)``) follow the best cost met,
+    ``tuned["best_step"]`` is the evaluation that met it, `optimizer` names
+    ``"nelder-mead"``; `heldout` as `tune`'s.
 
-    **Raises:** `ValueError` for `params0` of another type, a `max_evals` that is not a
-    positive integer, a `max_seconds` that is not positive, or members that do not fit
-    this closed loop (`batch_cost`).
+    **Raises:** `ValueError` as `tune` for the shared arguments, or for a `max_evals`
+    that is not a positive integer or a `max_seconds` that is not positive.
     """
-    _check(params0, max_evals, max_seconds)
-    members = as_members(system, controller, x0s)
-    objective = _Objective(params0, system, controller, members, cost, deployment, max_seconds)
-    flat0 = np.asarray(flat_parameters(params0)[0])
+    started = time.perf_counter()
+    _check_budget(max_evals, max_seconds)
+    run = prepare_run(
+        system,
+        controller,
+        cost=cost,
+        key=key,
+        train_batch=train_batch,
+        heldout_batch=heldout_batch,
+        parameterization=parameterization,
+        deployment=deployment,
+    )
+    objective = _objective(system, controller, run, max_seconds)
+    flat0 = np.asarray(flat_parameters(run.params0)[0])
 
     def timed(flat):
         if objective.out_of_time():
@@ -100,44 +167,58 @@ def nelder_mead_tune(
         )
     except _OutOfTime:
         pass
-    best = flat0 if objective.best_flat is None else objective.best_flat
-    return objective.unravel(jnp.asarray(best)), objective.history
+    return _result(system, controller, run, objective, "nelder-mead", parameterization, started)
 
 
 def cma_es_tune(
-    params0,
-    system,
-    controller,
-    x0s,
-    cost,
-    max_evals: int,
+    system: MechanicalSystem,
+    controller: AbstractController,
     *,
-    max_seconds=None,
+    max_evals: int = 1000,
+    max_seconds: float | None = None,
     sigma0: float = 0.3,
-    seed: int = 0,
-    deployment=None,
-):
-    """Minimize the same batch cost with CMA-ES (pycma) over the flattened parameters
+    train_batch: int = 64,
+    heldout_batch: int = 256,
+    key: jax.Array | None = None,
+    cost: TuningCost | None = None,
+    parameterization: str = "log",
+    deployment: Deployment | None = None,
+) -> TuningResult:
+    """Minimize `tune`'s batch cost with CMA-ES (pycma) over the flattened parameters
     (log-gains or log frequencies, so `sigma0` = 0.3 is a ~30 % first spread).
 
-    **Arguments:** as `nelder_mead_tune`, and `sigma0` (the initial step) and `seed`.
+    **Arguments:** as `nelder_mead_tune`, and `sigma0`, the initial step. CMA-ES's own
+    sampling is seeded from ``fold_in(key, SEARCH_STREAM)``.
 
-    **Returns:** ``(params, history)`` as `nelder_mead_tune`.
+    **Returns:** a `TuningResult` as `nelder_mead_tune`'s (`optimizer` names
+    ``"cma-es"``).
 
     **Raises:** `ValueError` as `nelder_mead_tune`; `ModuleNotFoundError` naming
     ``pip install "phadapt[bench]"`` when pycma is missing.
     """
-    _check(params0, max_evals, max_seconds)
+    started = time.perf_counter()
+    _check_budget(max_evals, max_seconds)
     try:
         import cma
     except ModuleNotFoundError:
         raise ModuleNotFoundError(
             'CMA-ES needs pycma: pip install "phadapt[bench]" (or pip install cma).'
         ) from None
-    members = as_members(system, controller, x0s)
-    objective = _Objective(params0, system, controller, members, cost, deployment, max_seconds)
-    flat0 = np.asarray(flat_parameters(params0)[0], float)
-    options = {"seed": int(seed) + 1, "verbose": -9, "maxfevals": max_evals}
+    run = prepare_run(
+        system,
+        controller,
+        cost=cost,
+        key=key,
+        train_batch=train_batch,
+        heldout_batch=heldout_batch,
+        parameterization=parameterization,
+        deployment=deployment,
+    )
+    objective = _objective(system, controller, run, max_seconds)
+    flat0 = np.asarray(flat_parameters(run.params0)[0], float)
+    search_key = jax.random.fold_in(run.key, SEARCH_STREAM)
+    seed = int(jax.random.randint(search_key, (), 1, 2**31 - 1))
+    options = {"seed": seed, "verbose": -9, "maxfevals": max_evals}
     strategy = cma.CMAEvolutionStrategy(flat0, sigma0, options)
     while not strategy.stop() and len(objective.history) < max_evals:
         candidates = strategy.ask()
@@ -149,5 +230,4 @@ def cma_es_tune(
         if len(values) < len(candidates):
             break
         strategy.tell(candidates, values)
-    best = flat0 if objective.best_flat is None else objective.best_flat
-    return objective.unravel(jnp.asarray(best)), objective.history
+    return _result(system, controller, run, objective, "cma-es", parameterization, started)

@@ -8,7 +8,8 @@ import numpy as np
 from .._controllers import Gains
 from .._misc import host_checked_jit, is_integer
 from .._sim import solve_on_lanes
-from ._cost import TuningCost, as_members
+from ._cost import TuningCost
+from ._members import as_members
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):

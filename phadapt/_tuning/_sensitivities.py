@@ -21,7 +21,7 @@ def member_cost_with_tangents(system, controller, x0, theta, flat, unravel, cost
     """``(MemberCost, dJ_i/dflat)`` of one member (`TuningCost`), by forward
     sensitivities (module docstring). `flat` and `unravel` are the tuned numbers and
     their map back to gain parameters."""
-    from ._cost import MemberCost, desired_torque, effort_terms
+    from ._batch_cost import MemberCost, desired_torque, effort_terms
 
     plant = system.with_real(theta)
     layout = StateLayout(system.dof, controller.num_adaptive_states(system))

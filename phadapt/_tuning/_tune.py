@@ -1,7 +1,6 @@
 """`tune`: the gains trained by gradient descent on the tuning cost (optax), with a
 checkpoint to resume from and a held-out evaluation."""
 
-import dataclasses
 import math
 import pathlib
 import time
@@ -14,31 +13,25 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._batch import key_json
 from .._controllers import AbstractController
 from .._misc import is_integer, jit
-from .._sim import Status, check_closed_loop, check_deployment
+from .._sim import Status
 from .._systems import MechanicalSystem
-from ._checkpoint import closed_loop_identity, load_checkpoint, save_checkpoint
-from ._cost import (
-    TuningCost,
+from ._batch_cost import (
     batch_cost,
     batch_cost_and_grad,
-    batch_cost_parts,
     default_adjoint,
-    sample_members,
     training_deployment,
 )
+from ._checkpoint import closed_loop_identity, load_checkpoint, save_checkpoint
+from ._cost import TuningCost
 from ._parameters import (
     AbstractGainParameters,
-    NaturalFrequencyGains,
-    PositiveGains,
     all_finite,
     diagonals,
 )
-
-#: The `parameterization` names `tune` takes.
-PARAMETERIZATIONS = ("log", "cholesky", "natural")
-
+from ._run import TuningResult, prepare_run
 
 #: Updates that led to a failed training solve are taken back, each time at half the
 #: length, at most this many times in a run; then the run stops with the best gains.
@@ -52,63 +45,6 @@ def _adam_step(params, opt_state, grads, optimizer, scale):
         updates, opt_state = optimizer.update(grads, opt_state, params)
         updates = jax.tree.map(lambda u: scale * u, updates)
     return eqx.apply_updates(params, updates), opt_state
-
-
-@dataclasses.dataclass
-class TuningResult:
-    """What `tune` returns and writes to ``tuning.json``.
-
-    **Fields:**
-
-    - `cost`: the cost definition (`TuningCost` and batch sizes).
-    - `initial_gains`, `final_gains`: their diagonals (``{kp, kd, ka}``, what
-      `phadapt.Gains.diagonal` takes); the final gains are those of the lowest training
-      cost met, not the last iterate.
-    - `tuned`: what was tuned, by name (`AbstractGainParameters.describe`), at the end.
-    - `loss_history`: the training cost per step.
-    - `heldout`: J on the held-out batch, before and after, and its parts.
-    - `wall_time_s`, `steps`, `seed`.
-    - `stopped`: ``None``, or why the run ended before `steps` (`MAX_REJECTED_STEPS`
-      updates taken back); the gains are then the best met until there.
-    - `optimizer`: how the gains were trained: ``{"name": "adam", "learning_rate": ...}``
-      (``"name": "custom"`` for a given optax transformation), the `parameterization`
-      and the `gradient` (``"forward"`` or ``"reverse"`` mode).
-    - `params`: the tuned parameters (a `PositiveGains` or `NaturalFrequencyGains`): those
-      of the lowest training cost met, the last update's included (``tuned["best_step"]``:
-      the step whose gains they are, `steps` for the last update's).
-    """
-
-    cost: dict
-    initial_gains: dict
-    final_gains: dict
-    tuned: dict
-    loss_history: list
-    heldout: dict
-    wall_time_s: float
-    steps: int
-    seed: int
-    optimizer: dict
-    params: AbstractGainParameters = dataclasses.field(repr=False)
-    stopped: str | None = None
-
-    def to_json(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("params")
-        return d
-
-
-def start_parameters(system, controller, parameterization: str) -> AbstractGainParameters:
-    """The controller's gains in the chosen `parameterization` (`PARAMETERIZATIONS`):
-    ``"log"``/``"cholesky"`` a `PositiveGains`, ``"natural"`` a `NaturalFrequencyGains`
-    about the desired motion's start."""
-    if parameterization == "natural":
-        q0 = controller.trajectory.derivatives(0.0)[0]
-        return NaturalFrequencyGains.from_gains(controller.gains, system, q0)
-    if parameterization not in PARAMETERIZATIONS:
-        raise ValueError(
-            f"`parameterization` must be one of {PARAMETERIZATIONS}, got {parameterization!r}."
-        )
-    return PositiveGains.from_gains(controller.gains, parameterization)
 
 
 def _failure(step, value, status, params, lr) -> str:
@@ -132,7 +68,7 @@ def tune(
     steps: int = 200,
     train_batch: int = 64,
     heldout_batch: int = 256,
-    seed: int = 0,
+    key: jax.Array | None = None,
     cost: TuningCost | None = None,
     learning_rate: float = 0.05,
     parameterization: str = "log",
@@ -148,14 +84,15 @@ def tune(
     """Tune the gains of `controller` (any law: `AdaptivePH`, `SlotineLi`, ...) by
     gradient descent on `cost` (Adam by default).
 
-    The training batch and the held-out batch are drawn from `seed` (disjoint keys).
+    The training batch and the held-out batch are drawn from `key` (disjoint keys).
 
     **Main arguments:**
 
     - `system`, `controller`: the closed loop; the controller's gains are the start.
     - `steps`: optimizer steps (200).
     - `train_batch`, `heldout_batch`: batch sizes (64, 256).
-    - `seed`: the draws.
+    - `key`: the draws, a ``jax.random.key`` (``None``: ``jax.random.key(0)``): the
+      members, and their sensor and disturbance noise under a `deployment`.
     - `cost`: a `TuningCost` (default `TuningCost()`).
     - `parameterization`: what is tuned: ``"log"`` (the diagonals, log-transformed),
       ``"cholesky"`` (full matrices, `PositiveGains`) or ``"natural"`` (per-joint
@@ -185,8 +122,8 @@ def tune(
     ``failed_final`` of failed held-out members.
 
     **Raises:** `ValueError` for bad arguments (counts that are not integers, a learning
-    rate that is not positive, a `cost` that is not a `TuningCost`, a `seed` that is not
-    an integer, an unknown `parameterization`, an `optimizer` that is not an optax
+    rate that is not positive, a `cost` that is not a `TuningCost`, a `key` that is not a
+    ``jax.random.key``, an unknown `parameterization`, an `optimizer` that is not an optax
     transformation, a `callback` that is not callable, a controller built for a system of
     other sizes) or a checkpoint that is corrupt or from another configuration;
     `RuntimeError` when a training solve fails at the start gains or the gains leave the
@@ -195,13 +132,7 @@ def tune(
     length; after `MAX_REJECTED_STEPS` of them the run stops with the best gains met
     (`TuningResult.stopped` says so).
     """
-    _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every)
-    check_closed_loop(system, controller)
-    cost = TuningCost() if cost is None else cost
-    if not isinstance(cost, TuningCost):
-        raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
-    if not is_integer(seed):
-        raise ValueError(f"`seed` must be an integer, got {seed!r}.")
+    _check_tune_arguments(steps, learning_rate, checkpoint_every)
     if optimizer is not None and not (
         callable(getattr(optimizer, "init", None))
         and callable(getattr(optimizer, "update", None))
@@ -213,13 +144,17 @@ def tune(
         raise ValueError(
             f"`callback` must be callable(step, J), got {type(callback).__name__}."
         )
-    if cost.torque_limits is not None and len(cost.torque_limits) not in (1, system.dof):
-        raise ValueError(
-            f"`torque_limits` of the cost must be one per joint ({system.dof}), got "
-            f"{len(cost.torque_limits)}."
-        )
-    deployment = check_deployment(deployment, np.asarray(cost.save_times(deployment)), system)
-    params0 = start_parameters(system, controller, parameterization)
+    run = prepare_run(
+        system,
+        controller,
+        cost=cost,
+        key=key,
+        train_batch=train_batch,
+        heldout_batch=heldout_batch,
+        parameterization=parameterization,
+        deployment=deployment,
+    )
+    cost, deployment, params0, train = run.cost, run.deployment, run.params0, run.train
     adjoint = default_adjoint(system, params0) if adjoint is None else adjoint
     if not isinstance(adjoint, diffrax.AbstractAdjoint):
         raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
@@ -230,14 +165,11 @@ def tune(
         else {"name": "custom", "learning_rate": None}
     ) | {"parameterization": parameterization, "gradient": gradient}
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
-    key_train, key_heldout = jax.random.split(jax.random.key(seed))
-    train = sample_members(system, controller, cost, train_batch, key_train)
-    heldout_members = sample_members(system, controller, cost, heldout_batch, key_heldout)
     params, opt_state = params0, optimizer.init(eqx.filter(params0, eqx.is_array))
     best = params0  # the parameters of the lowest training cost met
     retreat = _Retreat(params0, opt_state, params0, 1.0, 0)
     meta = {
-        "seed": seed,
+        "key": key_json(run.key),
         "train_batch": train_batch,
         "learning_rate": learning_rate,
         "parameterization": parameterization,
@@ -312,37 +244,21 @@ def tune(
         last, status = batch_cost(params, system, controller, train, cost, trained_on)
         if np.all(np.asarray(status) == Status.SUCCESS) and float(last) < min(history):
             best, best_step = params, steps
-    heldout = heldout_costs(
-        {"initial": params0, "final": best},
+    return run.result(
         system,
         controller,
-        heldout_members,
-        cost,
-        deployment,
-    )
-    return TuningResult(
-        cost=cost.describe(train_batch, heldout_batch),
-        initial_gains=controller.gains.diagonals(),
-        final_gains=diagonals(best),
+        best,
         tuned=best.describe() | {"best_step": best_step},
         loss_history=history,
-        heldout=heldout,
-        wall_time_s=time.perf_counter() - start,
+        started=start,
         steps=steps,
-        seed=seed,
         optimizer=trained_by,
-        params=best,
         stopped=stopped,
     )
 
 
-def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, checkpoint_every):
-    for name, value, least in (
-        ("steps", steps, 0),
-        ("train_batch", train_batch, 1),
-        ("heldout_batch", heldout_batch, 1),
-        ("checkpoint_every", checkpoint_every, 1),
-    ):
+def _check_tune_arguments(steps, learning_rate, checkpoint_every):
+    for name, value, least in (("steps", steps, 0), ("checkpoint_every", checkpoint_every, 1)):
         if not is_integer(value) or value < least:
             raise ValueError(f"`{name}` must be an integer >= {least}, got {value!r}.")
     try:
@@ -351,34 +267,6 @@ def _check_tune_arguments(steps, train_batch, heldout_batch, learning_rate, chec
         raise ValueError(f"`learning_rate` must be a number, got {learning_rate!r}.") from None
     if not (math.isfinite(lr) and lr > 0):
         raise ValueError(f"`learning_rate` must be positive and finite, got {learning_rate}.")
-
-
-def heldout_costs(labelled, system, controller, members, cost, deployment) -> dict:
-    """The cost of each ``{label: params}`` on `members`, with its parts (means over the
-    members) and the count of failed members: a cost over failed members is None, not a
-    number."""
-    out = {}
-    for label, params in labelled.items():
-        value, parts = batch_cost_parts(params, system, controller, members, cost, deployment)
-        failed = int(np.sum(np.asarray(parts.status) != Status.SUCCESS))
-        value = float(value)
-        ok = failed == 0 and math.isfinite(value)
-        out[label] = value if ok else None
-        out[f"failed_{label}"] = failed
-        if ok:
-            out[f"parts_{label}"] = {
-                "tracking": float(np.mean(parts.tracking)),
-                "effort": float(np.mean(parts.effort)),
-                "penalty": float(np.mean(parts.penalty)),
-                "peak_torque_ratio": _finite_or_none(np.max(parts.peak_torque_ratio)),
-                "saturation": float(np.mean(parts.saturation)),
-            }
-    return out
-
-
-def _finite_or_none(value):
-    value = float(value)
-    return value if math.isfinite(value) else None
 
 
 class _Retreat(eqx.Module):

@@ -48,7 +48,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import UniformSampler, compare, format_table
+    import jax
+
+    from .. import UniformSampler, compare, default_controllers, format_table
     from .._batch import check_memory, write_comparison
     from .._misc import one_shot_compiles
     from ..plot import plot_comparison, save
@@ -63,25 +65,30 @@ def run(args) -> int:
     options = solver_options_from(args)
     check_memory(system, args.n, args.num_save)
     folder = run_folder(args, "compare")
-    grid = {name: getattr(args, name) for name in ("n", "seed", "t1", "num_save", "settle_tol")}
+    grid = {name: getattr(args, name) for name in ("n", "t1", "num_save", "settle_tol")}
     sampler = UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread)
     # One chunk per law (the default): each law's program runs once, so it is compiled
     # for one evaluation; with more chunks, optimised.
     single = one_shot_compiles() if args.n <= args.chunk else contextlib.nullcontext()
     with single:
-        comparison = compare(
-            chosen.system,
+        controllers = default_controllers(
+            system,
             chosen.trajectory,
             chosen.gains,
-            controllers=tuple(args.controllers),
+            names=tuple(args.controllers),
+            adaptation=adaptation,
+        )
+        comparison = compare(
+            system,
+            controllers,
+            key=jax.random.key(args.seed),
             sampler=sampler,
             chunk=args.chunk,
             options=options,
             deployment=deployment,
-            adaptation=adaptation,
             **grid,
         )
-    write_comparison(comparison, folder.dir, run_id=folder.run_id)
+    write_comparison(comparison, folder.dir, run_id=folder.run_id, extra={"seed": args.seed})
     save(plot_comparison(comparison), folder.path("compare.png"))
     final = folder.commit()
     print(format_table(comparison))

@@ -137,6 +137,8 @@ def run(args) -> int:
     import shutil
     import sys
 
+    import jax
+
     from .. import monte_carlo, summarize
     from .._batch._engine import signal_traced
     from .._io import write_json
@@ -148,7 +150,7 @@ def run(args) -> int:
     main_law = "nominal" if args.nominal else "adaptive"
     other_law = "adaptive" if args.nominal else "nominal"
     common = dict(
-        seed=args.seed,
+        key=jax.random.key(args.seed),
         sampler=sampler,
         t1=args.t1,
         num_save=args.num_save,

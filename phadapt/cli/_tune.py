@@ -89,13 +89,7 @@ def run_tuning(args) -> dict:
     from .. import cma_es_tune, error_envelope, nelder_mead_tune, tune
     from .._batch import CONTROLLERS
     from .._io import write_json
-    from .._tuning import (
-        CHECKPOINT_NAME,
-        batch_cost_parts,
-        sample_members,
-        start_parameters,
-        training_deployment,
-    )
+    from .._tuning import CHECKPOINT_NAME, sample_members
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
     chosen = case_from(args)
@@ -125,51 +119,49 @@ def run_tuning(args) -> dict:
             raise ValueError(f"No checkpoint to resume in {folder.final} (expected {source}).")
         shutil.copyfile(source, out / CHECKPOINT_NAME)
     times, start = [], time.perf_counter()
+    key = jax.random.key(args.seed)
+    shared = dict(
+        train_batch=batch,
+        heldout_batch=heldout,
+        key=key,
+        cost=cost,
+        parameterization=values["parameterization"],
+        deployment=deployment,
+    )
     result = tune(
         system,
         controller,
         steps=steps,
-        train_batch=batch,
-        heldout_batch=heldout,
-        seed=args.seed,
-        cost=cost,
         learning_rate=values["lr"],
-        parameterization=values["parameterization"],
         adjoint=adjoint,
         checkpoint_dir=out,
         # An unfinished run killed before its first checkpoint starts from step 0.
         resume=args.resume is not None and (out / CHECKPOINT_NAME).exists(),
         progress=not args.no_progress,
         callback=lambda step, value: times.append(time.perf_counter() - start),
-        deployment=deployment,
+        **shared,
     )
-    report = result.to_json()
+    # tuning.json names the command line's --seed (the key is jax.random.key(seed)).
+    report = {("seed" if k == "key" else k): v for k, v in result.to_json().items()}
+    report["seed"] = args.seed
     report["run_id"] = folder.run_id
     report["system"], report["law"] = chosen.name, LAWS[args.law]
     report["devices"], report["backend"] = jax.device_count(), jax.default_backend()
-    key_train, key_heldout = jax.random.split(jax.random.key(args.seed))
-    x_heldout = sample_members(system, controller, cost, heldout, key_heldout)
+    x_heldout = sample_members(system, controller, cost, heldout, jax.random.split(key)[1])
     baseline_history = []
     if args.baseline != "none":
-        x_train = sample_members(system, controller, cost, batch, key_train)
-        params0 = start_parameters(system, controller, values["parameterization"])
         search = nelder_mead_tune if args.baseline == "nelder-mead" else cma_es_tune
         # Equal wall time: the gradient's, compile included.
         budget = max(result.wall_time_s, 1e-3)
-        base_params, baseline_history = search(
-            params0,
+        baseline = search(
             system,
             controller,
-            x_train,
-            cost,
             max_evals=10**6,  # the wall time is the budget
             max_seconds=budget,
-            deployment=training_deployment(deployment),
+            **shared,
         )
-        base_heldout, parts = batch_cost_parts(
-            base_params, system, controller, x_heldout, cost, deployment
-        )
-        base_failed = int(np.sum(np.asarray(parts.status) != 0))
+        baseline_history = baseline.evaluations
+        base_failed = baseline.heldout["failed_final"]
         report["baseline"] = {
             "method": {
                 "nelder-mead": "Nelder-Mead (scipy, adaptive)",
@@ -181,9 +173,9 @@ def run_tuning(args) -> dict:
             "simulations": len(baseline_history) * batch,
             "wall_time_s": baseline_history[-1][1] if baseline_history else 0.0,
             "train_best": baseline_history[-1][2] if baseline_history else None,
-            "heldout_final": float(base_heldout) if base_failed == 0 else None,
+            "heldout_final": baseline.heldout["final"],
             "heldout_failed": base_failed,
-            "final_gains": base_params.to_gains().diagonals(),
+            "final_gains": baseline.params.to_gains().diagonals(),
         }
     report["gradient"] = {
         "method": f"Adam on {values['parameterization']} parameters, "

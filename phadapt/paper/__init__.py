@@ -12,13 +12,7 @@ from .._batch import (
     initial_error_sweep as initial_error_sweep,
     sec5_finding as sec5_finding,
 )
-from .._controllers import (
-    PAPER_KA as PAPER_KA,
-    PAPER_KD as PAPER_KD,
-    PAPER_KP as PAPER_KP,
-    paper_gains as paper_gains,
-    paper_trajectory as paper_trajectory,
-)
+from .._controllers import PAPER_KA as PAPER_KA, PAPER_KD as PAPER_KD, PAPER_KP as PAPER_KP
 from .._systems import PAPER_CONSTANTS as PAPER_CONSTANTS, PAPER_PARAMETERS as PAPER_PARAMETERS
 from ._before_the_robot import (
     drift_study as drift_study,
@@ -28,8 +22,8 @@ from ._before_the_robot import (
 )
 from ._reproduce import (
     format_summary as format_summary,
+    paper_numbers as paper_numbers,
     reproduce as reproduce,
-    summarize as summarize,
 )
 
 __all__ = [
@@ -47,9 +41,7 @@ __all__ = [
     "format_summary",
     "initial_error_sweep",
     "initialization_study",
-    "paper_gains",
-    "paper_trajectory",
+    "paper_numbers",
     "reproduce",
     "sec5_finding",
-    "summarize",
 ]

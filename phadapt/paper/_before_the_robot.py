@@ -50,7 +50,7 @@ def drift_study(
     sample_rate: float = 500.0,
     num_save: int = 601,
     sigma: float = 0.01,
-    seed: int = 0,
+    key: jax.Array | None = None,
 ) -> dict:
     """Parameter drift of the adaptive law (33)-(34) under noise and a disturbance (the
     README's "Parameter drift" table, `format_drift_table`, and figure,
@@ -75,7 +75,8 @@ def drift_study(
     - `num_save`: the number of save times on ``[0, t1]`` (default 601; ``t1 f_s /
       (num_save - 1)`` must be an integer).
     - `sigma`: the leakage of the `SigmaModification` law (default 0.01).
-    - `seed`: the seed of the sensor noise and the disturbance (default 0).
+    - `key`: the sensor noise and the disturbance, a ``jax.random.key`` (``None``:
+      ``jax.random.key(0)``).
 
     **Returns:** ``{scenario: {law: row}}``; each row a dict with ``"ts"`` (the save
     times), ``"estimate_error"`` (``||theta_hat - theta||`` at them), ``"qbar_norm"``
@@ -88,7 +89,7 @@ def drift_study(
     """
     system = planar_2r()
     gains = paper_gains()
-    key = jax.random.key(seed)
+    key = jax.random.key(0) if key is None else key
     out = {}
     for name, (ref, q_noise, velocity, dist) in (scenarios or DRIFT_SCENARIOS).items():
         if ref not in _REFERENCES:
@@ -162,7 +163,7 @@ def initialization_study(
     t1: float = 40.0,
     num_save: int = 401,
     settle_tol: float = 0.01,
-    seed: int = 0,
+    key: jax.Array | None = None,
 ) -> list[dict]:
     """The paper's Sec. V remark quantified: the Monte Carlo set (`UniformSampler`
     defaults, the paper's 2R arm, gains and law (33)-(34), continuous) without and with
@@ -181,7 +182,8 @@ def initialization_study(
     - `t1`: the horizon [s] (default 40).
     - `num_save`: the number of save times on ``[0, t1]`` (default 401).
     - `settle_tol`: the settling tolerance on ``||qbar||`` [rad] (default 0.01).
-    - `seed`: the seed of the Monte Carlo draws (default 0; the same set for every case).
+    - `key`: the Monte Carlo draws, a ``jax.random.key`` (``None``: ``jax.random.key(0)``;
+      the same set for every case).
 
     **Returns:** a list of dicts, one per case (first the paper's, ``"blend_time":
     None``), with ``"blend_time"``, ``"n"``, ``"failures"``, ``"ise_median"``,
@@ -196,7 +198,7 @@ def initialization_study(
         deployment = None if blend is None else Deployment(blend_time=jnp.asarray(blend))
         grid = dict(t1=t1, num_save=num_save, settle_tol=settle_tol)
         r = monte_carlo(
-            system, controller, n, seed=seed, deployment=deployment, progress=False, **grid
+            system, controller, n, key=key, deployment=deployment, progress=False, **grid
         )
         ok = r.succeeded
         settle = r.settling_time[ok]

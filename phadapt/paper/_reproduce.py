@@ -30,7 +30,7 @@ def _errors_summary(sol: ClosedLoopSolution) -> dict:
     }
 
 
-def summarize(nominal: ClosedLoopSolution, adaptive: ClosedLoopSolution) -> dict:
+def paper_numbers(nominal: ClosedLoopSolution, adaptive: ClosedLoopSolution) -> dict:
     """The summary.json content of `reproduce`: error ranges and final errors of both laws,
     final estimates, H(0) and H(T) of (36), the largest residual of (38) and the integral
     ``int ||ybar||^2`` against the bound (45).
@@ -80,7 +80,7 @@ def reproduce(
     - `num_save`: saved points (2001).
     - `run_id`: written into ``summary.json`` when given (`phadapt._io.RunFolder`).
 
-    **Returns:** the summary dict (`summarize`).
+    **Returns:** the summary dict (`paper_numbers`).
 
     **Raises:** `ValueError` for an empty `out`, and as `simulate` and `Gains.diagonal`.
     """
@@ -108,7 +108,7 @@ def reproduce(
     save_figure(
         plot_estimates(adaptive, system.real, "Fig. 4: parameter estimates"), out / "fig4.png"
     )
-    summary = summarize(nominal, adaptive)
+    summary = paper_numbers(nominal, adaptive)
     if run_id is not None:
         summary["run_id"] = run_id
     write_json(out / "summary.json", summary)
@@ -120,7 +120,7 @@ def format_summary(summary: dict) -> str:
 
     **Arguments:**
 
-    - `summary`: the dict of `summarize`.
+    - `summary`: the dict of `paper_numbers`.
 
     **Returns:** the table, a string.
     """
