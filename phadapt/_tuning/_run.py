@@ -31,9 +31,9 @@ PARAMETERIZATIONS = ("log", "cholesky", "natural")
 @dataclasses.dataclass
 class TuningResult:
     """What `tune`, `nelder_mead_tune` and `cma_es_tune` return (``tuning.json`` holds
-    `tune`'s).
+    `tune`'s); the baselines fill the fields as noted.
 
-    **Fields** (the baselines fill them as noted):
+    **Fields:**
 
     - `cost`: the cost definition (`TuningCost` and batch sizes).
     - `initial_gains`, `final_gains`: their diagonals (``{kp, kd, ka}``, what
