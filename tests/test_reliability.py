@@ -509,7 +509,7 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
     thread.join()
     monkeypatch.undo()
     assert isinstance(outcome.get("error"), engine.Stopped)
-    saved = [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix == ".npz"]
+    saved = [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix == ".ckpt"]
     assert len(saved) == 1
     resumed = phadapt.monte_carlo(system, law, 6, checkpoint_dir=tmp_path, **kwargs)
     np.testing.assert_array_equal(resumed.ise, reference.ise)
