@@ -11,8 +11,7 @@ from jax import lax
 
 import phadapt
 from phadapt import SolverOptions, solve
-from phadapt._sim import solve_on_lanes
-from phadapt._sim import NotLaneable, lane_vmap, lane_vmap_or_vmap
+from phadapt._sim import NotLaneable, lane_vmap, lane_vmap_or_vmap, solve_on_lanes
 from phadapt._sim._shared_step import _member_vector_field
 
 N = 5

@@ -26,7 +26,14 @@ def run(controller, n=N, **kwargs):
     system = phadapt.planar_2r()
     kwargs.setdefault("sampler", phadapt.UniformSampler(**SPREADS, velocity="ybar"))
     return phadapt.monte_carlo(
-        system, controller, n, key=jax.random.key(7), t1=T1, num_save=NUM_SAVE, progress=False, **kwargs
+        system,
+        controller,
+        n,
+        key=jax.random.key(7),
+        t1=T1,
+        num_save=NUM_SAVE,
+        progress=False,
+        **kwargs,
     )
 
 

@@ -285,7 +285,12 @@ def test_monte_carlo_resumes_bitwise(case, tmp_path, monkeypatch):
         phadapt.monte_carlo(system, controller, 5, chunk=3, checkpoint_dir=chunks, **MC)
     with pytest.raises(ValueError, match="arrays_sha256"):
         phadapt.monte_carlo(
-            system, controller, 5, chunk=2, checkpoint_dir=chunks, **{**MC, "key": jax.random.key(4)}
+            system,
+            controller,
+            5,
+            chunk=2,
+            checkpoint_dir=chunks,
+            **{**MC, "key": jax.random.key(4)},
         )
     last = sorted(chunks.glob("chunk-*.ckpt"))[-1]
     last.write_bytes(b"PK broken")
@@ -483,9 +488,7 @@ def test_a_batch_in_a_thread_stops_between_chunks(tmp_path, monkeypatch):
     import phadapt._batch._engine as engine
 
     system = phadapt.planar_2r()
-    law = phadapt.AdaptivePH(
-        system, phadapt.paper_trajectory(), phadapt.paper_gains()
-    )
+    law = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
     kwargs = dict(t1=0.5, num_save=3, chunk=2, progress=False)
     reference = phadapt.monte_carlo(system, law, 6, **kwargs)
     event, outcome = threading.Event(), {}
@@ -528,9 +531,7 @@ def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered():
     from phadapt.cli._montecarlo import _Alongside
 
     system = phadapt.planar_2r()
-    law = phadapt.AdaptivePH(
-        system, phadapt.paper_trajectory(), phadapt.paper_gains()
-    )
+    law = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
     event, seen = threading.Event(), []
     original = engine._chunk
 

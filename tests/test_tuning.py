@@ -69,7 +69,12 @@ def test_positive_gains_round_trip_and_stay_positive(parameterization):
 def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     system, controller = paper_case
     kwargs = dict(
-        train_batch=4, heldout_batch=4, key=jax.random.key(5), cost=SHORT, progress=False, checkpoint_every=2
+        train_batch=4,
+        heldout_batch=4,
+        key=jax.random.key(5),
+        cost=SHORT,
+        progress=False,
+        checkpoint_every=2,
     )
     full = tune(system, controller, steps=4, checkpoint_dir=tmp_path / "full", **kwargs)
     tune(system, controller, steps=2, checkpoint_dir=tmp_path / "split", **kwargs)
@@ -385,7 +390,9 @@ def test_resume_refuses_another_system_and_an_edited_history(paper_case, tmp_pat
     from phadapt._tuning._checkpoint import checkpoint_path
 
     system, controller = paper_case
-    kwargs = dict(train_batch=2, heldout_batch=2, key=jax.random.key(5), cost=SHORT, progress=False)
+    kwargs = dict(
+        train_batch=2, heldout_batch=2, key=jax.random.key(5), cost=SHORT, progress=False
+    )
     tune(system, controller, steps=2, checkpoint_dir=tmp_path, **kwargs)
     heavier = system.with_real(system.real * 1.1)
     with pytest.raises(ValueError, match="closed_loop"):
@@ -518,7 +525,9 @@ def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, m
         return value, status, grads
 
     monkeypatch.setattr(tuning, "batch_cost_and_grad", flaky)
-    kwargs = dict(train_batch=2, heldout_batch=2, key=jax.random.key(0), cost=SHORT, progress=False)
+    kwargs = dict(
+        train_batch=2, heldout_batch=2, key=jax.random.key(0), cost=SHORT, progress=False
+    )
     result = tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
     assert len(calls) == 4 and len(result.loss_history) == 3
     full = np.asarray(calls[1].kp_raw - calls[0].kp_raw)  # the update taken back

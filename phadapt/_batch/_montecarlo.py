@@ -157,7 +157,7 @@ def check_memory(system: MechanicalSystem, n: int, num_save: int) -> None:
         raise ValueError(
             f"n={n} members need about {int(n) * per_member / 1e9:.3g} GB for their "
             f"results ({per_member} bytes each) and this machine has "
-            f"{available / 1e9:.3g} GB: run fewer members (several runs with other keys)."
+            f"{available / 1e9:.3g} GB: run fewer members (several runs with other seeds)."
         )
 
 
@@ -255,8 +255,9 @@ def monte_carlo(
     non-positive `t1`, `num_save` not an integer >= 2, save times that do not start at 0
     and increase, a non-positive `settle_tol`, an unknown `batching`, `options` that are
     not a `SolverOptions`, a `sampler` that is not callable (or a `RadialSampler` with
-    fewer than `n` members), a `key` that is not a ``jax.random.key``, a `deployment` that does not fit the system, or `trajectories`
-    that are not a sequence of indices in ``[0, n)``.
+    fewer than `n` members), a `key` that is not a ``jax.random.key``, a `deployment`
+    that does not fit the system, or `trajectories` that are not a sequence of indices in
+    ``[0, n)``.
     """
     start = time.perf_counter()
     if ts is None:
