@@ -552,3 +552,30 @@ def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, m
         np.testing.assert_allclose(
             stopped.final_gains[name], stopped.initial_gains[name], rtol=1e-14
         )
+
+
+def test_members_noise_comes_from_their_key(paper_case):
+    """Each member's deployment noise is monte_carlo's stream of the same key,
+    ``fold_in(fold_in(key, i), NOISE_STREAM)``, not one fixed key for every run."""
+    from phadapt._sim import NOISE_STREAM
+
+    system, controller = paper_case
+    key = jax.random.key(11)
+    members = phadapt.sample_members(system, controller, SHORT, 3, key)
+    for i in range(3):
+        want = jax.random.fold_in(jax.random.fold_in(key, i), NOISE_STREAM)
+        np.testing.assert_array_equal(
+            jax.random.key_data(members.noise_keys[i]), jax.random.key_data(want)
+        )
+    other = phadapt.sample_members(system, controller, SHORT, 3, jax.random.key(12))
+    assert not np.array_equal(
+        jax.random.key_data(other.noise_keys), jax.random.key_data(members.noise_keys)
+    )
+    # No key: the streams of jax.random.key(0), as documented.
+    default = phadapt.sample_members(system, controller, SHORT, 3)
+    np.testing.assert_array_equal(
+        jax.random.key_data(default.noise_keys),
+        jax.random.key_data(
+            phadapt.sample_members(system, controller, SHORT, 3, jax.random.key(0)).noise_keys
+        ),
+    )
