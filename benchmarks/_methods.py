@@ -175,41 +175,34 @@ def shared_options(kind):
     return phadapt.solver_options(solver=solver, fixed_step=RK4_STEP)
 
 
-def shared_step_fn(system, controller, kind, ts):
-    """`phadapt.solve_batch` on each device's share of the members (shard_map,
-    as `monte_carlo` shards): final ``[q, p, zhat]`` and steps per member."""
-    from jax.sharding import Mesh, PartitionSpec
-
-    o = shared_options(kind)
-    mesh = Mesh(np.asarray(jax.devices()), ("b",))
-
-    def local(x0s, thetas):
-        sol = phadapt.solve_batch(system, controller, x0s, jnp.asarray(ts), thetas, options=o)
-        finals = jnp.concatenate([sol.q[:, -1], sol.p[:, -1], sol.zhat[:, -1]], axis=1)
-        return finals, sol.num_steps, sol.status, sol.energy_residual
-
-    spec = PartitionSpec("b")
-    return jax.jit(
-        jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
-    )
-
-
 def bench_shared(system, controller, x0, theta, ts, kind, sizes, repeats, n_check, chunk=1024):
-    """``monte_carlo(..., batching="shared-step")`` (the same members as every method);
-    the accuracy check solves the first members as their own shared-step batch (fewer
-    members -> larger shared steps: the check is conservative)."""
+    """``monte_carlo(..., batching=phadapt.SharedStep())`` (the same members as every
+    method); the accuracy check solves the first members as their own shared-step batch
+    (fewer members -> larger shared steps: the check is conservative). Its finals are
+    ``q`` and ``zhat`` (a Monte Carlo keeps no final momentum): NaN in the ``p`` columns."""
     fixed = {} if kind is None else {"options": shared_options(kind)}
-    rows = bench_phadapt(system, controller, sizes, repeats, batching="shared-step", **fixed)
-    fn = shared_step_fn(system, controller, kind, ts)
+    batching = phadapt.SharedStep()
+    rows = bench_phadapt(system, controller, sizes, repeats, batching=batching, **fixed)
     n = -(-n_check // len(jax.devices())) * len(jax.devices())
-    state = jax.vmap(
-        lambda x, th: phadapt.initial_state(system.with_real(th), controller, x[:2], x[2:4])
-    )(jnp.asarray(x0[:n]), jnp.asarray(theta[:n]))
-    finals, _, status, residual = fn(state, jnp.asarray(theta[:n]))
+    check = phadapt.monte_carlo(
+        system,
+        controller,
+        n,
+        t1=float(ts[-1]),
+        ts=ts,
+        chunk=n,
+        batching=batching,
+        progress=False,
+        **fixed,
+    )
+    k = system.dof
+    q_final = np.asarray(check.qbar_final) + np.asarray(controller.trajectory(ts[-1]))
+    zhat_final = np.asarray(check.estimates_final) - np.asarray(system.nominal)
+    finals = np.concatenate([q_final, np.full((n, k), np.nan), zhat_final], axis=1)
     for row in rows.values():
-        row["accuracy_batch_ok"] = bool(np.all(np.asarray(status) == 0))
-        row["max_energy_residual"] = float(np.max(np.abs(residual)))
-    return rows, np.asarray(finals)
+        row["accuracy_batch_ok"] = bool(np.all(check.succeeded))
+        row["max_energy_residual"] = float(np.max(np.abs(check.energy_residual)))
+    return rows, finals
 
 
 def phadapt_finals(system, controller, x0, theta, ts):

@@ -83,7 +83,7 @@ def run(quick: bool, sizes=None, only_main=False, variants=True):
                 flush=True,
             )
         shared[label] = {"solver": desc, "rows": rows}
-        shared_err[label] = float(np.max(np.abs(finals[:n_check] - ref)))
+        shared_err[label] = float(np.nanmax(np.abs(finals[:n_check] - ref)))
     results["accuracy"] = {
         "members_checked": n_check,
         "tolerance": ACCURACY,

@@ -129,25 +129,19 @@ def gradient_rows(setup, reverse=True):
 
 
 def baseline_rows(setup, steps, seed=0):
-    """Adam, Nelder-Mead and CMA-ES at Adam's wall time."""
+    """Adam, Nelder-Mead and CMA-ES at Adam's wall time, on the same members."""
     case, controller, cost, batch, heldout, parameterization, lr = setup
     system = case.system
-    result = phadapt.tune(
-        system,
-        controller,
-        steps=steps,
+    common = dict(
         train_batch=batch,
         heldout_batch=heldout,
-        seed=seed,
+        key=jax.random.key(seed),
         cost=cost,
         parameterization=parameterization,
-        learning_rate=lr,
-        progress=False,
     )
-    key_train, key_heldout = jax.random.split(jax.random.key(seed))
-    train = phadapt.sample_members(system, controller, cost, batch, key_train)
-    held = phadapt.sample_members(system, controller, cost, heldout, key_heldout)
-    params0 = start_parameters(system, controller, parameterization)
+    result = phadapt.tune(
+        system, controller, steps=steps, learning_rate=lr, progress=False, **common
+    )
     rows = {
         "case": case.name,
         "steps": steps,
@@ -160,21 +154,13 @@ def baseline_rows(setup, steps, seed=0):
         ("nelder_mead", phadapt.nelder_mead_tune),
         ("cma_es", phadapt.cma_es_tune),
     ):
-        params, history = search(
-            params0,
-            system,
-            controller,
-            train,
-            cost,
-            max_evals=10**6,
-            max_seconds=result.wall_time_s,
+        found = search(
+            system, controller, max_evals=10**6, max_seconds=result.wall_time_s, **common
         )
-        value, status = phadapt.batch_cost(params, system, controller, held, cost)
-        ok = not np.any(np.asarray(status) != 0)
         rows[name] = {
-            "wall_s": history[-1][1],
-            "evaluations": len(history),
-            "heldout": float(value) if ok else None,
+            "wall_s": found.evaluations[-1][1],
+            "evaluations": len(found.evaluations),
+            "heldout": found.heldout["final"],
         }
     for name in ("adam", "nelder_mead", "cma_es"):
         j = rows[name]["heldout"]

@@ -42,6 +42,7 @@ from ._batch import (
     Sampler as Sampler,
     UniformSampler as UniformSampler,
     compare as compare,
+    default_controllers as default_controllers,
     envelope as envelope,
     format_table as format_table,
     monte_carlo as monte_carlo,
@@ -76,15 +77,7 @@ from ._controllers import (
     tracking_input as tracking_input,
 )
 from ._io import package_version as _package_version
-from ._robots import (
-    Friction as Friction,
-    Payload as Payload,
-    from_urdf as from_urdf,
-    identifiability as identifiability,
-    load_robot as load_robot,
-)
 from ._sim import (
-    JOB_DEFAULTS as JOB_DEFAULTS,
     AbstractBatching as AbstractBatching,
     Actuator as Actuator,
     ClassicalRK4 as ClassicalRK4,
@@ -102,13 +95,12 @@ from ._sim import (
     lyapunov as lyapunov,
     simulate as simulate,
     solve as solve,
-    solve_batch as solve_batch,
-    solve_on_lanes as solve_on_lanes,
     solver_options as solver_options,
     vector_field as vector_field,
 )
 from ._systems import (
     MechanicalSystem as MechanicalSystem,
+    RobotDynamics as RobotDynamics,
     check_affine as check_affine,
     coriolis as coriolis,
     pendulum as pendulum,
@@ -131,11 +123,6 @@ from ._tuning import (
     sample_members as sample_members,
     tune as tune,
 )
-from .plot import (
-    plot_energy as plot_energy,
-    plot_estimates as plot_estimates,
-    plot_tracking_errors as plot_tracking_errors,
-)
 
 __version__ = _package_version()
 
@@ -143,6 +130,7 @@ __version__ = _package_version()
 __all__ = [
     # systems: the plant (12)-(13), the A.4 check, built-in models
     "MechanicalSystem",
+    "RobotDynamics",
     "check_affine",
     "coriolis",
     "pendulum",
@@ -153,12 +141,6 @@ __all__ = [
     "SYSTEMS",
     "Case",
     "case",
-    # robots from URDF (all robot names: phadapt.robots)
-    "Friction",
-    "Payload",
-    "from_urdf",
-    "identifiability",
-    "load_robot",
     # controllers: gains, desired motions, the laws (30), (33)-(34) and classical ones
     "AbstractAdaptiveLaw",
     "AbstractController",
@@ -189,8 +171,12 @@ __all__ = [
     "Projection",
     "Sensor",
     "SigmaModification",
-    # simulation: solver options, the closed loop, solves
-    "JOB_DEFAULTS",
+    # simulation: solver options, the closed loop, solves, how a batch is solved
+    "AbstractBatching",
+    "OwnSteps",
+    "SharedStep",
+    "Vmapped",
+    "automatic_batching",
     "ClassicalRK4",
     "ClosedLoopSolution",
     "SolverOptions",
@@ -199,8 +185,6 @@ __all__ = [
     "lyapunov",
     "simulate",
     "solve",
-    "solve_batch",
-    "solve_on_lanes",
     "solver_options",
     "vector_field",
     # batches: Monte Carlo and the comparison of controllers
@@ -211,6 +195,7 @@ __all__ = [
     "Sampler",
     "UniformSampler",
     "compare",
+    "default_controllers",
     "envelope",
     "format_table",
     "monte_carlo",
@@ -235,13 +220,10 @@ __all__ = [
     "sample_initial_states",
     "sample_members",
     "tune",
-    # figures of one solution (all figures: phadapt.plot)
-    "plot_energy",
-    "plot_estimates",
-    "plot_tracking_errors",
     # machine
     "use_cpu_devices",
-    # namespaces
+    # namespaces: robots from URDF (phadapt.robots), figures (phadapt.plot), the paper's
+    # studies (phadapt.paper), the command line (phadapt.cli); each name has one home
     "cli",
     "paper",
     "plot",

@@ -66,10 +66,10 @@ def check_inputs(system, controller, n, chunk, ts, settle_tol):
         raise ValueError(f"`settle_tol` must be positive, got {settle_tol}.")
 
 
-def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
+def check_batch_arguments(sampler, n, key, trajectories) -> None:
     """`monte_carlo`'s sampler and randomness: a callable sampler (a `RadialSampler` with
-    at least `n` distinct members), an integer `seed`, a JAX `key`, and a sequence of
-    `trajectories` indices."""
+    at least `n` distinct members), a JAX `key`, and a sequence of `trajectories`
+    indices."""
     if not callable(sampler):
         raise ValueError(
             "`sampler` must be a function sampler(key, index, system, controller) -> "
@@ -81,8 +81,6 @@ def check_batch_arguments(sampler, n, seed, key, trajectories) -> None:
             f"({len(sampler.radii)} radii x {sampler.num_directions} directions): the rest "
             "would repeat its last radius."
         )
-    if not is_integer(seed):
-        raise ValueError(f"`seed` must be an integer, got {seed!r}.")
     check_key(key)
     if isinstance(trajectories, str) or not hasattr(trajectories, "__iter__"):
         raise ValueError(
@@ -111,8 +109,7 @@ def monte_carlo(
     controller: AbstractController,
     n: int,
     *,
-    seed: int = 0,
-    key=None,
+    key: jax.Array | None = None,
     sampler: Sampler | None = None,
     t1: float = 40.0,
     num_save: int = 401,
@@ -139,7 +136,7 @@ def monte_carlo(
     - `controller`: any `AbstractController` (e.g. `AdaptivePH`, `NominalTracking`).
     - `n`: the number of members; member ``i`` is drawn from
       ``jax.random.fold_in(key, i)``, whatever `chunk` and `devices`.
-    - `seed` or `key`: the randomness (`key`, a ``jax.random.key``, wins if given).
+    - `key`: the randomness, a ``jax.random.key`` (``None``: ``jax.random.key(0)``).
     - `sampler`: ``sampler(key, index, system, controller) -> Sample(q0, p0, theta)``;
       default ``UniformSampler()``.
 
@@ -167,7 +164,7 @@ def monte_carlo(
     their status and left out of its statistics.
 
     **Raises:** `ValueError` for arguments of the wrong type or out of range (a
-    `system`, `controller`, `options`, `sampler`, `seed`, `key` or `deployment` that is
+    `system`, `controller`, `options`, `sampler`, `key` or `deployment` that is
     not one, a non-positive `n`, `chunk`, `t1` or `settle_tol`, save times that do not
     start at 0 and increase, `trajectories` outside ``[0, n)``), a `batching` that is
     none of the above, `OwnSteps` with options it does not take, or a `deployment` with
@@ -187,8 +184,8 @@ def monte_carlo(
                 f'`batching` must be "per-member" or "shared-step", got {batching!r}.'
             )
         sampler = UniformSampler() if sampler is None else sampler
-        check_batch_arguments(sampler, n, seed, key, trajectories)
-        key = jax.random.key(seed) if key is None else key
+        check_batch_arguments(sampler, n, key, trajectories)
+        key = jax.random.key(0) if key is None else key
         options = solver_options("batch") if options is None else options
         if not isinstance(options, SolverOptions):
             raise ValueError(

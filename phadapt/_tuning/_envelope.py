@@ -9,7 +9,8 @@ from .._checks import is_integer
 from .._compile import host_checked_jit
 from .._controllers import Gains
 from .._sim import solve_on_lanes
-from ._cost import TuningCost, as_members
+from ._cost import TuningCost
+from ._members import as_members
 
 
 def error_envelope(system, controller, gains, x0s, horizon, num=201):
