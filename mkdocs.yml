@@ -1,7 +1,7 @@
 site_name: phadapt
 site_description: Adaptive tracking control of port-Hamiltonian mechanical systems, in JAX
 strict: true
-site_dir: build/site # ignored by git, as build/docs-notebooks and build/docs-examples
+site_dir: build/site # ignored by git
 
 theme:
   name: material
@@ -20,8 +20,10 @@ exclude_docs: |
   _*.md
   *.py
 
-# docs/_hooks.py: the command-line page is generated from phadapt.cli.build_parser(), and
-# the notebooks of notebooks/ (executed copies where present) become the Examples pages.
+# docs/_hooks.py: the command-line page is generated from phadapt.cli.build_parser(); the
+# notebooks of notebooks/ become the Examples pages, rendered from their committed full-size
+# executed copies in docs/examples/ (python docs/_notebooks.py refreshes the stale ones);
+# MathJax is served from the site, and a page that loads an asset from another host fails.
 hooks:
   - docs/_hooks.py
 
@@ -42,9 +44,12 @@ plugins:
   - autorefs
   - mkdocs-jupyter:
       include: ["*.ipynb"]
-      execute: false # rendered from executed copies (python docs/_notebooks.py); see FAQ
+      execute: false # docs/examples/*.ipynb are executed copies (python docs/_notebooks.py)
       include_source: true
       cache: false
+      # The hook copies MathJax 2 (jupyter-server-mathjax) to assets/mathjax/; the notebook
+      # pages are examples/NAME/, two levels down.
+      custom_mathjax_url: "../../assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full,Safe"
   - mkdocstrings:
       default_handler: python
       handlers:

@@ -1,4 +1,5 @@
-"""mkdocs hooks (``hooks:`` in mkdocs.yml): two pages made at build time.
+"""mkdocs hooks (``hooks:`` in mkdocs.yml): pages made at build time, and a site that
+reads offline.
 
 - ``cli.md``: its ``<!-- phadapt-cli-help -->`` marker becomes the ``--help`` of
   ``phadapt`` and of each subcommand, from ``phadapt.cli.build_parser()``, so the page
@@ -6,43 +7,45 @@
 - ``benchmarks.md``: its ``<!-- benchmarks-readme -->`` marker becomes benchmarks/README.md
   (one source for the setup, the tables and how to rerun them).
 - Examples: every ``notebooks/*.ipynb``, in file-name order, becomes a page
-  ``examples/<name>/`` (rendered by mkdocs-jupyter, which does not execute anything). The
-  executed copy in ``build/docs-notebooks/`` (``python docs/_notebooks.py``; another folder
-  with ``PHADAPT_DOCS_NOTEBOOKS``) is used when it exists; otherwise the committed notebook
-  (no outputs) is rendered and the log says so. ``PHADAPT_DOCS_REQUIRE_EXECUTED=1`` (CI)
-  turns a missing executed copy into an error; an executed copy whose code differs from the
-  committed notebook is always an error (rerun ``python docs/_notebooks.py``).
+  ``examples/<name>/``, rendered by mkdocs-jupyter (which executes nothing) from its
+  committed full-size executed copy ``docs/examples/<name>.ipynb``. A missing or stale copy
+  (its source changed since it ran) is an error naming the command that refreshes it,
+  ``python docs/_notebooks.py``.
+- Offline: MathJax, which the notebook pages load, is copied into the site from the
+  ``jupyter-server-mathjax`` package (``assets/mathjax/``; mkdocs.yml points
+  mkdocs-jupyter's ``custom_mathjax_url`` there), the notebook pages lose nbconvert's
+  loader of mermaid.js (the notebooks draw no mermaid diagrams), and a page that would
+  still load a script, a style sheet or a font from another host is an error.
 """
 
 import argparse
+import importlib.util
 import json
-import logging
 import os
 import pathlib
+import re
 import shutil
 import sys
 
 from mkdocs.exceptions import PluginError
-from mkdocs.plugins import event_priority
-from mkdocs.structure.files import File
-
-log = logging.getLogger("mkdocs.hooks.phadapt")
 
 CLI_MARKER = "<!-- phadapt-cli-help -->"
 HELP_WIDTH = "88"
+#: Where in the site the hook puts MathJax (mkdocs.yml's ``custom_mathjax_url`` loads it).
+MATHJAX_DIR = "assets/mathjax"
 
 
 def _root(config) -> pathlib.Path:
     return pathlib.Path(config.config_file_path).resolve().parent
 
 
-def _notebooks(config) -> list[pathlib.Path]:
-    return sorted((_root(config) / "notebooks").glob("*.ipynb"))
-
-
-def _executed_dir(config) -> pathlib.Path:
-    default = _root(config) / "build" / "docs-notebooks"
-    return pathlib.Path(os.environ.get("PHADAPT_DOCS_NOTEBOOKS", default))
+def executed_notebooks():
+    """docs/_notebooks.py as a module: the executed copies and their freshness."""
+    path = pathlib.Path(__file__).resolve().parent / "_notebooks.py"
+    spec = importlib.util.spec_from_file_location("phadapt_docs_notebooks", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _title(path: pathlib.Path) -> str:
@@ -52,58 +55,90 @@ def _title(path: pathlib.Path) -> str:
     return line.lstrip("# ").strip() or path.stem
 
 
-def _code(path: pathlib.Path) -> list[str]:
-    cells = json.loads(path.read_text())["cells"]
-    return ["".join(c["source"]) for c in cells]
-
-
-# -- Examples: the nav entry and the files -------------------------------------------
+# -- Examples: the nav entry and the executed copies ---------------------------------
 
 
 def on_config(config):
-    entries = [{_title(p): f"examples/{p.stem}.ipynb"} for p in _notebooks(config)]
+    notebooks = executed_notebooks()
+    entries = [{_title(p): f"examples/{p.stem}.ipynb"} for p in notebooks.sources()]
     for i, item in enumerate(config.nav or []):
         if isinstance(item, dict) and "Examples" in item:
             config.nav[i] = {"Examples": entries}
     return config
 
 
-@event_priority(100)  # before mkdocs-jupyter wraps the notebooks
-def on_files(files, config):
-    require = os.environ.get("PHADAPT_DOCS_REQUIRE_EXECUTED", "0") == "1"
-    executed_dir = _executed_dir(config)
-    staging = _root(config) / "build" / "docs-examples"
-    shutil.rmtree(staging, ignore_errors=True)
-    for source in _notebooks(config):
-        executed = executed_dir / source.name
-        if executed.exists():
-            if _code(executed) != _code(source):
-                raise PluginError(
-                    f"{executed} was executed from an older {source.name}: rerun "
-                    "`python docs/_notebooks.py`."
-                )
-            chosen = executed
-        elif require:
-            raise PluginError(
-                f"No executed copy of {source.name} in {executed_dir}: run "
-                "`python docs/_notebooks.py` first."
-            )
-        else:
-            log.info("%s rendered without outputs (no executed copy).", source.name)
-            chosen = source
-        # mkdocs-jupyter needs a File with a real src_dir: stage the chosen copy.
-        staged = staging / "examples" / source.name
-        staged.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(chosen, staged)
-        files.append(
-            File(
-                f"examples/{source.name}",
-                src_dir=str(staging),
-                dest_dir=config.site_dir,
-                use_directory_urls=config.use_directory_urls,
-            )
+def on_pre_build(config):
+    notebooks = executed_notebooks()
+    problems = notebooks.problems()
+    if problems:
+        listed = "; ".join(f"{name}: {why}" for name, why in problems.items())
+        raise PluginError(
+            f"The Examples pages render docs/examples/*.ipynb: {listed}. Refresh them with "
+            f"`{notebooks.REFRESH_COMMAND}` (the stale ones) and commit them."
         )
-    return files
+
+
+# -- Offline: MathJax from a package, no asset from another host ---------------------
+
+
+def mathjax_source() -> pathlib.Path:
+    """The MathJax 2 files that the ``jupyter-server-mathjax`` package ships (the version
+    nbconvert's template configures)."""
+    try:
+        import jupyter_server_mathjax
+    except ImportError as err:
+        raise PluginError(
+            "The notebook pages load MathJax from the site: pip install '.[docs]' "
+            "(jupyter-server-mathjax)."
+        ) from err
+    return pathlib.Path(jupyter_server_mathjax.__file__).parent / "static"
+
+
+# Where a page names something the browser fetches: <script src>, <link href>, import(),
+# @import and url() of inline styles; protocol-relative ("//host/x.js") included.
+_REMOTE = r"""((?:https?:)?//[^"'\s)>]+)"""
+_ASSET_PATTERNS = [
+    re.compile(r"<script\b[^>]*?\bsrc\s*=\s*[\"']?" + _REMOTE, re.I),
+    re.compile(r"<link\b[^>]*?\bhref\s*=\s*[\"']?" + _REMOTE, re.I),
+    re.compile(r"\bimport\s*\(\s*[\"']" + _REMOTE),
+    re.compile(r"@import\s+(?:url\(\s*)?[\"']?" + _REMOTE, re.I),
+    re.compile(r"\burl\(\s*[\"']?" + _REMOTE, re.I),
+]
+# nbconvert's loader of mermaid.js: an inline module script that imports it from a CDN
+# when the page has a mermaid diagram.
+_MERMAID_LOADER = re.compile(
+    r"<script type=\"module\">(?:(?!</script>).)*?jp-Mermaid(?:(?!</script>).)*?</script>",
+    re.S,
+)
+
+
+def remote_assets(html: str) -> list[str]:
+    """The URLs of the scripts, style sheets, fonts and images that `html` would load
+    from another host."""
+    return [url for pattern in _ASSET_PATTERNS for url in pattern.findall(html)]
+
+
+def without_mermaid_loader(html: str) -> str:
+    """`html` without nbconvert's mermaid.js loader; an error if it has a diagram."""
+    stripped = _MERMAID_LOADER.sub("", html)
+    if 'class="jp-Mermaid' in stripped:
+        raise PluginError("A notebook draws a mermaid diagram: mermaid.js is not served.")
+    return stripped
+
+
+def on_post_page(output, page, config):
+    if page.file.src_uri.endswith(".ipynb"):
+        output = without_mermaid_loader(output)
+    remote = remote_assets(output)
+    if remote:
+        raise PluginError(f"{page.file.src_uri} loads {remote[0]} from another host.")
+    return output
+
+
+def on_post_build(config):
+    target = pathlib.Path(config.site_dir) / MATHJAX_DIR
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(mathjax_source(), target)
 
 
 # -- The command-line page ------------------------------------------------------------

@@ -12,6 +12,9 @@
 - ``py.typed`` ships, the version is read from the package metadata, and float64 can be
   turned off (``PHADAPT_ENABLE_X64=0``), with `simulate` warning about its certificates.
 
+- The Examples pages' executed notebooks (docs/examples/) are fresh, full size and free of
+  run-to-run noise; no page loads a script, style sheet or font from another host.
+
 ``mkdocs build --strict`` itself runs in .ci/run, after the tests.
 """
 
@@ -466,6 +469,105 @@ def test_benchmarks_page_includes_the_benchmarks_readme():
     text = hooks.benchmarks_readme(Config())
     assert "python benchmarks/run.py" in text
     assert "../docs/" not in text
+
+
+# -- the Examples pages: committed full-size executed copies, loaded offline ---------
+
+
+def test_executed_notebooks_are_fresh():
+    """Fails when a notebook changed since its executed copy ran (no execution here)."""
+    notebooks = _hooks().executed_notebooks()
+    problems = notebooks.problems()
+    assert not problems, (
+        f"docs/examples/ is out of date: {problems}; run `{notebooks.REFRESH_COMMAND}` "
+        "(it executes the stale notebooks at full size) and commit the copies"
+    )
+
+
+def test_executed_notebooks_are_full_size_and_free_of_machine_noise():
+    notebooks = _hooks().executed_notebooks()
+    copies = sorted(notebooks.EXECUTED.glob("*.ipynb"))
+    assert copies
+    total = 0
+    for copy in copies:
+        text = copy.read_text()
+        total += len(text.encode())
+        executed = json.loads(text)
+        assert executed["metadata"]["phadapt"]["sizes"] == "full", copy.name
+        code = [cell for cell in executed["cells"] if cell["cell_type"] == "code"]
+        assert all(cell["execution_count"] for cell in code), f"{copy.name} did not run"
+        assert any(
+            output["output_type"] == "display_data" for c in code for output in c["outputs"]
+        ), f"{copy.name}: no figure"
+        assert not any("execution" in cell["metadata"] for cell in executed["cells"])
+        assert "version" not in executed["metadata"].get("language_info", {})
+        assert str(ROOT) not in text and "/tmp/" not in text, copy.name
+        streams = [
+            _cell_text({"source": o["text"]}) for c in code for o in c["outputs"] if "text" in o
+        ]
+        assert not any(re.search(r"\d+%\|", t) for t in streams), f"{copy.name}: a progress bar"
+    assert total < 8_000_000, f"{total / 1e6:.1f} MB of executed notebooks"
+
+
+def test_notebook_hash_covers_the_code_and_markdown_only():
+    notebooks = _hooks().executed_notebooks()
+    source = json.loads(notebooks.sources()[0].read_text())
+    digest = notebooks.source_sha256(source)
+    for cell in source["cells"]:  # what changes on a save or a run
+        cell["id"] = "renamed"
+        cell["metadata"] = {"collapsed": True}
+        if cell["cell_type"] == "code":
+            cell["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "1\n"}]
+            cell["execution_count"] = 7
+    assert notebooks.source_sha256(source) == digest
+    code = next(cell for cell in source["cells"] if cell["cell_type"] == "code")
+    code["source"] = _cell_text(code) + "\n"
+    assert notebooks.source_sha256(source) != digest
+    source["cells"][0]["source"] = _cell_text(source["cells"][0]) + " (changed)"
+    code["source"] = code["source"][:-1]
+    assert notebooks.source_sha256(source) != digest  # a markdown cell changed
+
+
+def _cell_text(cell) -> str:
+    return cell["source"] if isinstance(cell["source"], str) else "".join(cell["source"])
+
+
+def test_pages_load_no_asset_from_another_host():
+    """The check docs/_hooks.py applies to every built page catches CDN scripts, styles
+    and fonts; a notebook page, rendered as mkdocs-jupyter does with mkdocs.yml's
+    settings, passes it, and the MathJax files it names ship with the docs extra."""
+    hooks = _hooks()
+    convert = pytest.importorskip("mkdocs_jupyter.convert")
+    yaml = pytest.importorskip("yaml")
+    remote = [
+        '<script src="https://cdnjs.cloudflare.com/ajax/libs/mathjax/2.7.7/latest.js">',
+        "<link rel='stylesheet' href='//fonts.googleapis.com/css?family=Roboto'>",
+        '<style>@import url("https://fonts.example/a.css");</style>',
+        '<script type="module">await import("https://cdn.example/mermaid.mjs")</script>',
+    ]
+    for html in remote:
+        assert hooks.remote_assets(html), html
+    assert not hooks.remote_assets('<script src="../../assets/mathjax/MathJax.js?config=X">')
+    assert not hooks.remote_assets('<a href="https://github.com/">links are not loads</a>')
+
+    config = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
+    assert config["theme"]["font"] is False  # Material would fetch Google Fonts
+    for key in ("extra_javascript", "extra_css"):
+        assert not any(re.match(r"(https?:)?//", url) for url in config.get(key, [])), key
+    (jupyter,) = [p["mkdocs-jupyter"] for p in config["plugins"] if "mkdocs-jupyter" in p]
+    mathjax_url = jupyter["custom_mathjax_url"]
+    assert not jupyter.get("include_requirejs", False)  # require.js comes from a CDN
+    copy = sorted(hooks.executed_notebooks().EXECUTED.glob("*.ipynb"))[0]
+    page = hooks.without_mermaid_loader(
+        convert.nb2html(str(copy), custom_mathjax_url=mathjax_url)
+    )
+    assert mathjax_url in page and not hooks.remote_assets(page)
+    assert hooks.remote_assets(convert.nb2html(str(copy)))  # nbconvert's default: the CDN
+    path, _, query = mathjax_url.partition("?")
+    static = hooks.mathjax_source()
+    assert (static / path.removeprefix(f"../../{hooks.MATHJAX_DIR}/")).is_file()
+    for name in query.removeprefix("config=").split(","):
+        assert (static / "config" / f"{name}.js").is_file(), name
 
 
 def test_every_page_is_in_the_nav():

@@ -1,4 +1,8 @@
-"""Every notebook runs top to bottom (small sizes via PHADAPT_NOTEBOOK_SMALL=1)."""
+"""Every notebook runs top to bottom (small sizes via PHADAPT_NOTEBOOK_SMALL=1).
+
+The site shows the committed full-size executed copies instead (docs/examples/;
+tests/test_docs.py checks that they are fresh).
+"""
 
 import pathlib
 import time
@@ -9,8 +13,6 @@ from nbclient import NotebookClient
 
 ROOT = pathlib.Path(__file__).parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
-#: Executed copies for the documentation site (docs/_hooks.py renders them).
-EXECUTED = ROOT / "build" / "docs-notebooks"
 
 
 def test_all_seven_notebooks_exist():
@@ -45,7 +47,3 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
         resources={"metadata": {"path": str(tmp_path)}},
     ).execute()
     print(f"{path.stem}: {time.perf_counter() - start:.1f} s")
-    EXECUTED.mkdir(parents=True, exist_ok=True)
-    tmp = EXECUTED / f".{path.name}.tmp"
-    nbformat.write(notebook, tmp)
-    tmp.replace(EXECUTED / path.name)
