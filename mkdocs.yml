@@ -47,9 +47,9 @@ plugins:
       execute: false # docs/examples/*.ipynb are executed copies (python docs/_notebooks.py)
       include_source: true
       cache: false
-      # The hook copies MathJax 2 (jupyter-server-mathjax) to assets/mathjax/; the notebook
-      # pages are examples/NAME/, two levels down.
-      custom_mathjax_url: "../../assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full,Safe"
+      # The hook copies MathJax 2 (jupyter-server-mathjax) to assets/mathjax/ and writes
+      # local/phadapt (its fonts); the notebook pages are examples/NAME/, two levels down.
+      custom_mathjax_url: "../../assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full,Safe,local/phadapt"
   - mkdocstrings:
       default_handler: python
       handlers:

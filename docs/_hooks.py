@@ -33,6 +33,12 @@ CLI_MARKER = "<!-- phadapt-cli-help -->"
 HELP_WIDTH = "88"
 #: Where in the site the hook puts MathJax (mkdocs.yml's ``custom_mathjax_url`` loads it).
 MATHJAX_DIR = "assets/mathjax"
+#: A MathJax configuration written beside it (``config=...,local/phadapt`` in the URL): the
+#: package ships the STIX-Web fonts only, not MathJax's default TeX web fonts.
+MATHJAX_LOCAL_CONFIG = "config/local/phadapt.js"
+_MATHJAX_FONTS = """MathJax.Hub.Config({"HTML-CSS": {availableFonts: [], webFont: "STIX-Web", imageFont: null}});
+MathJax.Ajax.loadComplete("[MathJax]/config/local/phadapt.js");
+"""
 
 
 def _root(config) -> pathlib.Path:
@@ -139,6 +145,8 @@ def on_post_build(config):
     target = pathlib.Path(config.site_dir) / MATHJAX_DIR
     shutil.rmtree(target, ignore_errors=True)
     shutil.copytree(mathjax_source(), target)
+    (target / MATHJAX_LOCAL_CONFIG).parent.mkdir(parents=True, exist_ok=True)
+    (target / MATHJAX_LOCAL_CONFIG).write_text(_MATHJAX_FONTS)
 
 
 # -- The command-line page ------------------------------------------------------------

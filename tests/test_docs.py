@@ -566,8 +566,10 @@ def test_pages_load_no_asset_from_another_host():
     path, _, query = mathjax_url.partition("?")
     static = hooks.mathjax_source()
     assert (static / path.removeprefix(f"../../{hooks.MATHJAX_DIR}/")).is_file()
-    for name in query.removeprefix("config=").split(","):
-        assert (static / "config" / f"{name}.js").is_file(), name
+    configs = [f"config/{name}.js" for name in query.removeprefix("config=").split(",")]
+    assert hooks.MATHJAX_LOCAL_CONFIG in configs  # the fonts the package ships
+    for name in configs:
+        assert name == hooks.MATHJAX_LOCAL_CONFIG or (static / name).is_file(), name
 
 
 def test_every_page_is_in_the_nav():
