@@ -29,7 +29,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCES = ROOT / "notebooks"
 EXECUTED = ROOT / "docs" / "examples"
 REFRESH_COMMAND = "python docs/_notebooks.py"
-#: Per cell; a notebook's slowest cell at full size takes a few minutes on two cores.
+#: Per cell, generous: at full size the tuning cells are slow on a small machine.
 CELL_TIMEOUT_S = 1800
 
 # A tqdm bar as the kernel streams it: "\rdesc:  25%|██▌  | 1/4 [00:06<00:18, 1.6it/s]".
