@@ -62,29 +62,25 @@ class MemberProblem(eqx.Module):
 
 
 def member_solution(
-    system,
-    controller,
+    problem: MemberProblem,
     sample: Sample,
-    ts,
-    options: SolverOptions,
-    deployment=None,
-    key=None,
+    key,
     *,
     unroll_stages: bool = True,
     observed_members: int = 1,
 ):
-    """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes,
-    under `deployment` (`key`: the member's sensor and disturbance noise);
-    `unroll_stages` and `observed_members` as in `solve_on_lanes`."""
-    plant = system.with_real(sample.theta)
-    x0 = initial_state(plant, controller, sample.q0, sample.p0)
+    """One member of `problem`: the plant ``system.with_real(theta)`` from ``(q0, p0)``,
+    on lanes, under the problem's deployment (`key`: the member's sensor and disturbance
+    noise); `unroll_stages` and `observed_members` as in `solve_on_lanes`."""
+    plant = problem.system.with_real(sample.theta)
+    x0 = initial_state(plant, problem.controller, sample.q0, sample.p0)
     return solve_deployed(
         plant,
-        controller,
+        problem.controller,
         x0,
-        ts,
-        options=options,
-        deployment=deployment,
+        problem.ts,
+        options=problem.options,
+        deployment=problem.deployment,
         key=key,
         lanes=True,
         unroll_stages=unroll_stages,
@@ -105,15 +101,7 @@ def _vmapped_members(problem: MemberProblem, drawn, full, unroll_stages: bool):
     def one(drawn_):
         sample, safe, finite, noise = drawn_
         sol = member_solution(
-            problem.system,
-            problem.controller,
-            safe,
-            problem.ts,
-            problem.options,
-            problem.deployment,
-            noise,
-            unroll_stages=unroll_stages,
-            observed_members=members,
+            problem, safe, noise, unroll_stages=unroll_stages, observed_members=members
         )
         metrics = member_metrics(sol, sample, safe, finite, problem.settle_tol)
         return (metrics, sol) if full else metrics

@@ -171,15 +171,9 @@ class AbstractController(eqx.Module):
         )
 
 
-def ph_lyapunov(
-    controller: AbstractController,
-    system: MechanicalSystem,
-    t: ScalarLike,
-    q: Vector,
-    p: Vector,
-    zhat: ParamVector,
-) -> Scalar:
-    """The Lyapunov function H of eq. (36), with the plant's real parameters::
+def ph_lyapunov(controller: AbstractController, system, t, q, p, zhat) -> Scalar:
+    """`controller`'s `lyapunov` (the other arguments as there): H of eq. (36), with the
+    plant's real parameters::
 
         H = 1/2 pbar^T M^{-1} pbar + 1/2 qbar^T Kp qbar + 1/2 zbar^T Ka^{-1} zbar,
 
@@ -197,16 +191,11 @@ def ph_lyapunov(
 
 
 def ph_lyapunov_and_rate(
-    controller: AbstractController,
-    system: MechanicalSystem,
-    t: ScalarLike,
-    q: Vector,
-    p: Vector,
-    zhat: ParamVector,
-    rates: tuple[Vector, Vector, ParamVector],
+    controller: AbstractController, system, t, q, p, zhat, rates
 ) -> tuple[Scalar, Scalar]:
-    """H of eq. (36) and its rate along the flow, written out rather than by a JVP
-    through ``M(q)^{-1}``: with ``q' = M^{-1} p``, ``pbar = M ybar``, so
+    """`controller`'s `lyapunov_and_rate` (the other arguments as there): H of eq. (36)
+    and its rate along the flow, written out rather than by a JVP through ``M(q)^{-1}``:
+    with ``q' = M^{-1} p``, ``pbar = M ybar``, so
 
         H = 1/2 ybar^T M ybar + 1/2 qbar^T Kp qbar + adaptation energy,
         dH/dt = ybar^T (p' - M qd'' - 1/2 M'[q'] (q' + qd')) + qbar^T Kp ybar
@@ -244,14 +233,9 @@ def ph_lyapunov_and_rate(
     return value, power
 
 
-def ph_dissipation(
-    controller: AbstractController,
-    system: MechanicalSystem,
-    t: ScalarLike,
-    q: Vector,
-    y: Vector,
-) -> Scalar:
-    """``ybar^T (D + Kd) ybar`` with the plant's real damping: ``-dH/dt`` by eq. (38)."""
+def ph_dissipation(controller: AbstractController, system, t, q, y) -> Scalar:
+    """`controller`'s `dissipation` (the other arguments as there): ``ybar^T (D + Kd)
+    ybar`` with the plant's real damping, ``-dH/dt`` by eq. (38)."""
     ybar = y - controller.trajectory.derivatives(t)[1]
     total = system.damping_matrix(q, y, system.real) + controller.gains.kd
     return ybar @ (0.5 * (total + total.T)) @ ybar

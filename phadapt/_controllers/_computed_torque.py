@@ -27,12 +27,8 @@ class ComputedTorque(AbstractNominalLaw):
     No Lyapunov certificate holds with a wrong model; `lyapunov` is the default error
     energy (36) (with no estimation term), reported but not guaranteed to decrease.
 
-    **Arguments:**
+    **Arguments:** `system`, `trajectory`, `gains` as `AbstractNominalLaw`, and
 
-    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
-    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
-      ``t -> q_d(t)``.
-    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
     - `outer_loop`: how the acceleration gains ``Kp', Kd'`` come from `gains`:
       ``"torque"`` (default; matched stiffness and damping): ``Kp' = M0(q)^{-1} Kp``,
       ``Kd' = M0(q)^{-1} Kd``, so the feedback torque is exactly ``-Kp qbar - Kd ybar`` as
@@ -92,14 +88,9 @@ class PDPlusFeedforward(AbstractNominalLaw):
     estimation term, since ``pbar = M ybar``) obeys the balance (38) exactly,
     ``dH/dt = -ybar^T (D + Kd) ybar``; with a wrong model it does not.
 
-    **Arguments:**
+    **Arguments:** `system`, `trajectory`, `gains` as `AbstractNominalLaw`.
 
-    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
-    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
-      ``t -> q_d(t)``.
-    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
-
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
+    **Raises:** as `AbstractNominalLaw`.
     """
 
     trajectory: AbstractTrajectory

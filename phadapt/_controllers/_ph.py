@@ -167,14 +167,9 @@ def regressor(
 class NominalTracking(AbstractNominalLaw):
     """The tracking input (30) with the nominal parameters, no adaptation (paper Fig. 2).
 
-    **Arguments:**
+    **Arguments:** `system`, `trajectory`, `gains` as `AbstractNominalLaw`.
 
-    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
-    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
-      ``t -> q_d(t)``.
-    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
-
-    **Raises:** `ValueError` if the gains or the trajectory do not fit the system.
+    **Raises:** as `AbstractNominalLaw`.
     """
 
     trajectory: AbstractTrajectory
@@ -204,16 +199,9 @@ class AdaptivePH(AbstractAdaptiveLaw):
     modifies (34) (`Projection`, `SigmaModification`, `DeadZone` on ``ybar``; see
     `phadapt._controllers._robust` for what remains of (38)).
 
-    **Arguments:**
+    **Arguments:** `system`, `trajectory`, `gains`, `adaptation` as `AbstractAdaptiveLaw`.
 
-    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
-    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
-      ``t -> q_d(t)``.
-    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
-    - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`).
-
-    **Raises:** `ValueError` if the gains, the trajectory or the `adaptation` do not fit
-    the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
+    **Raises:** as `AbstractAdaptiveLaw`.
     """
 
     trajectory: AbstractTrajectory

@@ -98,17 +98,10 @@ class SlotineLi(AbstractAdaptiveLaw):
     exciting. In a `ClosedLoopSolution` of this law, ``lyapunov`` is ``V``,
     ``dissipation`` is ``-dV/dt`` above and ``energy_residual`` their balance (zero).
 
-    **Arguments:**
+    **Arguments:** `system`, `trajectory`, `gains`, `adaptation` as `AbstractAdaptiveLaw`
+    (`DeadZone` acts on ``s``).
 
-    - `system`: the `MechanicalSystem` the controller knows (it uses the nominal values).
-    - `trajectory`: the desired motion, an `AbstractTrajectory` or a function
-      ``t -> q_d(t)``.
-    - `gains`: a `Gains` (``Kp``, ``Kd``; ``Ka`` for adaptive laws).
-    - `adaptation`: an `AbstractAdaptation` (default `PlainAdaptation`; `DeadZone` acts
-      on ``s``).
-
-    **Raises:** `ValueError` if the gains, the trajectory or the `adaptation` do not fit
-    the system (`AbstractAdaptiveLaw`), or if assumption A.4 fails (`check_affine`).
+    **Raises:** as `AbstractAdaptiveLaw`.
     """
 
     trajectory: AbstractTrajectory

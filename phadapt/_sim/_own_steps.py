@@ -20,13 +20,11 @@ import jax
 import jax.numpy as jnp
 from diffrax._term import WrapTerm
 
-from .._controllers import AbstractController
-from .._custom_types import Array, Float
-from .._systems import MechanicalSystem
-from ._closed_loop import ClosedLoopSolution, vector_field
+from .._custom_types import Array
+from ._closed_loop import ClosedLoopSolution
 from ._lanes import lane_vmap, lane_vmap_or_vmap
 from ._options import SolverOptions
-from ._shared_step import _batch_observations, _member_solution
+from ._shared_step import _batch_observations, _member_solution, _member_vector_field
 
 
 def own_steps_apply(options: SolverOptions) -> bool:
@@ -41,10 +39,6 @@ def own_steps_apply(options: SolverOptions) -> bool:
         and controller.dtmax is None
         and options.dt0 is not None
     )
-
-
-def _member_vector_field(t, x, theta, system, controller):
-    return vector_field(t, x, (system.with_real(theta), controller))
 
 
 #: The right-hand side of every member at its own time: time, state and parameters on
@@ -93,20 +87,14 @@ MEMBERS_PER_LOOP = 256
 
 
 def solve_own_steps(
-    system: MechanicalSystem,
-    controller: AbstractController,
-    x0s: Float[Array, "N n"],
-    ts: Float[Array, " t"],
-    real_params: Float[Array, "N m"],
-    *,
-    options: SolverOptions,
-    members_per_loop: int = MEMBERS_PER_LOOP,
+    system, controller, x0s, ts, real_params, *, options, members_per_loop=MEMBERS_PER_LOOP
 ) -> ClosedLoopSolution:
     """Solve the closed loops of ``N`` members, each with its own adaptive steps, in
     batch-last loops of up to `members_per_loop` members, one loop after another: the
     steps of ``jax.vmap(solve)`` over the members, to rounding.
 
-    **Arguments:** as `solve_batch`; `options` must pass `own_steps_apply`.
+    **Arguments:** as `solve_batch`, and `members_per_loop`; `options` must pass
+    `own_steps_apply`.
 
     **Returns:** a `ClosedLoopSolution` whose fields have the member first; `status` and
     `num_steps` (accepted steps) are each member's own.
