@@ -33,14 +33,10 @@ def read_urdf_xml(path):
 
     if not os.path.isfile(path):
         raise URDFError(f"{path}: not a file.")
-    parser = etree.XMLParser(
-        resolve_entities=False,
-        load_dtd=False,
-        no_network=True,
-        huge_tree=False,
-        remove_comments=True,
-        remove_blank_text=True,
-    )
+    # Nothing but the file itself is read: no entity expansion, DTD or network access,
+    # and lxml's cap on a tree's size stays on.
+    hardened = dict(resolve_entities=False, load_dtd=False, no_network=True, huge_tree=False)
+    parser = etree.XMLParser(remove_comments=True, remove_blank_text=True, **hardened)
     try:
         tree = etree.parse(os.fspath(path), parser)
     except etree.XMLSyntaxError as error:

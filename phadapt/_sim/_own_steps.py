@@ -229,12 +229,13 @@ def _solve_loop(system, controller, x0s, ts, real_params, options) -> ClosedLoop
         )
 
     zero = jnp.zeros((num_members,), jnp.int32)
+    # Before the first step: nothing accepted or saved, no member stuck, the buffer inf.
     loop = _Loop(
-        tprev=tprev,
-        tnext=tnext,
-        y=y0,
-        solver_state=solver_state,
-        controller_state=controller_state,
+        tprev,
+        tnext,
+        y0,
+        solver_state,
+        controller_state,
         num_accepted=zero,
         save_index=zero,
         stuck=jnp.zeros((num_members,), bool),

@@ -12,6 +12,22 @@ PAPER_CONSTANTS = {"l1": 1.0, "r1": 1.0, "r2": 1.0, "I1": 1.0, "I2": 1.0}
 """The link constants of Sec. IV: l1 = r1 = r2 = I1 = I2 = 1."""
 
 
+def _built_in(functions, dof, uncertain, constants, defaults) -> MechanicalSystem:
+    """A built-in model: its `functions` (``mass_matrix``, ``potential``, ``damping``), the
+    `uncertain` parameters (default: the first of `defaults`) and the `constants` over
+    the second of `defaults`.
+
+    The functions are module-level, not lambdas: two calls give equal static fields, so
+    what was compiled for one model serves the next."""
+    default_uncertain, default_constants = defaults
+    return MechanicalSystem(
+        dof=dof,
+        uncertain=default_uncertain if uncertain is None else uncertain,
+        constants={**default_constants, **(constants or {})},
+        **functions,
+    )
+
+
 def planar_2r_mass_matrix(q, params):
     """M(q) of the 2R planar arm, eq. (41)."""
     m1, m2 = params["m1"], params["m2"]
@@ -34,6 +50,9 @@ def planar_2r_damping(q, qdot, params):
     return jnp.diag(jnp.stack([params["d1"], params["d2"]])).astype(q.dtype)
 
 
+_PLANAR_2R = {"mass_matrix": planar_2r_mass_matrix, "damping": planar_2r_damping}
+
+
 def planar_2r(uncertain=None, constants=None) -> MechanicalSystem:
     """The paper's 2R planar manipulator in the horizontal plane (Sec. IV, eq. (41), no
     gravity), with ``D = diag(d1, d2)``.
@@ -46,13 +65,7 @@ def planar_2r(uncertain=None, constants=None) -> MechanicalSystem:
 
     **Returns:** a `MechanicalSystem` with ``dof = 2``.
     """
-    return MechanicalSystem(
-        mass_matrix=planar_2r_mass_matrix,
-        damping=planar_2r_damping,
-        dof=2,
-        uncertain=PAPER_PARAMETERS if uncertain is None else uncertain,
-        constants={**PAPER_CONSTANTS, **(constants or {})},
-    )
+    return _built_in(_PLANAR_2R, 2, uncertain, constants, (PAPER_PARAMETERS, PAPER_CONSTANTS))
 
 
 #: Standard gravity [m/s^2], the default ``g`` of the models with gravity.
@@ -72,6 +85,9 @@ def vertical_2r_potential(q, params):
     return g * (m1 * r1 * s1 + m2 * (l1 * s1 + r2 * s12))
 
 
+_VERTICAL_2R = {**_PLANAR_2R, "potential": vertical_2r_potential}
+
+
 def vertical_2r(uncertain=None, constants=None) -> MechanicalSystem:
     """The paper's 2R arm (41) turned into a vertical plane: gravity ``g`` along ``-y``.
 
@@ -85,14 +101,8 @@ def vertical_2r(uncertain=None, constants=None) -> MechanicalSystem:
 
     **Returns:** a `MechanicalSystem` with ``dof = 2``.
     """
-    return MechanicalSystem(
-        mass_matrix=planar_2r_mass_matrix,
-        potential=vertical_2r_potential,
-        damping=planar_2r_damping,
-        dof=2,
-        uncertain=PAPER_PARAMETERS if uncertain is None else uncertain,
-        constants={**PAPER_CONSTANTS, "g": GRAVITY, **(constants or {})},
-    )
+    defaults = (PAPER_PARAMETERS, {**PAPER_CONSTANTS, "g": GRAVITY})
+    return _built_in(_VERTICAL_2R, 2, uncertain, constants, defaults)
 
 
 def _chain_centres(q, params):
@@ -143,6 +153,13 @@ def planar_chain_damping(q, qdot, params):
     return jnp.diag(jnp.stack([params[f"d{i + 1}"] for i in range(k)])).astype(q.dtype)
 
 
+_PLANAR_CHAIN = {
+    "mass_matrix": planar_chain_mass_matrix,
+    "potential": planar_chain_potential,
+    "damping": planar_chain_damping,
+}
+
+
 def planar_chain(
     k: int, uncertain=None, constants=None, gravity: float = 0.0
 ) -> MechanicalSystem:
@@ -184,14 +201,7 @@ def planar_chain(
         raise ValueError(
             f"planar_chain({k}) needs values for {missing} (constant or uncertain)."
         )
-    return MechanicalSystem(
-        mass_matrix=planar_chain_mass_matrix,
-        potential=planar_chain_potential,
-        damping=planar_chain_damping,
-        dof=k,
-        uncertain=uncertain,
-        constants=constants,
-    )
+    return MechanicalSystem(dof=k, uncertain=uncertain, constants=constants, **_PLANAR_CHAIN)
 
 
 PENDULUM_PARAMETERS = {"m": (0.8, 1.0), "c": (0.0, 0.3)}
@@ -210,6 +220,13 @@ def pendulum_damping(q, qdot, params):
     return jnp.reshape(params["c"], (1, 1)) + 0 * q[0]
 
 
+_PENDULUM = {
+    "mass_matrix": pendulum_mass_matrix,
+    "potential": pendulum_potential,
+    "damping": pendulum_damping,
+}
+
+
 def pendulum(uncertain=None, constants=None) -> MechanicalSystem:
     """A 1-DOF pendulum: point mass ``m`` on a massless rod ``l``, viscous friction ``c``::
 
@@ -223,13 +240,5 @@ def pendulum(uncertain=None, constants=None) -> MechanicalSystem:
 
     **Returns:** a `MechanicalSystem` with ``dof = 1``.
     """
-    return MechanicalSystem(
-        # Module-level functions, not lambdas: two calls give equal static fields, so
-        # what was compiled for one pendulum serves the next.
-        mass_matrix=pendulum_mass_matrix,
-        potential=pendulum_potential,
-        damping=pendulum_damping,
-        dof=1,
-        uncertain=PENDULUM_PARAMETERS if uncertain is None else uncertain,
-        constants={**PENDULUM_CONSTANTS, **(constants or {})},
-    )
+    defaults = (PENDULUM_PARAMETERS, PENDULUM_CONSTANTS)
+    return _built_in(_PENDULUM, 1, uncertain, constants, defaults)
