@@ -238,6 +238,49 @@ def add_deployment_arguments(parser) -> None:
     group.add_argument("--init-trajectory", type=positive, metavar="SECONDS")
 
 
+def add_draw_arguments(parser, *, members: int) -> None:
+    """``--n`` (default `members`), ``--seed``, ``--q0-spread`` and ``--param-spread``:
+    the members a batch command (``montecarlo``, ``compare``) draws."""
+    parser.add_argument(
+        "--n", type=positive_int, default=members, help=f"members (default {members})"
+    )
+    parser.add_argument("--seed", type=seed, default=0)
+    parser.add_argument(
+        "--q0-spread",
+        type=non_negative,
+        default=0.5,
+        metavar="RAD",
+        help="qbar(0)_i uniform in [-RAD, RAD] (default 0.5)",
+    )
+    parser.add_argument(
+        "--param-spread",
+        type=relative_spread,
+        default=0.2,
+        metavar="REL",
+        help="real parameters uniform within +-REL relative (default 0.2)",
+    )
+
+
+def add_batch_arguments(parser, *, chunk: int) -> None:
+    """``--t1``, ``--num-save``, ``--settle-tol``, ``--chunk`` (default `chunk`), the batch
+    solver's options (`add_solver_arguments`), ``--devices`` and the deployment's
+    (`add_deployment_arguments`): how a batch command solves its members."""
+    parser.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
+    parser.add_argument(
+        "--num-save",
+        type=positive_int,
+        default=401,
+        help="grid for max/settling/envelope (default 401)",
+    )
+    parser.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
+    parser.add_argument(
+        "--chunk", type=positive_int, default=chunk, help="members per compiled call"
+    )
+    add_solver_arguments(parser, "batch")
+    add_device_argument(parser)
+    add_deployment_arguments(parser)
+
+
 def deployment_from(args, system):
     """``(Deployment or None, adaptation or None)`` from `add_deployment_arguments`'s
     options; **raises** `ValueError` (`main` prints it as one line) for inconsistent ones."""

@@ -3,16 +3,11 @@
 import time
 
 from ._args import (
-    add_deployment_arguments,
-    add_device_argument,
+    add_batch_arguments,
+    add_draw_arguments,
     add_output_arguments,
-    add_solver_arguments,
     deployment_from,
-    positive,
-    positive_int,
-    relative_spread,
     run_folder,
-    seed,
     solver_options_from,
 )
 from ._systems import add_system_arguments, case_from
@@ -29,20 +24,11 @@ def add_parser(sub) -> None:
     add_output_arguments(cmp)
     which = add_system_arguments(cmp)
     which.add_argument("--model", choices=("planar_2r", "vertical_2r"), help="as --system")
-    cmp.add_argument("--n", type=positive_int, default=64, help="members (default 64)")
-    cmp.add_argument("--seed", type=seed, default=0)
-    cmp.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
-    cmp.add_argument("--num-save", type=positive_int, default=401)
-    cmp.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
-    cmp.add_argument("--q0-spread", type=positive, default=0.5, metavar="RAD")
-    cmp.add_argument("--param-spread", type=relative_spread, default=0.2, metavar="FRACTION")
-    cmp.add_argument("--chunk", type=positive_int, default=64)
+    add_draw_arguments(cmp, members=64)
+    add_batch_arguments(cmp, chunk=64)
     cmp.add_argument(
         "--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS)
     )
-    add_solver_arguments(cmp, "batch")
-    add_device_argument(cmp)
-    add_deployment_arguments(cmp)
     cmp.set_defaults(handler=run)
 
 

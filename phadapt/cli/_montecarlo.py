@@ -4,17 +4,12 @@ case by default, any ``--system``)."""
 import threading
 
 from ._args import (
-    add_deployment_arguments,
-    add_device_argument,
+    add_batch_arguments,
+    add_draw_arguments,
     add_output_arguments,
-    add_solver_arguments,
     deployment_from,
     non_negative,
-    positive,
-    positive_int,
-    relative_spread,
     run_folder,
-    seed,
     solver_options_from,
 )
 from ._systems import add_system_arguments, case_from
@@ -29,15 +24,7 @@ def add_parser(sub) -> None:
     )
     add_output_arguments(mc, resume=True)
     add_system_arguments(mc)
-    mc.add_argument("--n", type=positive_int, default=4096, help="members (default 4096)")
-    mc.add_argument("--seed", type=seed, default=0)
-    mc.add_argument(
-        "--q0-spread",
-        type=non_negative,
-        default=0.5,
-        metavar="RAD",
-        help="qbar(0)_i uniform in [-RAD, RAD] (default 0.5)",
-    )
+    add_draw_arguments(mc, members=4096)
     vel = mc.add_mutually_exclusive_group()
     vel.add_argument(
         "--p0-spread",
@@ -54,29 +41,12 @@ def add_parser(sub) -> None:
         help="instead: ybar(0)_i uniform in [-V, V], p(0) = M(q0) (qd'(0) + ybar(0))",
     )
     mc.add_argument(
-        "--param-spread",
-        type=relative_spread,
-        default=0.2,
-        metavar="REL",
-        help="real parameters uniform within +-REL relative (default 0.2)",
-    )
-    mc.add_argument(
         "--param-center",
         choices=("real", "nominal"),
         default="real",
         help="centre of the parameter spread (default: Table I real values)",
     )
-    mc.add_argument("--t1", type=positive, default=40.0, metavar="SECONDS")
-    mc.add_argument(
-        "--num-save",
-        type=positive_int,
-        default=401,
-        help="grid for max/settling/envelope (default 401)",
-    )
-    mc.add_argument("--settle-tol", type=positive, default=0.01, metavar="RAD")
-    mc.add_argument(
-        "--chunk", type=positive_int, default=1024, help="members per compiled call"
-    )
+    add_batch_arguments(mc, chunk=1024)
     mc.add_argument(
         "--nominal",
         action="store_true",
@@ -90,7 +60,6 @@ def add_parser(sub) -> None:
         help="also run the other law on the first M members for the envelope "
         "figure (0: skip; default 1024)",
     )
-    add_solver_arguments(mc, "batch")
     mc.add_argument(
         "--trajectories",
         type=int,
@@ -107,8 +76,6 @@ def add_parser(sub) -> None:
     batching = ("per-member", "shared-step")
     mc.add_argument("--batching", choices=batching, default="per-member", help=batching_help)
     mc.add_argument("--no-progress", action="store_true")
-    add_device_argument(mc)
-    add_deployment_arguments(mc)
     mc.set_defaults(handler=run)
 
 
