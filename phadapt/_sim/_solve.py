@@ -1,6 +1,7 @@
 """Solving the closed loop: `solve` (pure, for vmap and grad), `solve_on_lanes` (its
 batched twin) and `simulate` (one trajectory, validated inputs, compiled once)."""
 
+import inspect
 import math
 from collections.abc import Sequence
 
@@ -293,8 +294,7 @@ def simulate(
     whose per-joint values do not fit the system, `throw` not a bool), `RuntimeError` for
     a failed solve when ``throw=True``.
     """
-    if not isinstance(throw, bool | np.bool_):
-        raise ValueError(f"`throw` must be True or False, got {throw!r}.")
+    _check_throw(throw)
     warn_if_float32("phadapt.simulate")
     x0, ts, options, deployment, key = _simulate_inputs(
         system, controller, q0, p0, zhat0, t0, t1, ts, num_save, options, deployment, key
@@ -305,6 +305,15 @@ def simulate(
     if throw:
         _raise_if_failed(sol)
     return sol
+
+
+#: `simulate`'s parameters and defaults, which `simulate_each` takes as well.
+_SIMULATE_SIGNATURE = inspect.signature(simulate)
+
+
+def _check_throw(throw) -> None:
+    if not isinstance(throw, bool | np.bool_):
+        raise ValueError(f"`throw` must be True or False, got {throw!r}.")
 
 
 def _simulate_inputs(
@@ -354,43 +363,39 @@ def simulate_each(
     system: MechanicalSystem,
     controllers: Sequence[AbstractController],
     *,
-    q0=None,
-    p0=None,
-    t0: ScalarLike = 0.0,
-    t1: ScalarLike = 40.0,
-    ts=None,
-    num_save: int = 801,
-    options: SolverOptions | None = None,
-    deployment: Deployment | None = None,
-    key=None,
-    throw: bool = True,
     compile_once: bool = False,
+    **keywords,
 ) -> tuple[ClosedLoopSolution, ...]:
     """`simulate` of each of `controllers` on `system` from the same initial state, the
     solves compiled together as one program (one compile for all the laws, as
     `phadapt reproduce` runs the nominal (30) and adaptive (33)-(34) laws).
 
-    **Arguments:** as `simulate`, with `controllers` a non-empty sequence of controllers
-    built for `system` (each starts with a zero estimate error), and `compile_once`:
-    compile the program for one evaluation (LLVM unoptimised), for a script that runs
-    it once, where the compile is most of the cost (the numbers agree to rounding).
+    **Arguments:** `controllers`, a non-empty sequence of controllers built for `system`
+    (each starts with a zero estimate error, so no `zhat0`); `keywords`, those of
+    `simulate` with its defaults; and `compile_once`: compile the program for one
+    evaluation (LLVM unoptimised), for a script that runs it once, where the compile is
+    most of the cost (the numbers agree to rounding).
 
     **Returns:** one `ClosedLoopSolution` per controller, in order.
 
-    **Raises:** as `simulate`; `ValueError` for an empty `controllers`.
+    **Raises:** as `simulate`; `ValueError` for an empty `controllers`; `TypeError` for a
+    keyword `simulate` does not take, or `zhat0`.
     """
-    if not isinstance(throw, bool | np.bool_):
-        raise ValueError(f"`throw` must be True or False, got {throw!r}.")
+    if "zhat0" in keywords:
+        raise TypeError("simulate_each() takes no `zhat0`: each law starts with zhat = 0.")
+    try:
+        given = _SIMULATE_SIGNATURE.bind(system, None, **keywords)  # each controller in turn
+    except TypeError as error:
+        raise TypeError(f"simulate_each() {error}") from None
+    given.apply_defaults()
+    arguments = given.arguments
+    throw = arguments.pop("throw")
+    _check_throw(throw)
     controllers = tuple(controllers)
     if not controllers:
         raise ValueError("`controllers` must hold at least one controller.")
     warn_if_float32("phadapt.simulate_each")
-    inputs = [
-        _simulate_inputs(
-            system, c, q0, p0, None, t0, t1, ts, num_save, options, deployment, key
-        )
-        for c in controllers
-    ]
+    inputs = [_simulate_inputs(**(arguments | {"controller": c})) for c in controllers]
     _, ts, options, deployment, key = inputs[0]
     x0s = tuple(x0 for x0, *_ in inputs)
     solve_each = _solve_each_jit.one_shot if compile_once else _solve_each_jit
