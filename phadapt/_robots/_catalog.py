@@ -20,6 +20,8 @@ Torque limits:
 
 import dataclasses
 import importlib.metadata
+import importlib.resources
+import tomllib
 
 import numpy as np
 
@@ -79,8 +81,6 @@ class RobotSpec:
       ``q_d(t) = home + amplitude sin(frequency t)`` per joint (distinct frequencies
       excite the payload parameters).
     - `kp`, `kd`: diagonal gains (N m/rad, N m s/rad).
-    - `ka_payload`: the adaptation gains of the 10 payload parameters (mass, first
-      moments m c, inertia about the flange).
     - `payload`: the default `Payload` (mass in kg, centre-of-mass offset from the flange
       in m).
 
@@ -100,7 +100,6 @@ class RobotSpec:
     frequency: tuple
     kp: tuple
     kd: tuple
-    ka_payload: tuple
     payload: Payload
 
     @property
@@ -135,70 +134,23 @@ class RobotSpec:
 
 _PER_JOINT = ("joints", "torque_limits", "home", "amplitude", "frequency", "kp", "kd")
 
-# Payload adaptation gain: mass, first moments (kg m), inertia about the flange (kg m^2).
-_KA_PAYLOAD = (2.0, 0.2, 0.2, 0.2, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
 
-ROBOTS = {
-    "panda": RobotSpec(
-        name="panda",
-        title="Franka Emika Panda (7 DoF), fingers locked at 0.02 m each, flange panda_link8",
-        urdf="panda_description/urdf/panda.urdf",
-        joints=tuple(f"panda_joint{j}" for j in range(1, 8)),
-        tip_link="panda_link8",
-        locked_joints={"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02},
-        torque_limits=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0),
-        home=(0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4),
-        amplitude=(0.4, 0.3, 0.4, 0.3, 0.5, 0.4, 0.6),
-        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.0, 1.3),
-        # About 15-35 rad/s closed-loop bandwidth per joint for M(home)'s diagonal
-        # (0.71, 1.79, 1.20, 1.35, 0.085, 0.12, 0.0086 kg m^2), damped near critically;
-        # Kd / M stays ~100/s so explicit steps are not limited by stiffness.
-        kp=(400.0, 400.0, 400.0, 400.0, 40.0, 40.0, 10.0),
-        kd=(40.0, 40.0, 40.0, 40.0, 4.0, 4.0, 1.0),
-        ka_payload=_KA_PAYLOAD,
-        payload=Payload("panda_link8", mass=1.5, com=(0.02, -0.03, 0.06)),
-    ),
-    "ur5": RobotSpec(
-        name="ur5",
-        title="Universal Robots UR5 (6 DoF), flange tool0",
-        urdf="ur_description/urdf/ur5_robot.urdf",
-        joints=(
-            "shoulder_pan_joint",
-            "shoulder_lift_joint",
-            "elbow_joint",
-            "wrist_1_joint",
-            "wrist_2_joint",
-            "wrist_3_joint",
-        ),
-        tip_link="tool0",
-        locked_joints={},
-        torque_limits=(150.0, 150.0, 150.0, 28.0, 28.0, 28.0),
-        home=(0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0),
-        amplitude=(0.4, 0.3, 0.4, 0.5, 0.5, 0.6),
-        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.3),
-        kp=(400.0, 400.0, 400.0, 60.0, 60.0, 30.0),
-        kd=(80.0, 80.0, 80.0, 12.0, 12.0, 6.0),
-        ka_payload=_KA_PAYLOAD,
-        payload=Payload("tool0", mass=2.0, com=(0.0, 0.03, 0.08)),
-    ),
-    "kinova": RobotSpec(
-        name="kinova",
-        title="Kinova Jaco 2 j2s6s200 (6 DoF), flange j2s6s200_end_effector",
-        urdf="kinova_description/robots/kinova.urdf",
-        joints=tuple(f"j2s6s200_joint_{j}" for j in range(1, 7)),
-        tip_link="j2s6s200_end_effector",
-        locked_joints={},
-        torque_limits=(40.0, 80.0, 40.0, 20.0, 20.0, 20.0),
-        # Kinova's "home" (275, 175, 78, 243, 83, 75 degrees).
-        home=(4.80, 3.05, 1.36, 4.24, 1.45, 1.31),
-        amplitude=(0.4, 0.3, 0.4, 0.5, 0.5, 0.6),
-        frequency=(0.6, 0.8, 0.7, 0.9, 1.1, 1.3),
-        kp=(100.0, 200.0, 100.0, 20.0, 20.0, 20.0),
-        kd=(20.0, 40.0, 20.0, 4.0, 4.0, 4.0),
-        ka_payload=_KA_PAYLOAD,
-        payload=Payload("j2s6s200_end_effector", mass=0.8, com=(0.0, 0.0, 0.05)),
-    ),
-}
+def _catalog() -> dict:
+    """The `RobotSpec` of each arm of ``catalog.toml`` (the catalog is data, kept apart)."""
+    text = importlib.resources.files(__package__).joinpath("catalog.toml").read_text()
+    specs = {}
+    for name, entry in tomllib.loads(text).items():
+        payload = entry.pop("payload")
+        tuples = {k: tuple(v) for k, v in entry.items() if isinstance(v, list)}
+        specs[name] = RobotSpec(
+            name=name,
+            **(entry | tuples),
+            payload=Payload(payload["link"], mass=payload["mass"], com=tuple(payload["com"])),
+        )
+    return specs
+
+
+ROBOTS = _catalog()
 """``{name: RobotSpec}`` of the catalog: ``"panda"`` (Franka Emika Panda, 7 DoF),
 ``"ur5"`` (Universal Robots UR5, 6 DoF) and ``"kinova"`` (Kinova Jaco 2 ``j2s6s200``,
 6 DoF), from ``example-robot-data``; see `RobotSpec`, `robot` and `phadapt.case`.
