@@ -222,7 +222,7 @@ def case(
             raise ValueError(f"{name!r}: write chain:K with a positive integer K.")
         system = planar_chain(k)
         trajectory = Sinusoid(amplitude=[1.0 / (1 + j) for j in range(k)], frequency=[1.0] * k)
-        scale = min(1.0, (2.0 / k) ** 3)  # as benchmarks/run.py chain_case: calm estimates
+        scale = min(1.0, (2.0 / k) ** 3)  # as benchmarks/_cases.py chain_case: calm estimates
         gains = Gains.diagonal([20.0] * k, [10.0] * k, [3.0 * scale] * k + [10.0 * scale] * k)
         return Case(name, SYSTEMS["chain:K"], system, trajectory, gains)
     raise ValueError(

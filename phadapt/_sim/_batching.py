@@ -15,7 +15,7 @@ from ._sampled import Deployment
 
 #: Members x simulated seconds from which the automatic choice unrolls the solver's
 #: stages of a vmapped solve: it runs faster per member but compiles longer, which runs
-#: this long pay back (benchmarks/README.md, "Unrolled stages where they pay").
+#: this long pay back (benchmarks/NOTES.md, "Unrolled stages where they pay").
 UNROLL_MIN_MEMBER_SECONDS = 8192 * 40.0
 
 

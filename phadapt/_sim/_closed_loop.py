@@ -181,7 +181,7 @@ OBSERVE_TIMES_PER_STEP = 32
 #: (time, member) pairs observed together, where the members observed at once are known
 #: (`observe_saved`'s `observed_members`): fewer times per group for a large vmap, whose
 #: intermediates (a robot's 7 x 7 matrices per pair) would leave the cache otherwise
-#: (benchmarks/README.md, "The observation in groups of pairs").
+#: (benchmarks/NOTES.md, "The observation in groups of pairs").
 OBSERVED_PAIRS = 128
 
 

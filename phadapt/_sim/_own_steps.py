@@ -82,7 +82,7 @@ def _member_interpolation(interpolation_cls):
 #: Members per loop: a device's share of a chunk runs its members in groups of this many,
 #: one group after another (`lax.map`). A group's working set (its stages, state and
 #: save buffer rows) stays in cache, and each group waits only for its own slowest
-#: member (benchmarks/README.md, "Own steps").
+#: member (benchmarks/NOTES.md, "Own steps").
 MEMBERS_PER_LOOP = 256
 
 
