@@ -302,16 +302,19 @@ def bench_stragglers(system, controller, n, repeats):
 
 def bench_gradient(system, controller, n, repeats):
     """Forward Monte Carlo cost against its reverse-mode gradient in all gains."""
-    cost = phadapt.TuningCost(horizon=T1, rtol=RTOL, atol=ATOL)
+    cost = phadapt.TuningCost(horizon=T1)
+    options = phadapt.solver_options("tuning", rtol=RTOL, atol=ATOL)
     x0s = phadapt.sample_initial_states(system, controller, cost, n, jax.random.key(1))
     params = phadapt.PositiveGains.from_gains(controller.gains)
 
     def forward():
-        return jax.block_until_ready(phadapt.batch_cost(params, system, controller, x0s, cost))
+        return jax.block_until_ready(
+            phadapt.batch_cost(params, system, controller, x0s, cost, options=options)
+        )
 
     def gradient():
         return jax.block_until_ready(
-            phadapt.batch_cost_and_grad(params, system, controller, x0s, cost)
+            phadapt.batch_cost_and_grad(params, system, controller, x0s, cost, options=options)
         )
 
     timings = {}

@@ -36,10 +36,18 @@ sys.path.insert(0, str(HERE))
 from _common import write_json
 
 #: What ``phadapt tune`` does for a robot arm where its command line leaves things out
-#: (its ``--help``): the sizes and the learning rate, the payload mass range relative to
-#: the case's payload, and the effort weight; tests/test_benchmarks.py checks that they
-#: are still the command's.
-ROBOT_TUNE_DEFAULTS = {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1}
+#: (its ``--help``): the sizes, the learning rate and the solver tolerances, the payload
+#: mass range relative to the case's payload, and the effort weight;
+#: tests/test_benchmarks.py checks that they are still the command's.
+ROBOT_TUNE_DEFAULTS = {
+    "steps": 40,
+    "batch": 8,
+    "heldout": 32,
+    "t1": 5.0,
+    "lr": 0.1,
+    "rtol": 1e-6,
+    "atol": 1e-8,
+}
 PAYLOAD_RANGE = (0.25, 1.75)
 ROBOT_CONTROL_WEIGHT = 0.1
 
@@ -80,7 +88,8 @@ def paper_setup(quick):
     controller = phadapt.AdaptivePH(case.system, case.trajectory, case.gains)
     cost = phadapt.TuningCost(horizon=5.0 if quick else 20.0)
     batch, heldout = (8, 16) if quick else (64, 256)
-    return case, controller, cost, batch, heldout, "log", 0.05
+    options = phadapt.solver_options("tuning")
+    return case, controller, cost, batch, heldout, "log", 0.05, options
 
 
 def panda_setup(quick, law=phadapt.AdaptivePH):
@@ -97,22 +106,21 @@ def panda_setup(quick, law=phadapt.AdaptivePH):
         sampler=sampler,
         torque_limits=tuple(case.torque_limits),
         control_weight=ROBOT_CONTROL_WEIGHT,
-        rtol=1e-6,
-        atol=1e-8,
     )
+    options = phadapt.solver_options("tuning", rtol=defaults["rtol"], atol=defaults["atol"])
     batch, heldout = (2, 4) if quick else (defaults["batch"], defaults["heldout"])
-    return case, controller, cost, batch, heldout, "natural", defaults["lr"]
+    return case, controller, cost, batch, heldout, "natural", defaults["lr"], options
 
 
 def gradient_rows(setup, reverse=True):
-    case, controller, cost, batch, _, parameterization, _ = setup
+    case, controller, cost, batch, _, parameterization, _, options = setup
     system = case.system
     members = phadapt.sample_members(system, controller, cost, batch, jax.random.key(1))
     params = start_parameters(system, controller, parameterization)
     count = int(jax.flatten_util.ravel_pytree(params)[0].shape[0])
     row = {"case": case.name, "batch": batch, "T": cost.horizon, "tuned_numbers": count}
     row["forward"] = _first_and_steady(
-        lambda: phadapt.batch_cost(params, system, controller, members, cost)
+        lambda: phadapt.batch_cost(params, system, controller, members, cost, options=options)
     )
     modes = {"forward_mode": diffrax.ForwardMode()}
     if reverse:
@@ -120,7 +128,7 @@ def gradient_rows(setup, reverse=True):
     for name, adjoint in modes.items():
         row[name] = _first_and_steady(
             lambda a=adjoint: phadapt.batch_cost_and_grad(
-                params, system, controller, members, cost, adjoint=a
+                params, system, controller, members, cost, options=options, adjoint=a
             )
         )
         row[name]["ratio"] = row[name]["steady_s"] / row["forward"]["steady_s"]
@@ -130,13 +138,14 @@ def gradient_rows(setup, reverse=True):
 
 def baseline_rows(setup, steps, seed=0):
     """Adam, Nelder-Mead and CMA-ES at Adam's wall time, on the same members."""
-    case, controller, cost, batch, heldout, parameterization, lr = setup
+    case, controller, cost, batch, heldout, parameterization, lr, options = setup
     system = case.system
     common = dict(
         train_batch=batch,
         heldout_batch=heldout,
         key=jax.random.key(seed),
         cost=cost,
+        options=options,
         parameterization=parameterization,
     )
     result = phadapt.tune(
@@ -243,7 +252,7 @@ def study(quick, ph_result, steps):
     out = {"t_eval": t_eval}
     for name, law in (("ph_adaptive", phadapt.AdaptivePH), ("slotine_li", phadapt.SlotineLi)):
         setup = panda_setup(quick, law)
-        case, controller, cost, batch, heldout, parameterization, lr = setup
+        case, controller, cost, batch, heldout, parameterization, lr, options = setup
         if name == "ph_adaptive" and ph_result is not None:
             result = ph_result
         else:
@@ -254,6 +263,7 @@ def study(quick, ph_result, steps):
                 train_batch=batch,
                 heldout_batch=heldout,
                 cost=cost,
+                options=options,
                 parameterization=parameterization,
                 learning_rate=lr,
                 progress=False,

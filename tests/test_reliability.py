@@ -101,12 +101,15 @@ def test_tune_arguments_and_messages(case):
     with pytest.raises(RuntimeError, match="finite range.*lower the learning rate"):
         tune(system, controller, steps=2, **{**TUNE, "learning_rate": 1e6})
     # A step budget too small for the horizon: advise max_steps, not the learning rate.
-    short = TuningCost(horizon=1.0, max_steps=3)
+    short = {
+        "cost": TuningCost(horizon=1.0),
+        "options": phadapt.solver_options("tuning", max_steps=3),
+    }
     with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED.*raise `max_steps`") as err:
-        tune(system, controller, steps=1, **{**TUNE, "cost": short})
+        tune(system, controller, steps=1, **{**TUNE, **short})
     assert "learning rate" not in str(err.value)
     # Defect 5: held-out failures are counted, the cost is None, never inf.
-    result = tune(system, controller, steps=0, **{**TUNE, "cost": short})
+    result = tune(system, controller, steps=0, **{**TUNE, **short})
     assert result.heldout == {
         "initial": None,
         "failed_initial": 2,

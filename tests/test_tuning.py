@@ -98,6 +98,16 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
             resume=True,
             **{**kwargs, "key": jax.random.key(6)},
         )
+    with pytest.raises(ValueError, match="another rtol"):
+        tune(
+            system,
+            controller,
+            steps=4,
+            checkpoint_dir=tmp_path / "split",
+            resume=True,
+            options=phadapt.solver_options("tuning", rtol=1e-6),
+            **kwargs,
+        )
     with pytest.raises(TypeError, match="seed"):
         tune(system, controller, steps=1, seed=5)
 
@@ -417,22 +427,24 @@ def test_forward_sensitivities_match_central_differences_where_steps_are_stiff()
     system = phadapt.planar_2r()
     gains = phadapt.Gains.diagonal([400.0, 400.0], [400.0, 400.0], [3.0, 3.0, 10.0, 10.0])
     controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), gains)
-    cost = TuningCost(
-        horizon=5.0, rtol=1e-6, atol=1e-8, torque_limits=(200.0, 100.0), save_rate=20.0
-    )
+    cost = TuningCost(horizon=5.0, torque_limits=(200.0, 100.0), save_rate=20.0)
+    loose = phadapt.solver_options("tuning", rtol=1e-6, atol=1e-8)
     members = phadapt.sample_members(system, controller, cost, 2, jax.random.key(0))
     params = PositiveGains.from_gains(gains)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     direction = np.array(jax.random.normal(jax.random.key(1), flat.shape))
     direction /= np.linalg.norm(direction)
     _, status, grads = batch_cost_and_grad(
-        params, system, controller, members, cost, adjoint=diffrax.ForwardMode()
+        params, system, controller, members, cost, options=loose, adjoint=diffrax.ForwardMode()
     )
     assert np.all(np.asarray(status) == 0)
     slope = float(np.asarray(jax.flatten_util.ravel_pytree(grads)[0]) @ direction)
+
+    def cost_at(f):
+        return batch_cost(unravel(f), system, controller, members, cost, options=loose)[0]
+
     for eps in (1e-3, 1e-4):
-        up = batch_cost(unravel(flat + eps * direction), system, controller, members, cost)[0]
-        down = batch_cost(unravel(flat - eps * direction), system, controller, members, cost)[0]
+        up, down = cost_at(flat + eps * direction), cost_at(flat - eps * direction)
         assert slope == pytest.approx(float(up - down) / (2 * eps), rel=2e-6)
 
 
@@ -579,3 +591,50 @@ def test_members_noise_comes_from_their_key(paper_case):
             phadapt.sample_members(system, controller, SHORT, 3, jax.random.key(0)).noise_keys
         ),
     )
+
+
+def test_tuning_takes_the_solver_options_of_every_job(paper_case):
+    """``options=`` decides how the cost is solved: the tuning defaults when left out
+    (bitwise), other tolerances change J; constant steps are honoured, where the forward
+    sensitivities take the same steps as the reverse pass, so the two gradients agree
+    to rounding; options with an adjoint of their own are refused (`adjoint=` says it)."""
+    import diffrax
+
+    system, controller = paper_case
+    cost = TuningCost(horizon=1.0)
+    x0s = sample_initial_states(system, controller, cost, 2, jax.random.key(3))
+    params = PositiveGains.from_gains(controller.gains)
+    default = batch_cost(params, system, controller, x0s, cost)[0]
+    given = phadapt.solver_options("tuning")
+    assert batch_cost(params, system, controller, x0s, cost, options=given)[0] == default
+    loose = phadapt.solver_options("tuning", rtol=1e-3, atol=1e-5)
+    assert batch_cost(params, system, controller, x0s, cost, options=loose)[0] != default
+    fixed = phadapt.solver_options("tuning", fixed_step=0.01)
+    grads = {}
+    for mode, adjoint in (
+        ("forward", diffrax.ForwardMode()),
+        ("reverse", diffrax.RecursiveCheckpointAdjoint()),
+    ):
+        value, status, g = batch_cost_and_grad(
+            params, system, controller, x0s, cost, options=fixed, adjoint=adjoint
+        )
+        assert np.all(np.asarray(status) == 0)
+        assert float(value) == pytest.approx(float(default), rel=1e-6)
+        grads[mode] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+    np.testing.assert_allclose(grads["forward"], grads["reverse"], rtol=1e-9, atol=1e-14)
+    result = tune(
+        system,
+        controller,
+        steps=1,
+        train_batch=2,
+        heldout_batch=2,
+        cost=cost,
+        options=fixed,
+        progress=False,
+    )
+    assert result.cost["solver"] == "Tsit5, constant step, dt0=0.01"
+    backsolve = phadapt.solver_options("tuning", adjoint=diffrax.BacksolveAdjoint())
+    with pytest.raises(ValueError, match="BacksolveAdjoint.*`adjoint=`"):
+        batch_cost(params, system, controller, x0s, cost, options=backsolve)
+    with pytest.raises(ValueError, match="`options` must be a SolverOptions, got dict"):
+        tune(system, controller, steps=1, options={"rtol": 1e-6}, progress=False)

@@ -18,7 +18,7 @@ from ._compare import (
     format_table as format_table,
     write_comparison as write_comparison,
 )
-from ._engine import member_noise_key as member_noise_key
+from ._engine import member_noise_key as member_noise_key, solve_member as solve_member
 from ._metrics import Metrics as Metrics, settling_time as settling_time
 from ._montecarlo import (
     check_memory as check_memory,

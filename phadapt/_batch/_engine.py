@@ -76,17 +76,49 @@ def member_solution(
     """One member: the plant ``system.with_real(theta)`` from ``(q0, p0)``, on lanes,
     under `deployment` (`key`: the member's sensor and disturbance noise);
     `unroll_stages` and `observed_members` as in `solve_on_lanes`."""
-    plant = system.with_real(sample.theta)
-    x0 = initial_state(plant, controller, sample.q0, sample.p0)
+    x0 = initial_state(system.with_real(sample.theta), controller, sample.q0, sample.p0)
+    return solve_member(
+        system,
+        controller,
+        x0,
+        sample.theta,
+        ts,
+        options,
+        deployment,
+        key,
+        lanes=True,
+        unroll_stages=unroll_stages,
+        observed_members=observed_members,
+    )
+
+
+def solve_member(
+    system,
+    controller,
+    x0,
+    theta,
+    ts,
+    options: SolverOptions,
+    deployment=None,
+    key=None,
+    *,
+    lanes: bool,
+    unroll_stages: bool = True,
+    observed_members: int = 1,
+):
+    """One member from its flat initial state `x0`: the plant ``system.with_real(theta)``
+    under `deployment` (`solve_deployed`; `key`: its sensor and disturbance noise), the
+    continuous loop on lanes with `lanes` (`unroll_stages`, `observed_members` as in
+    `solve_on_lanes`). Monte Carlo and tuning members are solved here."""
     return solve_deployed(
-        plant,
+        system.with_real(theta),
         controller,
         x0,
         ts,
         options=options,
         deployment=deployment,
         key=key,
-        lanes=True,
+        lanes=lanes,
         unroll_stages=unroll_stages,
         observed_members=observed_members,
     )

@@ -52,10 +52,11 @@ class SolverOptions(eqx.Module):
     """Solver, step-size controller, first step, step budget and adjoint of a solve.
 
     Build one with `solver_options` (the job's defaults plus your changes) or directly.
-    Every solve entry point (`simulate`, `solve`, `monte_carlo`, `compare`) takes it as
-    the keyword ``options=``; `tune` and its baselines take their tolerances from the
-    cost they minimize (`TuningCost.options`). The save times are not part of it: each
-    entry point takes its own ``ts`` (or ``t1`` and ``num_save``).
+    Every solve entry point (`simulate`, `solve`, `monte_carlo`, `compare`, `tune` and
+    its baselines, `batch_cost`) takes it as the keyword ``options=``; the tuning path
+    keeps the default `adjoint` here and takes its own from ``adjoint=``. The save times
+    are not part of it: each entry point takes its own ``ts`` (or ``t1`` and
+    ``num_save``).
 
     **Arguments:**
 

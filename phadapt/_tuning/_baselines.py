@@ -10,7 +10,7 @@ import numpy as np
 
 from .._checks import is_integer
 from .._controllers import AbstractController
-from .._sim import Deployment
+from .._sim import Deployment, SolverOptions
 from .._systems import MechanicalSystem
 from ._batch_cost import batch_cost, training_deployment
 from ._cost import TuningCost
@@ -26,14 +26,16 @@ class _Objective:
     """The batch cost of a flat parameter vector, a failed solve scored +inf (a bad point,
     not a crash), with the history ``(evaluations, seconds, best J)`` of every call."""
 
-    def __init__(self, params0, system, controller, members, cost, deployment, max_seconds):
-        self.unravel = flat_parameters(params0)[1]
-        self.args = (system, controller, members, cost, deployment)
+    def __init__(self, run, system, controller, deployment, max_seconds):
+        self.unravel = flat_parameters(run.params0)[1]
+        self.args = (system, controller, run.train, run.cost, deployment)
+        self.options = run.options
         self.history, self.best, self.best_flat = [], np.inf, None
         self.start, self.max_seconds = time.perf_counter(), max_seconds
 
     def __call__(self, flat) -> float:
-        value, status = batch_cost(self.unravel(jnp.asarray(flat)), *self.args)
+        params = self.unravel(jnp.asarray(flat))
+        value, status = batch_cost(params, *self.args, options=self.options)
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
             value = np.inf
@@ -67,9 +69,7 @@ class _OutOfTime(Exception):
 def _objective(system, controller, run, max_seconds) -> _Objective:
     # Training as `tune` trains: the actuator's torque limit off, its penalty on.
     trained_on = training_deployment(run.deployment)
-    return _Objective(
-        run.params0, system, controller, run.train, run.cost, trained_on, max_seconds
-    )
+    return _Objective(run, system, controller, trained_on, max_seconds)
 
 
 def _result(system, controller, run, objective, method, parameterization, started):
@@ -113,6 +113,7 @@ def nelder_mead_tune(
     heldout_batch: int = 256,
     key: jax.Array | None = None,
     cost: TuningCost | None = None,
+    options: SolverOptions | None = None,
     parameterization: str = "log",
     deployment: Deployment | None = None,
 ) -> TuningResult:
@@ -122,8 +123,9 @@ def nelder_mead_tune(
 
     **Main arguments:** as `tune`: `system`, `controller` (its gains are the start),
     `train_batch`, `heldout_batch`, `key` (with the same key, the same training and
-    held-out members as `tune`), `cost`, `parameterization` and `deployment` (trained
-    without the actuator's torque limit, evaluated with it, as `tune` does).
+    held-out members as `tune`), `cost`, `options` (how each solve is integrated),
+    `parameterization` and `deployment` (trained without the actuator's torque limit,
+    evaluated with it, as `tune` does).
 
     **Other arguments:** `max_evals`: the budget of cost evaluations (1000);
     `max_seconds`: a wall-time budget (``None``: none), checked before each evaluation.
@@ -142,6 +144,7 @@ def nelder_mead_tune(
         system,
         controller,
         cost=cost,
+        options=options,
         key=key,
         train_batch=train_batch,
         heldout_batch=heldout_batch,
@@ -181,6 +184,7 @@ def cma_es_tune(
     heldout_batch: int = 256,
     key: jax.Array | None = None,
     cost: TuningCost | None = None,
+    options: SolverOptions | None = None,
     parameterization: str = "log",
     deployment: Deployment | None = None,
 ) -> TuningResult:
@@ -208,6 +212,7 @@ def cma_es_tune(
         system,
         controller,
         cost=cost,
+        options=options,
         key=key,
         train_batch=train_batch,
         heldout_batch=heldout_batch,

@@ -8,12 +8,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._batch import solve_member
 from .._compile import host_checked_jit
 from .._custom_types import Array, Float
-from .._sim import Actuator, Deployment, solve, solve_deployed, solve_on_lanes
+from .._sim import Actuator, Deployment, SolverOptions
 from .._systems import MechanicalSystem, inverse_dynamics
 from ._cost import TuningCost
 from ._members import as_members
+from ._options import tuning_options, with_adjoint
 from ._parameters import AbstractGainParameters, flat_parameters
 
 
@@ -66,27 +68,20 @@ def effort_terms(u, u_ref, ts, cost: TuningCost):
 
 def member_cost(system, controller, x0, theta, key, cost, options, deployment, lanes):
     """`MemberCost` of one member: its closed loop solved on the cost's grid."""
-    plant = system.with_real(theta)
     ts = cost.save_times(deployment)
-    if deployment is None:
-        sol = (solve_on_lanes if lanes else solve)(plant, controller, x0, ts, options=options)
-    else:
-        sol = solve_deployed(
-            plant,
-            controller,
-            x0,
-            ts,
-            options=options,
-            deployment=deployment,
-            key=key,
-            lanes=False,  # lane_batched's reverse mode takes one output array only
-        )
+    # A deployed loop is not solved on lanes: lane_batched's reverse mode takes one output
+    # array only.
+    on_lanes = lanes and deployment is None
+    sol = solve_member(
+        system, controller, x0, theta, ts, options, deployment, key, lanes=on_lanes
+    )
     tracking = sol.ise[-1] / cost.horizon
     if cost.torque_limits is None:
         effort = sol.control_effort[-1] / cost.horizon
         penalty = jnp.zeros_like(effort)
         peak = jnp.full_like(effort, jnp.nan)
     else:
+        plant = system.with_real(theta)
         u_ref = jax.lax.stop_gradient(desired_torque(plant, controller, ts))
         effort, penalty, peak = effort_terms(sol.u, u_ref, ts, cost)
     total = tracking + cost.control_weight * effort + cost.limit_weight * penalty
@@ -109,10 +104,8 @@ def _member_costs(params, system, controller, members, cost, deployment, options
 
 
 @host_checked_jit
-def _batch_cost(params, system, controller, members, cost, deployment):
-    parts = _member_costs(
-        params, system, controller, members, cost, deployment, cost.options(), True
-    )
+def _batch_cost(params, system, controller, members, cost, deployment, options):
+    parts = _member_costs(params, system, controller, members, cost, deployment, options, True)
     return jnp.mean(parts.total), parts
 
 
@@ -123,6 +116,8 @@ def batch_cost(
     members,
     cost: TuningCost,
     deployment=None,
+    *,
+    options: SolverOptions | None = None,
 ):
     """The tuning cost J (`TuningCost`) on a batch: the mean of the member costs.
 
@@ -135,28 +130,37 @@ def batch_cost(
     - `cost`: a `TuningCost`.
     - `deployment`: a `Deployment` (the sampled-data loop on the cost's grid), or
       ``None`` for the continuous loop.
+    - `options`: how the closed loop is solved, a `SolverOptions` (``None``:
+      ``solver_options("tuning")``).
 
     **Returns:** ``(J, statuses)``.
 
-    **Raises:** `ValueError` for `params` of another type, or `members` that are not a
-    non-empty batch of this closed loop.
+    **Raises:** `ValueError` for `params` of another type, `members` that are not a
+    non-empty batch of this closed loop, or `options` the tuning path does not take
+    (`tuning_options`).
     """
-    value, parts = batch_cost_parts(params, system, controller, members, cost, deployment)
+    value, parts = batch_cost_parts(
+        params, system, controller, members, cost, deployment, options=options
+    )
     return value, parts.status
 
 
-def batch_cost_parts(params, system, controller, members, cost, deployment=None):
+def batch_cost_parts(
+    params, system, controller, members, cost, deployment=None, *, options=None
+):
     """`batch_cost` with each member's `MemberCost`: ``(J, parts)``."""
-    members = as_members(system, controller, members)
-    return _batch_cost(params, system, controller, members, traced_cost(cost), deployment)
+    members, cost, options = checked_batch(system, controller, members, cost, options)
+    return _batch_cost(params, system, controller, members, cost, deployment, options)
 
 
-def traced_cost(cost: TuningCost) -> TuningCost:
-    """The cost as the compiled programs take it (a static, hashable argument): the
-    sampler is used only to draw the members, before."""
+def checked_batch(system, controller, members, cost, options):
+    """What the compiled programs take: the `members` as `TuningMembers`, the cost as a
+    static, hashable argument (its sampler drew the members already, so it is dropped)
+    and the checked `options` (`tuning_options`)."""
     if not isinstance(cost, TuningCost):
         raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
-    return dataclasses.replace(cost, sampler=None)
+    members = as_members(system, controller, members)
+    return members, dataclasses.replace(cost, sampler=None), tuning_options(options)
 
 
 def default_adjoint(system: MechanicalSystem, params: AbstractGainParameters):
@@ -173,14 +177,12 @@ def default_adjoint(system: MechanicalSystem, params: AbstractGainParameters):
 
 # Its reverse pass ran 1.2x slower with the classic emitters (benchmarks/README.md).
 @host_checked_jit(xla_defaults=True)
-def _reverse(params, system, controller, members, cost, deployment, adjoint):
+def _reverse(params, system, controller, members, cost, deployment, options):
     # The observations of the effort grid have no reverse rule on lanes: vmapped there.
     lanes = cost.torque_limits is None
 
     def loss(p):
-        parts = _member_costs(
-            p, system, controller, members, cost, deployment, cost.options(adjoint), lanes
-        )
+        parts = _member_costs(p, system, controller, members, cost, deployment, options, lanes)
         return jnp.mean(parts.total), parts
 
     (value, parts), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -188,10 +190,10 @@ def _reverse(params, system, controller, members, cost, deployment, adjoint):
 
 
 @host_checked_jit
-def _forward(params, system, controller, members, cost, deployment):
+def _forward(params, system, controller, members, cost, deployment, options):
     flat, unravel = flat_parameters(params)
     if deployment is not None:  # the sampled loop takes fixed steps: jvp through it
-        options = cost.options(diffrax.ForwardMode())
+        options = with_adjoint(options, diffrax.ForwardMode())
 
         def loss(f):
             parts = _member_costs(
@@ -209,7 +211,7 @@ def _forward(params, system, controller, members, cost, deployment):
 
     parts, slopes = jax.vmap(
         lambda x0, theta: member_cost_with_tangents(
-            system, controller, x0, theta, flat, unravel, cost, cost.options()
+            system, controller, x0, theta, flat, unravel, cost, options
         )
     )(members.x0, members.theta)
     return jnp.mean(parts.total), parts, unravel(jnp.mean(slopes, axis=0))
@@ -223,27 +225,29 @@ def batch_cost_and_grad(
     cost: TuningCost,
     deployment=None,
     *,
+    options: SolverOptions | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
 ):
     """`batch_cost` and its gradient through the solve (jit-compiled).
 
     **Arguments:** as `batch_cost`, and `adjoint`: ``diffrax.ForwardMode()`` (forward
-    mode: one tangent per tuned number, so cheap when they are few), any other diffrax
+    mode: one tangent per tuned number, so cheap when they are few; on the continuous
+    loop, forward sensitivities under the step control of `options`), any other diffrax
     adjoint (reverse mode through the solve with it), or ``None`` (`default_adjoint`).
+    `adjoint` is the one home of the gradient's mode: `options` carry the default one.
 
     **Returns:** ``(J, statuses, dJ/dparams)``, the gradient of the type of `params`.
 
     **Raises:** `ValueError` as `batch_cost`, or for an `adjoint` that is not a diffrax
     one.
     """
-    members, cost = as_members(system, controller, members), traced_cost(cost)
+    members, cost, options = checked_batch(system, controller, members, cost, options)
     adjoint = default_adjoint(system, params) if adjoint is None else adjoint
     if not isinstance(adjoint, diffrax.AbstractAdjoint):
         raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
+    args = (params, system, controller, members, cost, deployment)
     if isinstance(adjoint, diffrax.ForwardMode):
-        value, parts, grads = _forward(params, system, controller, members, cost, deployment)
+        value, parts, grads = _forward(*args, options)
     else:
-        value, parts, grads = _reverse(
-            params, system, controller, members, cost, deployment, adjoint
-        )
+        value, parts, grads = _reverse(*args, with_adjoint(options, adjoint))
     return value, parts.status, grads

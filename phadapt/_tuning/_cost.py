@@ -1,17 +1,15 @@
-"""The tuning cost J: its definition (weights, horizon, torque limits, the members'
-distribution and the solve's tolerances), which every tuning result records."""
+"""The tuning cost J: what is minimized (weights, horizon, torque limits, the members'
+distribution), which every tuning result records; how it is solved is the
+`SolverOptions` passed as ``options=``."""
 
 import dataclasses
 import math
 
-import diffrax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import is_integer
-from .._sim import JOB_DEFAULTS, Deployment, SolverOptions, solver_options
-
-_TUNING = JOB_DEFAULTS["tuning"]
+from .._sim import Deployment, SolverOptions
+from ._options import describe_options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,21 +44,20 @@ class TuningCost:
     - `limit_weight`: ``w_lim`` (100: a torque 10 % over its limit costs as much as a
       tracking error of 0.1 rad).
     - `save_rate`: grid points per second for ``E`` and ``P`` with limits (50).
-    - `rtol`, `atol`, `max_steps`: the solve (defaults of ``JOB_DEFAULTS["tuning"]``).
 
-    **Raises:** `ValueError` for a `horizon`, `rtol`, `atol` or `save_rate` that is not a
-    positive finite number, a weight or `q0_spread` that is negative or not finite, a
-    `p0` that is not finite, `torque_limits` that are not positive finite numbers, a
-    `sampler` that is not callable, or a `max_steps` that is not a positive integer.
+    How the closed loop is solved is not part of the cost: `tune` and its helpers take a
+    `SolverOptions` as ``options=`` (default ``solver_options("tuning")``).
+
+    **Raises:** `ValueError` for a `horizon` or `save_rate` that is not a positive finite
+    number, a weight or `q0_spread` that is negative or not finite, a `p0` that is not
+    finite, `torque_limits` that are not positive finite numbers, or a `sampler` that is
+    not callable.
     """
 
     horizon: float = 20.0
     control_weight: float = 1e-4
     q0_spread: float = 0.5
     p0: float = 0.0
-    rtol: float = _TUNING.rtol
-    atol: float = _TUNING.atol
-    max_steps: int = _TUNING.max_steps
     sampler: object = None
     torque_limits: tuple[float, ...] | None = None
     limit_weight: float = 100.0
@@ -69,8 +66,6 @@ class TuningCost:
     def __post_init__(self):
         for name, least, strict in (
             ("horizon", 0.0, True),
-            ("rtol", 0.0, True),
-            ("atol", 0.0, True),
             ("save_rate", 0.0, True),
             ("control_weight", 0.0, False),
             ("limit_weight", 0.0, False),
@@ -90,9 +85,6 @@ class TuningCost:
                     else "finite" + (" and >= 0" if least == 0 else "")
                 )
                 raise ValueError(f"`{name}` must be {bound}, got {value!r}.")
-        steps = self.max_steps
-        if not is_integer(steps) or steps < 1:
-            raise ValueError(f"`max_steps` must be a positive integer, got {steps!r}.")
         if self.sampler is not None and not callable(self.sampler):
             raise ValueError(
                 "`sampler` must be a phadapt.Sampler (sampler(key, index, system, "
@@ -109,12 +101,6 @@ class TuningCost:
                 )
             object.__setattr__(self, "torque_limits", tuple(float(v) for v in limits))
 
-    def options(self, adjoint: diffrax.AbstractAdjoint | None = None) -> SolverOptions:
-        """The cost's `SolverOptions`: the tuning defaults with this cost's tolerances."""
-        return solver_options(
-            "tuning", rtol=self.rtol, atol=self.atol, max_steps=self.max_steps, adjoint=adjoint
-        )
-
     def identity(self) -> dict:
         """Every field as JSON-safe values (a checkpoint compares them on resume)."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -122,7 +108,8 @@ class TuningCost:
         out["torque_limits"] = None if self.torque_limits is None else list(self.torque_limits)
         return out
 
-    def describe(self, train_batch: int, heldout_batch: int) -> dict:
+    def describe(self, train_batch: int, heldout_batch: int, options: SolverOptions) -> dict:
+        """The cost as ``tuning.json`` records it, with the `options` it was solved with."""
         limited = self.torque_limits is not None
         effort = (
             "E = (1/T) int sum_j ((u_j - u_ref_j) / tau_j)^2 dt, "
@@ -151,7 +138,7 @@ class TuningCost:
             "train_batch": train_batch,
             "heldout_batch": heldout_batch,
             "distributions": members,
-            "solver": f"Tsit5, PID rtol={self.rtol}, atol={self.atol}, dt0={_TUNING.dt0}",
+            "solver": describe_options(options),
         }
 
     def save_times(self, deployment: Deployment | None = None):

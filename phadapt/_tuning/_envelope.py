@@ -11,9 +11,10 @@ from .._controllers import Gains
 from .._sim import solve_on_lanes
 from ._cost import TuningCost
 from ._members import as_members
+from ._options import tuning_options
 
 
-def error_envelope(system, controller, gains, x0s, horizon, num=201):
+def error_envelope(system, controller, gains, x0s, horizon, num=201, *, options=None):
     """Median and 5-95 % band of ``||qbar(t)||`` over a batch of initial states.
 
     **Arguments:**
@@ -22,6 +23,7 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     - `x0s`: the members: a `TuningMembers` (`sample_members`) or flat initial states
       (`sample_initial_states`) with the system's real parameters.
     - `horizon`: [s]; `num`: save points.
+    - `options`: a `SolverOptions` (``None``: ``solver_options("tuning")``).
 
     **Returns:** ``(ts, bands)``: the save times and a ``(3, len(ts))`` array of the 5th,
     50th and 95th percentiles.
@@ -30,7 +32,8 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     is not an integer >= 2, `gains` that are not a `Gains`, or `x0s` that are not a batch
     of initial states of this closed loop.
     """
-    cost = TuningCost(horizon=horizon)  # refuses a horizon that is not positive
+    TuningCost(horizon=horizon)  # refuses a horizon that is not positive
+    options = tuning_options(options)
     if not is_integer(num) or num < 2:
         raise ValueError(f"`num` must be an integer >= 2, got {num!r}.")
     if not isinstance(gains, Gains):
@@ -38,17 +41,15 @@ def error_envelope(system, controller, gains, x0s, horizon, num=201):
     members = as_members(system, controller, x0s)
     controller = eqx.tree_at(lambda c: c.gains, controller, gains)
     ts = jnp.linspace(0.0, horizon, num)
-    qbar = np.asarray(_error_norms(system, controller, members, ts, cost))
+    qbar = np.asarray(_error_norms(system, controller, members, ts, options))
     return np.asarray(ts), np.percentile(qbar, [5, 50, 95], axis=0)
 
 
 @host_checked_jit
-def _error_norms(system, controller, members, ts, cost):
+def _error_norms(system, controller, members, ts, options):
     # One compile per system and controller type: new gains or states reuse it.
     def one(x0, theta):
-        sol = solve_on_lanes(
-            system.with_real(theta), controller, x0, ts, options=cost.options()
-        )
+        sol = solve_on_lanes(system.with_real(theta), controller, x0, ts, options=options)
         return jnp.linalg.norm(sol.qbar, axis=1)
 
     return jax.vmap(one)(members.x0, members.theta)

@@ -12,11 +12,19 @@ import numpy as np
 from .._batch import key_json
 from .._checks import is_integer
 from .._controllers import AbstractController
-from .._sim import Deployment, Status, check_closed_loop, check_deployment, check_key
+from .._sim import (
+    Deployment,
+    SolverOptions,
+    Status,
+    check_closed_loop,
+    check_deployment,
+    check_key,
+)
 from .._systems import MechanicalSystem
 from ._batch_cost import batch_cost_parts
 from ._cost import TuningCost
 from ._members import TuningMembers, sample_members
+from ._options import tuning_options
 from ._parameters import (
     AbstractGainParameters,
     NaturalFrequencyGains,
@@ -35,7 +43,8 @@ class TuningResult:
 
     **Fields:**
 
-    - `cost`: the cost definition (`TuningCost` and batch sizes).
+    - `cost`: the cost definition (`TuningCost` and batch sizes) and the solver that
+      solved it (`SolverOptions`, in words).
     - `initial_gains`, `final_gains`: their diagonals (``{kp, kd, ka}``, what
       `phadapt.Gains.diagonal` takes); the final gains are those of the lowest training
       cost met, not the last iterate.
@@ -96,13 +105,17 @@ def start_parameters(system, controller, parameterization: str) -> AbstractGainP
     return PositiveGains.from_gains(controller.gains, parameterization)
 
 
-def heldout_costs(labelled, system, controller, members, cost, deployment) -> dict:
-    """The cost of each ``{label: params}`` on `members`, with its parts (means over the
-    members) and the count of failed members: a cost over failed members is None, not a
-    number."""
+def heldout_costs(
+    labelled, system, controller, members, cost, deployment, *, options=None
+) -> dict:
+    """The cost of each ``{label: params}`` on `members` solved with `options`
+    (`batch_cost`), with its parts (means over the members) and the count of failed
+    members: a cost over failed members is None, not a number."""
     out = {}
     for label, params in labelled.items():
-        value, parts = batch_cost_parts(params, system, controller, members, cost, deployment)
+        value, parts = batch_cost_parts(
+            params, system, controller, members, cost, deployment, options=options
+        )
         failed = int(np.sum(np.asarray(parts.status) != Status.SUCCESS))
         value = float(value)
         ok = failed == 0 and math.isfinite(value)
@@ -128,6 +141,7 @@ class PreparedRun(eqx.Module):
     """The checked inputs of one tuning run (`prepare_run`)."""
 
     cost: TuningCost = eqx.field(static=True)
+    options: SolverOptions
     key: jax.Array
     deployment: Deployment | None
     params0: AbstractGainParameters
@@ -145,9 +159,10 @@ class PreparedRun(eqx.Module):
             self.heldout,
             self.cost,
             self.deployment,
+            options=self.options,
         )
         return TuningResult(
-            cost=self.cost.describe(self.train.size, self.heldout.size),
+            cost=self.cost.describe(self.train.size, self.heldout.size, self.options),
             initial_gains=controller.gains.diagonals(),
             final_gains=diagonals(best),
             heldout=heldout,
@@ -163,6 +178,7 @@ def prepare_run(
     controller: AbstractController,
     *,
     cost: TuningCost | None,
+    options: SolverOptions | None,
     key: jax.Array | None,
     train_batch: int,
     heldout_batch: int,
@@ -171,7 +187,8 @@ def prepare_run(
 ) -> PreparedRun:
     """Check what every tuning run takes and draw its members: the training and held-out
     batches from the two halves of ``jax.random.split(key)`` (``None``:
-    ``jax.random.key(0)``), so `tune` and the baselines with one key train on one batch."""
+    ``jax.random.key(0)``), so `tune` and the baselines with one key train on one batch;
+    `options` checked by `tuning_options` (``None``: ``solver_options("tuning")``)."""
     for name, value in (("train_batch", train_batch), ("heldout_batch", heldout_batch)):
         if not is_integer(value) or value < 1:
             raise ValueError(f"`{name}` must be an integer >= 1, got {value!r}.")
@@ -179,6 +196,7 @@ def prepare_run(
     cost = TuningCost() if cost is None else cost
     if not isinstance(cost, TuningCost):
         raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
+    options = tuning_options(options)
     check_key(key)
     key = jax.random.key(0) if key is None else key
     if cost.torque_limits is not None and len(cost.torque_limits) not in (1, system.dof):
@@ -191,6 +209,7 @@ def prepare_run(
     key_train, key_heldout = jax.random.split(key)
     return PreparedRun(
         cost=cost,
+        options=options,
         key=key,
         deployment=deployment,
         params0=params0,

@@ -20,7 +20,9 @@ from .._sim import StateLayout, integrate, rates_and_input, status_code
 def member_cost_with_tangents(system, controller, x0, theta, flat, unravel, cost, options):
     """``(MemberCost, dJ_i/dflat)`` of one member (`TuningCost`), by forward
     sensitivities (module docstring). `flat` and `unravel` are the tuned numbers and
-    their map back to gain parameters."""
+    their map back to gain parameters; `options` integrate state and sensitivities
+    together (a PID controller at its rtol, atol; or constant steps), from its `dt0`
+    within its `max_steps`."""
     from ._batch_cost import MemberCost, desired_torque, effort_terms
 
     plant = system.with_real(theta)

@@ -17,7 +17,7 @@ from .._batch import key_json
 from .._checks import is_integer
 from .._compile import jit
 from .._controllers import AbstractController
-from .._sim import Status
+from .._sim import SolverOptions, Status
 from .._systems import MechanicalSystem
 from ._batch_cost import (
     batch_cost,
@@ -27,6 +27,7 @@ from ._batch_cost import (
 )
 from ._checkpoint import closed_loop_identity, load_checkpoint, save_checkpoint
 from ._cost import TuningCost
+from ._options import options_identity
 from ._parameters import (
     AbstractGainParameters,
     all_finite,
@@ -71,6 +72,7 @@ def tune(
     heldout_batch: int = 256,
     key: jax.Array | None = None,
     cost: TuningCost | None = None,
+    options: SolverOptions | None = None,
     learning_rate: float = 0.05,
     parameterization: str = "log",
     adjoint: diffrax.AbstractAdjoint | None = None,
@@ -94,7 +96,10 @@ def tune(
     - `train_batch`, `heldout_batch`: batch sizes (64, 256).
     - `key`: the draws, a ``jax.random.key`` (``None``: ``jax.random.key(0)``): the
       members, and their sensor and disturbance noise under a `deployment`.
-    - `cost`: a `TuningCost` (default `TuningCost()`).
+    - `cost`: a `TuningCost` (default `TuningCost()`): what is minimized.
+    - `options`: how each closed loop is solved, a `SolverOptions` (``None``:
+      ``solver_options("tuning")``); its adjoint stays the default one, `adjoint` says how
+      the gradient is taken.
     - `parameterization`: what is tuned: ``"log"`` (the diagonals, log-transformed),
       ``"cholesky"`` (full matrices, `PositiveGains`) or ``"natural"`` (per-joint
       natural frequency and damping ratio and an adaptation gain per kind of parameter,
@@ -103,13 +108,15 @@ def tune(
     **Other arguments:**
 
     - `learning_rate`: Adam's (0.05); `optimizer`: any optax transformation instead.
-    - `adjoint`: how the gradient goes through the solve: ``diffrax.ForwardMode()``,
-      another diffrax adjoint for reverse mode, or ``None`` (`default_adjoint`).
+    - `adjoint`: how the gradient goes through the solve: ``diffrax.ForwardMode()``
+      (forward sensitivities under the step control of `options`), another diffrax
+      adjoint for reverse mode, or ``None`` (`default_adjoint`).
     - `checkpoint_dir`, `checkpoint_every`: the parameters, optimizer state and loss
       history are saved every `checkpoint_every` steps as one file (`CHECKPOINT_NAME`,
       replaced atomically, with its step, configuration, the closed loop's identity and
-      a checksum inside); ``resume=True`` verifies it and continues to `steps` (which
-      must be >= the saved step), ending with exactly the result of an uninterrupted run.
+      a checksum inside); ``resume=True`` verifies it (the same cost, `options`, ...)
+      and continues to `steps` (which must be >= the saved step), ending with exactly
+      the result of an uninterrupted run.
     - `deployment`: a `Deployment`: the training solves run its sampled-data loop
       without the actuator's torque limit (a clipped torque has no gradient: the cost's
       limit penalty stands in), the held-out evaluation runs it as given. The horizon
@@ -123,7 +130,8 @@ def tune(
     ``failed_final`` of failed held-out members.
 
     **Raises:** `ValueError` for bad arguments (counts that are not integers, a learning
-    rate that is not positive, a `cost` that is not a `TuningCost`, a `key` that is not a
+    rate that is not positive, a `cost` that is not a `TuningCost`, `options` that are
+    not a `SolverOptions` or carry an adjoint of their own, a `key` that is not a
     ``jax.random.key``, an unknown `parameterization`, an `optimizer` that is not an optax
     transformation, a `callback` that is not callable, a controller built for a system of
     other sizes) or a checkpoint that is corrupt or from another configuration;
@@ -149,6 +157,7 @@ def tune(
         system,
         controller,
         cost=cost,
+        options=options,
         key=key,
         train_batch=train_batch,
         heldout_batch=heldout_batch,
@@ -156,6 +165,7 @@ def tune(
         deployment=deployment,
     )
     cost, deployment, params0, train = run.cost, run.deployment, run.params0, run.train
+    options = run.options
     adjoint = default_adjoint(system, params0) if adjoint is None else adjoint
     if not isinstance(adjoint, diffrax.AbstractAdjoint):
         raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
@@ -176,6 +186,7 @@ def tune(
         "parameterization": parameterization,
         "gradient": gradient,
         "cost": cost.identity(),
+        **options_identity(options),
         "deployment": None if deployment is None else repr(deployment),
         "closed_loop": closed_loop_identity(system, controller),
     }
@@ -195,7 +206,14 @@ def tune(
     step, stopped = start_step, None
     while step < steps:
         value, status, grads = batch_cost_and_grad(
-            params, system, controller, train, cost, trained_on, adjoint=adjoint
+            params,
+            system,
+            controller,
+            train,
+            cost,
+            trained_on,
+            options=options,
+            adjoint=adjoint,
         )
         value = float(value)
         if not np.isfinite(value) or np.any(np.asarray(status) != 0):
@@ -242,7 +260,9 @@ def tune(
 
     best_step = int(np.argmin(history)) if history else 0
     if history and stopped is None:  # the last update's gains are not evaluated yet
-        last, status = batch_cost(params, system, controller, train, cost, trained_on)
+        last, status = batch_cost(
+            params, system, controller, train, cost, trained_on, options=options
+        )
         if np.all(np.asarray(status) == Status.SUCCESS) and float(last) < min(history):
             best, best_step = params, steps
     return run.result(

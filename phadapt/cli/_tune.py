@@ -22,21 +22,44 @@ from ._systems import add_system_arguments, case_from
 LAWS = {"ph_adaptive": "ph_adaptive", "ph": "ph_adaptive", "slotine_li": "slotine_li"}
 LAWS["slotine-li"] = "slotine_li"
 
+_TUNING = JOB_DEFAULTS["tuning"]
 #: Defaults where the command line leaves them out: the paper's case (and the other
-#: built-in models), and robot arms, whose gradient steps cost more and whose cost knows
-#: the payload distribution and the torque limits.
+#: built-in models), and robot arms, whose gradient steps cost more, whose cost knows
+#: the payload distribution and the torque limits, and whose solves run at looser
+#: tolerances.
 DEFAULTS = {
-    "model": {"steps": 200, "batch": 64, "heldout": 256, "t1": 20.0, "lr": 0.05},
-    "robot": {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1},
+    "model": {
+        "steps": 200,
+        "batch": 64,
+        "heldout": 256,
+        "t1": 20.0,
+        "lr": 0.05,
+        "rtol": _TUNING.rtol,
+        "atol": _TUNING.atol,
+    },
+    "robot": {
+        "steps": 40,
+        "batch": 8,
+        "heldout": 32,
+        "t1": 5.0,
+        "lr": 0.1,
+        "rtol": 1e-6,
+        "atol": 1e-8,
+    },
 }
 #: A robot's payload mass is drawn from this range, relative to the case's payload.
 PAYLOAD_RANGE = (0.25, 1.75)
-#: A robot's effort weight (effort relative to the torque limits) and solver tolerances.
-ROBOT_CONTROL_WEIGHT, ROBOT_RTOL, ROBOT_ATOL = 0.1, 1e-6, 1e-8
+#: A robot's effort weight (effort relative to the torque limits).
+ROBOT_CONTROL_WEIGHT = 0.1
 
 
 def _resolved(args, chosen) -> dict:
     kind = "robot" if chosen.robot is not None else "model"
+    if args.fixed_step is not None and (args.rtol, args.atol) != (None, None):
+        # A constant step has no error control: tolerances given with it would be ignored.
+        raise ValueError(
+            "--fixed-step takes no --rtol or --atol (a constant step has no error control)."
+        )
     values = {}
     for name, default in DEFAULTS[kind].items():
         given = getattr(args, name)
@@ -47,11 +70,22 @@ def _resolved(args, chosen) -> dict:
     return values
 
 
+def _options(args, values):
+    """The `SolverOptions` of ``--rtol``, ``--atol``, ``--fixed-step``, ``--max-steps``."""
+    from .._sim import solver_options
+
+    if args.fixed_step is not None:
+        return solver_options("tuning", fixed_step=args.fixed_step, max_steps=args.max_steps)
+    return solver_options(
+        "tuning", rtol=values["rtol"], atol=values["atol"], max_steps=args.max_steps
+    )
+
+
 def _cost(args, chosen, horizon):
     from .. import TuningCost
 
     if chosen.robot is None:
-        return TuningCost(horizon=horizon, max_steps=args.max_steps)
+        return TuningCost(horizon=horizon)
     from .._batch import PayloadSampler
 
     payload_mass = _payload_mass(chosen)
@@ -60,12 +94,9 @@ def _cost(args, chosen, horizon):
     limits = None if chosen.torque_limits is None else tuple(chosen.torque_limits)
     return TuningCost(
         horizon=horizon,
-        max_steps=args.max_steps,
         sampler=sampler,
         torque_limits=limits,
         control_weight=ROBOT_CONTROL_WEIGHT if limits is not None else 1e-4,
-        rtol=ROBOT_RTOL,
-        atol=ROBOT_ATOL,
     )
 
 
@@ -98,6 +129,7 @@ def run_tuning(args) -> dict:
     values = _resolved(args, chosen)
     steps, batch, heldout, horizon = (values[n] for n in ("steps", "batch", "heldout", "t1"))
     cost = _cost(args, chosen, horizon)
+    options = _options(args, values)
     law = CONTROLLERS[LAWS[args.law]]
     controller = (
         law(system, chosen.trajectory, chosen.gains)
@@ -125,6 +157,7 @@ def run_tuning(args) -> dict:
         heldout_batch=heldout,
         key=key,
         cost=cost,
+        options=options,
         parameterization=values["parameterization"],
         deployment=deployment,
     )
@@ -243,9 +276,21 @@ def add_parser(sub) -> None:
         f"{PAYLOAD_RANGE[0]}-{PAYLOAD_RANGE[1]} x the case's payload)",
     )
     p.add_argument(
+        "--rtol", type=positive, help=f"relative tolerance of each solve {default('rtol')}"
+    )
+    p.add_argument(
+        "--atol", type=positive, help=f"absolute tolerance of each solve {default('atol')}"
+    )
+    p.add_argument(
+        "--fixed-step",
+        type=positive,
+        metavar="H",
+        help="constant step H instead of PID control",
+    )
+    p.add_argument(
         "--max-steps",
         type=positive_int,
-        default=JOB_DEFAULTS["tuning"].max_steps,
+        default=_TUNING.max_steps,
         help="step budget of each solve (raise it for long horizons)",
     )
     p.add_argument(
