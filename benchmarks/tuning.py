@@ -36,20 +36,13 @@ sys.path.insert(0, str(HERE))
 from _common import write_json
 
 #: What ``phadapt tune`` does for a robot arm where its command line leaves things out
-#: (its ``--help``): the sizes, the learning rate and the solver tolerances, the payload
-#: mass range relative to the case's payload, and the effort weight;
-#: tests/test_benchmarks.py checks that they are still the command's.
-ROBOT_TUNE_DEFAULTS = {
-    "steps": 40,
-    "batch": 8,
-    "heldout": 32,
-    "t1": 5.0,
-    "lr": 0.1,
-    "rtol": 1e-6,
-    "atol": 1e-8,
-}
+#: (its ``--help``): the sizes and the learning rate, the payload mass range relative to
+#: the case's payload, and the effort weight (tests/test_benchmarks.py checks that they
+#: are still the command's); and the solves' tolerances, its ``TOLERANCES["robot"]``.
+ROBOT_TUNE_DEFAULTS = {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1}
 PAYLOAD_RANGE = (0.25, 1.75)
 ROBOT_CONTROL_WEIGHT = 0.1
+ROBOT_RTOL, ROBOT_ATOL = 1e-6, 1e-8
 
 
 def start_parameters(system, controller, parameterization):
@@ -107,7 +100,7 @@ def panda_setup(quick, law=phadapt.AdaptivePH):
         torque_limits=tuple(case.torque_limits),
         control_weight=ROBOT_CONTROL_WEIGHT,
     )
-    options = phadapt.solver_options("tuning", rtol=defaults["rtol"], atol=defaults["atol"])
+    options = phadapt.solver_options("tuning", rtol=ROBOT_RTOL, atol=ROBOT_ATOL)
     batch, heldout = (2, 4) if quick else (defaults["batch"], defaults["heldout"])
     return case, controller, cost, batch, heldout, "natural", defaults["lr"], options
 

@@ -89,25 +89,13 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     ):
         np.testing.assert_array_equal(a, b)
     assert resumed.heldout == full.heldout
-    with pytest.raises(ValueError, match="another key"):
-        tune(
-            system,
-            controller,
-            steps=4,
-            checkpoint_dir=tmp_path / "split",
-            resume=True,
-            **{**kwargs, "key": jax.random.key(6)},
-        )
-    with pytest.raises(ValueError, match="another rtol"):
-        tune(
-            system,
-            controller,
-            steps=4,
-            checkpoint_dir=tmp_path / "split",
-            resume=True,
-            options=phadapt.solver_options("tuning", rtol=1e-6),
-            **kwargs,
-        )
+    split = dict(steps=4, checkpoint_dir=tmp_path / "split", resume=True)
+    for changes, message in (
+        ({"key": jax.random.key(6)}, "another key"),
+        ({"options": phadapt.solver_options("tuning", rtol=1e-6)}, "another rtol"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            tune(system, controller, **split, **{**kwargs, **changes})
     with pytest.raises(TypeError, match="seed"):
         tune(system, controller, steps=1, seed=5)
 
@@ -130,7 +118,7 @@ def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
         assert np.all(np.isfinite(values)) and np.all(np.asarray(values) > 0)
 
 
-def test_tune_cli_writes_report(tmp_path):
+def test_tune_cli_writes_report(tmp_path, capsys):
     out = tmp_path / "tune"
     args = [
         "tune",
@@ -157,6 +145,15 @@ def test_tune_cli_writes_report(tmp_path):
         assert (out / name).stat().st_size > 10_000
     assert main([*args, "--steps", "3", "--resume", str(out)]) == 0
     assert len(json.loads((out / "tuning.json").read_text())["loss_history"]) == 3
+    # The solver options are recorded (tuning.json, run.json) and part of the checkpoint.
+    assert report["cost"]["solver"] == "Tsit5, PID rtol=1e-07, atol=1e-09, dt0=0.01"
+    arguments = json.loads((out / "run.json").read_text())["arguments"]
+    recorded = [arguments[name] for name in ("rtol", "atol", "max_steps")]
+    assert recorded == [1e-7, 1e-9, 20_000]
+    assert main([*args, "--steps", "4", "--resume", str(out), "--rtol", "1e-6"]) == 1
+    assert "another rtol" in capsys.readouterr().err
+    assert main([*args, "--fixed-step", "0.01", "--rtol", "1e-6"]) == 1
+    assert "--fixed-step takes no --rtol or --atol" in capsys.readouterr().err
 
 
 # -- the cost made for arms: sampled plants, torque limits, forward mode -------------------
@@ -622,16 +619,8 @@ def test_tuning_takes_the_solver_options_of_every_job(paper_case):
         assert float(value) == pytest.approx(float(default), rel=1e-6)
         grads[mode] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
     np.testing.assert_allclose(grads["forward"], grads["reverse"], rtol=1e-9, atol=1e-14)
-    result = tune(
-        system,
-        controller,
-        steps=1,
-        train_batch=2,
-        heldout_batch=2,
-        cost=cost,
-        options=fixed,
-        progress=False,
-    )
+    small = dict(train_batch=2, heldout_batch=2, progress=False)
+    result = tune(system, controller, steps=1, cost=cost, options=fixed, **small)
     assert result.cost["solver"] == "Tsit5, constant step, dt0=0.01"
     backsolve = phadapt.solver_options("tuning", adjoint=diffrax.BacksolveAdjoint())
     with pytest.raises(ValueError, match="BacksolveAdjoint.*`adjoint=`"):

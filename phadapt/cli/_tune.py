@@ -24,29 +24,15 @@ LAWS["slotine-li"] = "slotine_li"
 
 _TUNING = JOB_DEFAULTS["tuning"]
 #: Defaults where the command line leaves them out: the paper's case (and the other
-#: built-in models), and robot arms, whose gradient steps cost more, whose cost knows
-#: the payload distribution and the torque limits, and whose solves run at looser
-#: tolerances.
+#: built-in models), and robot arms, whose gradient steps cost more and whose cost knows
+#: the payload distribution and the torque limits.
 DEFAULTS = {
-    "model": {
-        "steps": 200,
-        "batch": 64,
-        "heldout": 256,
-        "t1": 20.0,
-        "lr": 0.05,
-        "rtol": _TUNING.rtol,
-        "atol": _TUNING.atol,
-    },
-    "robot": {
-        "steps": 40,
-        "batch": 8,
-        "heldout": 32,
-        "t1": 5.0,
-        "lr": 0.1,
-        "rtol": 1e-6,
-        "atol": 1e-8,
-    },
+    "model": {"steps": 200, "batch": 64, "heldout": 256, "t1": 20.0, "lr": 0.05},
+    "robot": {"steps": 40, "batch": 8, "heldout": 32, "t1": 5.0, "lr": 0.1},
 }
+#: The solves' ``(rtol, atol)`` where the command line leaves them out: the tuning job's
+#: (`JOB_DEFAULTS`), looser for robot arms.
+TOLERANCES = {"model": (_TUNING.rtol, _TUNING.atol), "robot": (1e-6, 1e-8)}
 #: A robot's payload mass is drawn from this range, relative to the case's payload.
 PAYLOAD_RANGE = (0.25, 1.75)
 #: A robot's effort weight (effort relative to the torque limits).
@@ -61,7 +47,8 @@ def _resolved(args, chosen) -> dict:
             "--fixed-step takes no --rtol or --atol (a constant step has no error control)."
         )
     values = {}
-    for name, default in DEFAULTS[kind].items():
+    defaults = DEFAULTS[kind] | dict(zip(("rtol", "atol"), TOLERANCES[kind], strict=True))
+    for name, default in defaults.items():
         given = getattr(args, name)
         values[name] = default if given is None else given
     values["parameterization"] = args.parameterization or (
@@ -275,12 +262,13 @@ def add_parser(sub) -> None:
         help="robots: the payload mass range of the members (kg; default "
         f"{PAYLOAD_RANGE[0]}-{PAYLOAD_RANGE[1]} x the case's payload)",
     )
-    p.add_argument(
-        "--rtol", type=positive, help=f"relative tolerance of each solve {default('rtol')}"
-    )
-    p.add_argument(
-        "--atol", type=positive, help=f"absolute tolerance of each solve {default('atol')}"
-    )
+    for index, name in enumerate(("rtol", "atol")):
+        p.add_argument(
+            f"--{name}",
+            type=positive,
+            help=f"{name} of each solve (default {TOLERANCES['model'][index]}; robots "
+            f"{TOLERANCES['robot'][index]})",
+        )
     p.add_argument(
         "--fixed-step",
         type=positive,
