@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._sim import Deployment, SolverOptions
-from ._options import describe_options
+from ._options import describe_options, tuning_options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,8 +108,11 @@ class TuningCost:
         out["torque_limits"] = None if self.torque_limits is None else list(self.torque_limits)
         return out
 
-    def describe(self, train_batch: int, heldout_batch: int, options: SolverOptions) -> dict:
-        """The cost as ``tuning.json`` records it, with the `options` it was solved with."""
+    def describe(
+        self, train_batch: int, heldout_batch: int, options: SolverOptions | None = None
+    ) -> dict:
+        """The cost as ``tuning.json`` records it, with the `options` it was solved with
+        (``None``: ``solver_options("tuning")``)."""
         limited = self.torque_limits is not None
         effort = (
             "E = (1/T) int sum_j ((u_j - u_ref_j) / tau_j)^2 dt, "
@@ -138,7 +141,7 @@ class TuningCost:
             "train_batch": train_batch,
             "heldout_batch": heldout_batch,
             "distributions": members,
-            "solver": describe_options(options),
+            "solver": describe_options(tuning_options(options)),
         }
 
     def save_times(self, deployment: Deployment | None = None):

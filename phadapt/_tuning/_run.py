@@ -106,7 +106,7 @@ def start_parameters(system, controller, parameterization: str) -> AbstractGainP
 
 
 def heldout_costs(
-    labelled, system, controller, members, cost, deployment, *, options=None
+    labelled, system, controller, members, cost, deployment, options=None
 ) -> dict:
     """The cost of each ``{label: params}`` on `members` solved with `options`
     (`batch_cost`), with its parts (means over the members) and the count of failed
@@ -159,7 +159,7 @@ class PreparedRun(eqx.Module):
             self.heldout,
             self.cost,
             self.deployment,
-            options=self.options,
+            self.options,
         )
         return TuningResult(
             cost=self.cost.describe(self.train.size, self.heldout.size, self.options),
