@@ -89,15 +89,13 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     ):
         np.testing.assert_array_equal(a, b)
     assert resumed.heldout == full.heldout
-    with pytest.raises(ValueError, match="another key"):
-        tune(
-            system,
-            controller,
-            steps=4,
-            checkpoint_dir=tmp_path / "split",
-            resume=True,
-            **{**kwargs, "key": jax.random.key(6)},
-        )
+    split = dict(steps=4, checkpoint_dir=tmp_path / "split", resume=True)
+    for changes, message in (
+        ({"key": jax.random.key(6)}, "another key"),
+        ({"options": phadapt.solver_options("tuning", rtol=1e-6)}, "another rtol"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            tune(system, controller, **split, **{**kwargs, **changes})
     with pytest.raises(TypeError, match="seed"):
         tune(system, controller, steps=1, seed=5)
 
@@ -120,7 +118,7 @@ def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
         assert np.all(np.isfinite(values)) and np.all(np.asarray(values) > 0)
 
 
-def test_tune_cli_writes_report(tmp_path):
+def test_tune_cli_writes_report(tmp_path, capsys):
     out = tmp_path / "tune"
     args = [
         "tune",
@@ -147,6 +145,15 @@ def test_tune_cli_writes_report(tmp_path):
         assert (out / name).stat().st_size > 10_000
     assert main([*args, "--steps", "3", "--resume", str(out)]) == 0
     assert len(json.loads((out / "tuning.json").read_text())["loss_history"]) == 3
+    # The solver options are recorded (tuning.json, run.json) and part of the checkpoint.
+    assert report["cost"]["solver"] == "Tsit5, PID rtol=1e-07, atol=1e-09, dt0=0.01"
+    arguments = json.loads((out / "run.json").read_text())["arguments"]
+    recorded = [arguments[name] for name in ("rtol", "atol", "max_steps")]
+    assert recorded == [1e-7, 1e-9, 20_000]
+    assert main([*args, "--steps", "4", "--resume", str(out), "--rtol", "1e-6"]) == 1
+    assert "another rtol" in capsys.readouterr().err
+    assert main([*args, "--fixed-step", "0.01", "--rtol", "1e-6"]) == 1
+    assert "--fixed-step takes no --rtol or --atol" in capsys.readouterr().err
 
 
 # -- the cost made for arms: sampled plants, torque limits, forward mode -------------------
@@ -417,22 +424,24 @@ def test_forward_sensitivities_match_central_differences_where_steps_are_stiff()
     system = phadapt.planar_2r()
     gains = phadapt.Gains.diagonal([400.0, 400.0], [400.0, 400.0], [3.0, 3.0, 10.0, 10.0])
     controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), gains)
-    cost = TuningCost(
-        horizon=5.0, rtol=1e-6, atol=1e-8, torque_limits=(200.0, 100.0), save_rate=20.0
-    )
+    cost = TuningCost(horizon=5.0, torque_limits=(200.0, 100.0), save_rate=20.0)
+    loose = phadapt.solver_options("tuning", rtol=1e-6, atol=1e-8)
     members = phadapt.sample_members(system, controller, cost, 2, jax.random.key(0))
     params = PositiveGains.from_gains(gains)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     direction = np.array(jax.random.normal(jax.random.key(1), flat.shape))
     direction /= np.linalg.norm(direction)
     _, status, grads = batch_cost_and_grad(
-        params, system, controller, members, cost, adjoint=diffrax.ForwardMode()
+        params, system, controller, members, cost, options=loose, adjoint=diffrax.ForwardMode()
     )
     assert np.all(np.asarray(status) == 0)
     slope = float(np.asarray(jax.flatten_util.ravel_pytree(grads)[0]) @ direction)
+
+    def cost_at(f):
+        return batch_cost(unravel(f), system, controller, members, cost, options=loose)[0]
+
     for eps in (1e-3, 1e-4):
-        up = batch_cost(unravel(flat + eps * direction), system, controller, members, cost)[0]
-        down = batch_cost(unravel(flat - eps * direction), system, controller, members, cost)[0]
+        up, down = cost_at(flat + eps * direction), cost_at(flat - eps * direction)
         assert slope == pytest.approx(float(up - down) / (2 * eps), rel=2e-6)
 
 
@@ -579,3 +588,42 @@ def test_members_noise_comes_from_their_key(paper_case):
             phadapt.sample_members(system, controller, SHORT, 3, jax.random.key(0)).noise_keys
         ),
     )
+
+
+def test_tuning_takes_the_solver_options_of_every_job(paper_case):
+    """``options=`` decides how the cost is solved: the tuning defaults when left out
+    (bitwise), other tolerances change J; constant steps are honoured, where the forward
+    sensitivities take the same steps as the reverse pass, so the two gradients agree
+    to rounding; options with an adjoint of their own are refused (`adjoint=` says it)."""
+    import diffrax
+
+    system, controller = paper_case
+    cost = TuningCost(horizon=1.0)
+    x0s = sample_initial_states(system, controller, cost, 2, jax.random.key(3))
+    params = PositiveGains.from_gains(controller.gains)
+    default = batch_cost(params, system, controller, x0s, cost)[0]
+    given = phadapt.solver_options("tuning")
+    assert batch_cost(params, system, controller, x0s, cost, options=given)[0] == default
+    loose = phadapt.solver_options("tuning", rtol=1e-3, atol=1e-5)
+    assert batch_cost(params, system, controller, x0s, cost, options=loose)[0] != default
+    fixed = phadapt.solver_options("tuning", fixed_step=0.01)
+    grads = {}
+    for mode, adjoint in (
+        ("forward", diffrax.ForwardMode()),
+        ("reverse", diffrax.RecursiveCheckpointAdjoint()),
+    ):
+        value, status, g = batch_cost_and_grad(
+            params, system, controller, x0s, cost, options=fixed, adjoint=adjoint
+        )
+        assert np.all(np.asarray(status) == 0)
+        assert float(value) == pytest.approx(float(default), rel=1e-6)
+        grads[mode] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+    np.testing.assert_allclose(grads["forward"], grads["reverse"], rtol=1e-9, atol=1e-14)
+    small = dict(train_batch=2, heldout_batch=2, progress=False)
+    result = tune(system, controller, steps=1, cost=cost, options=fixed, **small)
+    assert result.cost["solver"] == "Tsit5, constant step, dt0=0.01"
+    backsolve = phadapt.solver_options("tuning", adjoint=diffrax.BacksolveAdjoint())
+    with pytest.raises(ValueError, match="BacksolveAdjoint.*`adjoint=`"):
+        batch_cost(params, system, controller, x0s, cost, options=backsolve)
+    with pytest.raises(ValueError, match="`options` must be a SolverOptions, got dict"):
+        tune(system, controller, steps=1, options={"rtol": 1e-6}, progress=False)

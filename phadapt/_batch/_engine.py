@@ -74,15 +74,48 @@ def member_solution(
     noise); `unroll_stages` and `observed_members` as in `solve_on_lanes`."""
     plant = problem.system.with_real(sample.theta)
     x0 = initial_state(plant, problem.controller, sample.q0, sample.p0)
-    return solve_deployed(
-        plant,
+    return solve_member(
+        problem.system,
         problem.controller,
         x0,
+        sample.theta,
         problem.ts,
-        options=problem.options,
-        deployment=problem.deployment,
-        key=key,
+        problem.options,
+        problem.deployment,
+        key,
         lanes=True,
+        unroll_stages=unroll_stages,
+        observed_members=observed_members,
+    )
+
+
+def solve_member(
+    system,
+    controller,
+    x0,
+    theta,
+    ts,
+    options: SolverOptions,
+    deployment=None,
+    key=None,
+    *,
+    lanes: bool,
+    unroll_stages: bool = True,
+    observed_members: int = 1,
+):
+    """One member from its flat initial state `x0`: the plant ``system.with_real(theta)``
+    under `deployment` (`solve_deployed`; `key`: its sensor and disturbance noise), the
+    continuous loop on lanes with `lanes` (`unroll_stages`, `observed_members` as in
+    `solve_on_lanes`). Monte Carlo and tuning members are solved here."""
+    return solve_deployed(
+        system.with_real(theta),
+        controller,
+        x0,
+        ts,
+        options=options,
+        deployment=deployment,
+        key=key,
+        lanes=lanes,
         unroll_stages=unroll_stages,
         observed_members=observed_members,
     )
