@@ -28,6 +28,13 @@ import phadapt  # noqa: E402
 
 @pytest.fixture(scope="session")
 def paper():
-    """The paper's 2R arm, gains and trajectory (Sec. IV)."""
+    """The paper's 2R arm, gains and trajectory (Sec. IV), built once per worker."""
     system = phadapt.planar_2r()
     return system, phadapt.paper_gains(), phadapt.paper_trajectory()
+
+
+@pytest.fixture(scope="session")
+def paper_loop(paper):
+    """The paper's closed loop: the 2R arm and its adaptive law (AdaptivePH, Sec. IV)."""
+    system, gains, trajectory = paper
+    return system, phadapt.AdaptivePH(system, trajectory, gains)

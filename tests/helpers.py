@@ -1,10 +1,17 @@
-"""Hand-derived formulas for the paper's 2R arm (METHOD.md eq. (41), (30), (31)).
+"""Hand-derived formulas for the paper's 2R arm (METHOD.md eq. (41), (30), (31)), and the
+small tools the tests of run folders, checkpoints and resume share.
 
-Everything here is written out by hand with numpy and no autodiff, as an independent
+The formulas are written out by hand with numpy and no autodiff, as an independent
 reference for phadapt's autodiff-based terms. Link constants are all one.
 """
 
+import json
+import os
+import pathlib
+
 import numpy as np
+
+from phadapt._tuning import TuningCost
 
 
 def mass_2r(q, m1, m2):
@@ -87,3 +94,41 @@ def check_jit(fn):
     from phadapt._compile import one_shot_compiler_options
 
     return jax.jit(fn, compiler_options=one_shot_compiler_options())
+
+
+# -- kills, strict JSON and a tiny tuning run: run folders, checkpoints, resume ------------
+
+
+def strict_json(path):
+    """The JSON of `path`, refusing Infinity and NaN (not JSON)."""
+
+    def refuse(name):
+        raise ValueError(f"{path} holds {name}, which is not JSON")
+
+    return json.loads(pathlib.Path(path).read_text(), parse_constant=refuse)
+
+
+class Killed(BaseException):
+    """A kill, simulated: nothing catches it (as nothing survives SIGKILL)."""
+
+
+def kill_at(monkeypatch, k, names=("replace", "rename")):
+    """Make the k-th file rename (os.replace / os.rename: how every write becomes visible)
+    raise `Killed`; returns the call counter."""
+    calls = {"n": 0}
+    for name in names:
+        real = getattr(os, name)
+
+        def faulty(*args, _real=real, **kwargs):
+            calls["n"] += 1
+            if calls["n"] == k:
+                raise Killed
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(os, name, faulty)
+    return calls
+
+
+# A tuning run small enough to kill and resume in a test.
+TINY = TuningCost(horizon=1.0)
+TUNE = dict(train_batch=2, heldout_batch=2, cost=TINY, progress=False, checkpoint_every=1)

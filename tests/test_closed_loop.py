@@ -290,3 +290,11 @@ def test_simulate_each_solves_the_laws_in_one_compiled_program(paper):
             )
     with pytest.raises(ValueError, match="at least one controller"):
         simulate_each(system, (), **kwargs)
+
+
+def test_overflow_is_non_finite_not_max_steps(paper_loop):
+    system, controller = paper_loop
+    with pytest.raises(RuntimeError, match="NON_FINITE after 0 steps.*will not help"):
+        phadapt.simulate(system, controller, q0=[1e300, 0.0], t1=1.0, num_save=5)
+    sol = phadapt.simulate(system, controller, q0=[1e300, 0.0], t1=1.0, num_save=5, throw=False)
+    assert sol.status == phadapt.Status.NON_FINITE

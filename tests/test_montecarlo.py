@@ -38,9 +38,8 @@ def run(controller, n=N, **kwargs):
 
 
 @pytest.fixture(scope="module")
-def adaptive(paper):
-    system, gains, trajectory = paper
-    return phadapt.AdaptivePH(system, trajectory, gains)
+def adaptive(paper_loop):
+    return paper_loop[1]
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +74,8 @@ def test_settling_time_by_hand():
         )
 
 
-def test_samples_follow_the_distribution(batch):
-    system = phadapt.planar_2r()
+def test_samples_follow_the_distribution(batch, paper):
+    system = paper[0]
     qbar0 = batch.q0  # q_d(0) = 0 for the paper's sinusoid
     assert np.all(np.abs(qbar0) <= SPREADS["q0_spread"]) and np.ptp(qbar0) > 0.1
     rel = batch.params_real / np.asarray(system.real) - 1.0
@@ -131,9 +130,9 @@ def test_members_are_their_own_draws_made_outside_the_chunk(batch, adaptive, mon
     assert not primitives & {"threefry2x32", "random_bits", "random_fold_in", "random_split"}
 
 
-def test_batch_equals_loop_of_simulations(batch, adaptive):
+def test_batch_equals_loop_of_simulations(batch, paper_loop):
     """Every member against its own `phadapt.simulate` with the same solver settings."""
-    system = phadapt.planar_2r()
+    system, adaptive = paper_loop
     assert np.all(batch.succeeded)
     for i in range(N):
         sol = phadapt.simulate(
@@ -164,9 +163,9 @@ def test_batch_equals_loop_of_simulations(batch, adaptive):
             np.testing.assert_allclose(batch.trajectories.q[j], sol.q, **close)
 
 
-def test_l2_bound_45_holds_for_every_member(batch):
+def test_l2_bound_45_holds_for_every_member(batch, paper):
     """int ||ybar||^2 <= H(0) / lambda_min(D + Kd), with H(0) of eq. (36) by hand."""
-    system = phadapt.planar_2r()
+    system = paper[0]
     kp, ka = np.diag([20.0, 20.0]), np.diag([3.0, 3.0, 10.0, 10.0])
     for i in range(N):
         th = batch.params_real[i]
@@ -209,6 +208,7 @@ def test_another_sampler_reuses_the_compiled_chunk(batch, adaptive):
     assert np.all(radial.succeeded) and not np.allclose(radial.ise, batch.ise)
 
 
+@pytest.mark.slow
 def test_four_devices_equal_one(batch, tmp_path):
     script = textwrap.dedent(
         f"""
@@ -277,6 +277,7 @@ def test_failed_members_flagged_and_excluded(batch, adaptive):
     assert json.loads(json.dumps(summary, allow_nan=False)) == summary
 
 
+@pytest.mark.slow
 def test_cli_writes_results(tmp_path, batch):
     """`phadapt montecarlo` with the fixture's distribution: same draws, same numbers."""
     from phadapt.cli import main
@@ -303,17 +304,18 @@ def test_cli_writes_results(tmp_path, batch):
         assert (tmp_path / name).stat().st_size > 10_000
 
 
-def test_sec5_sweep_inputs_and_members(adaptive):
+def test_sec5_sweep_inputs_and_members(paper_loop):
+    system, adaptive = paper_loop
     radii = (0.0, 0.4)
     sweep = phadapt.paper.initial_error_sweep(
-        phadapt.planar_2r(), adaptive, radii, num_directions=3, t1=T1, num_save=NUM_SAVE
+        system, adaptive, radii, num_directions=3, t1=T1, num_save=NUM_SAVE
     )
     res = sweep.result
     np.testing.assert_allclose(np.linalg.norm(res.q0, axis=1), np.repeat(radii, 3), atol=1e-15)
     assert np.all(res.p0 == 0.0) and np.all(res.params_real == np.asarray([1.0, 1.0, 1.0, 1.0]))
     np.testing.assert_allclose(sweep.stats["ise"][1, 1], np.median(res.ise[3:]), rtol=1e-12)
     sol = phadapt.simulate(
-        phadapt.planar_2r(),
+        system,
         adaptive,
         q0=res.q0[4],
         t1=T1,
@@ -326,8 +328,8 @@ def test_sec5_sweep_inputs_and_members(adaptive):
     assert finding["ise_median"][1] == pytest.approx(sweep.stats["ise"][1, 1])
 
 
-def test_bad_input_is_refused(adaptive):
-    system = phadapt.planar_2r()
+def test_bad_input_is_refused(paper_loop):
+    system, adaptive = paper_loop
     with pytest.raises(ValueError, match="param_spread"):
         phadapt.UniformSampler(param_spread=1.5)
     with pytest.raises(ValueError, match="`n`"):
@@ -385,7 +387,7 @@ def test_strategy_objects_give_the_numbers_of_the_names(batch, adaptive):
         )
 
 
-def test_automatic_batching_is_the_documented_choice():
+def test_automatic_batching_is_the_documented_choice(paper):
     """Own steps where the options allow and there is no deployment (their fallback's
     stages unrolled from `UNROLL_MIN_MEMBER_SECONDS`), else the vmapped solve; wrong
     strategies are refused before anything compiles."""
@@ -408,8 +410,8 @@ def test_automatic_batching_is_the_documented_choice():
     assert automatic_batching(batch, deployment, 64, 40.0) == Vmapped(unroll_stages=False)
     once = automatic_batching(batch, None, 64, 40.0, compile_once=True)
     assert once == OwnSteps(otherwise=Vmapped(False, compile_once=True), compile_once=True)
-    system = phadapt.planar_2r()
-    law = phadapt.NominalTracking(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+    system, gains, trajectory = paper
+    law = phadapt.NominalTracking(system, trajectory, gains)
     for batching, match in (
         ("lanes", "batching"),
         (object(), "batching"),
@@ -422,3 +424,113 @@ def test_automatic_batching_is_the_documented_choice():
         phadapt.monte_carlo(system, law, 4, batching=SharedStep(), deployment=deployment)
     with pytest.raises(ValueError, match="members_per_loop"):
         OwnSteps(members_per_loop=0)
+
+
+def test_bad_sampler_members_are_flagged_not_averaged(paper_loop):
+    """A sampler that returns NaN for some members: those are flagged NON_FINITE and the
+    statistics (over the others) stay finite; a sampler of the wrong shape is refused."""
+    system, controller = paper_loop
+    options = phadapt.solver_options("batch", max_steps=400)
+    base = phadapt.UniformSampler()
+
+    def nan_sometimes(key, index, system, controller):
+        s = base(key, index, system, controller)
+        bad = index % 2 == 1
+        return phadapt.Sample(jnp.where(bad, jnp.nan, s.q0), s.p0, s.theta)
+
+    res = phadapt.monte_carlo(
+        system,
+        controller,
+        4,
+        sampler=nan_sometimes,
+        t1=0.5,
+        num_save=5,
+        options=options,
+        progress=False,
+    )
+    assert list(res.status[1::2]) == [phadapt.Status.NON_FINITE] * 2
+    summary = res.summary()
+    assert summary["n_failed"] == 2
+    for stats in summary["percentiles"].values():
+        assert all(v is None or np.isfinite(v) for v in stats.values())
+
+    def wrong_shape(key, index, system, controller):
+        return phadapt.Sample(jnp.zeros(3), jnp.zeros(2), system.real)
+
+    with pytest.raises(ValueError, match="sampler"):
+        phadapt.monte_carlo(system, controller, 2, sampler=wrong_shape, t1=0.5, num_save=5)
+
+
+def test_envelope_of_failed_runs_says_so(paper_loop):
+    """A run with no successful member is named in the legend, not drawn as NaN; the
+    others are drawn as usual."""
+    import equinox as eqx
+
+    from phadapt.plot import plot_envelope
+
+    system, controller = paper_loop
+    ok = phadapt.monte_carlo(system, controller, 3, t1=1.0, num_save=5, progress=False)
+    failed = eqx.tree_at(lambda r: r.metrics.status, ok, np.full_like(ok.status, 1))
+    assert not failed.succeeded.any() and ok.succeeded.all()
+    for results, drawn in (({"a": failed}, 0), ({"a": ok, "b": failed}, 1)):
+        fig = plot_envelope(results)
+        ax = fig.axes[0]
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert any(lab.endswith("all 3 members failed") for lab in labels)
+        assert sum(lab.endswith("median (n=3)") for lab in labels) == drawn
+        assert np.isfinite(ax.get_ylim()).all() and ax.get_ylim()[0] < ax.get_ylim()[1]
+
+
+def test_the_comparison_starts_once_the_main_run_has_traced_and_lowered(paper_loop):
+    """`monte_carlo(traced=event)` sets it once the main thread has traced and lowered its
+    first chunk (not during the trace, and not only when the run ends); `_Alongside`
+    starts its work only then, and a comparison stopped before it started returns at
+    once, never running."""
+    import threading
+
+    import jax
+
+    import phadapt._batch._engine as engine
+    from phadapt.cli._montecarlo import _Alongside
+
+    system, law = paper_loop
+    event, seen = threading.Event(), []
+    original = engine._chunk
+
+    def chunk(*args, **kwargs):
+        seen.append(("tracing", event.is_set()))
+        out = original(*args, **kwargs)
+        seen.append(("traced", event.is_set()))
+        return out
+
+    def lowered(name, duration, **kwargs):  # called after the engine's own listener
+        if name == engine.LOWERED_EVENT and threading.current_thread() is main:
+            seen.append(("lowered", event.is_set()))
+
+    main = threading.current_thread()
+    started = []
+    alongside = _Alongside(event, lambda stop: started.append(len(seen)) or "done")
+    jax.monitoring.register_event_duration_secs_listener(lowered)
+    try:
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(engine, "_chunk_jit", engine.host_checked_jit(chunk))
+            phadapt.monte_carlo(
+                system, law, 2, t1=0.2, num_save=3, progress=False, traced=event
+            )
+            assert event.is_set()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(lowered)
+    # Programs lowered while the chunk traces do not count; the chunk's own lowering,
+    # right after its trace, sets the event.
+    events = seen[seen.index(("tracing", False)) :]
+    traced = events.index(("traced", False))
+    assert all(entry == ("lowered", False) for entry in events[1:traced])
+    assert events[traced + 1] == ("lowered", True)
+    assert alongside.result() == "done" and started[0] >= 2
+
+    never = []
+    stopped = _Alongside(threading.Event(), lambda stop: never.append(1))
+    stopped.stop()
+    with pytest.raises(engine.Stopped):
+        stopped.result()
+    assert never == []

@@ -1,7 +1,7 @@
 """Property-based tests (Hypothesis): random values, shapes and NaNs thrown at `Gains`,
-`MechanicalSystem`, `solver_options`, the samplers and `simulate` give a clear ValueError or
-a flagged member, never a silent NaN statistic. Construction only inside the loops, except
-one tiny compiled simulate (compiled once, then reused)."""
+`MechanicalSystem`, `solver_options`, the samplers and `simulate` give a clear ValueError,
+a flagged failure or a finite solution, never a silent NaN. Construction only inside the
+loops, except one tiny compiled simulate (compiled once, then reused)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -128,11 +128,8 @@ def test_uniform_sampler_refuses_nonsense(q0, param, velocity):
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    system = phadapt.planar_2r()
-    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
-    options = phadapt.solver_options("batch", max_steps=400)
-    return system, controller, options
+def tiny(paper_loop):
+    return *paper_loop, phadapt.solver_options("batch", max_steps=400)
 
 
 @settings(max_examples=15, deadline=None)
@@ -154,39 +151,3 @@ def test_simulate_never_returns_a_silent_nan(tiny, q0, p0):
     if int(sol.status) == phadapt.Status.SUCCESS:
         for x in (sol.q, sol.p, sol.ise, sol.lyapunov):
             assert np.all(np.isfinite(np.asarray(x)))
-
-
-@settings(max_examples=1, deadline=None)
-@given(st.just(None))
-def test_bad_sampler_members_are_flagged_not_averaged(tiny, _):
-    """A sampler that returns NaN for some members: those are flagged NON_FINITE and the
-    statistics (over the others) stay finite; a sampler of the wrong shape is refused."""
-    system, controller, options = tiny
-    base = phadapt.UniformSampler()
-
-    def nan_sometimes(key, index, system, controller):
-        s = base(key, index, system, controller)
-        bad = index % 2 == 1
-        return phadapt.Sample(jnp.where(bad, jnp.nan, s.q0), s.p0, s.theta)
-
-    res = phadapt.monte_carlo(
-        system,
-        controller,
-        4,
-        sampler=nan_sometimes,
-        t1=0.5,
-        num_save=5,
-        options=options,
-        progress=False,
-    )
-    assert list(res.status[1::2]) == [phadapt.Status.NON_FINITE] * 2
-    summary = res.summary()
-    assert summary["n_failed"] == 2
-    for stats in summary["percentiles"].values():
-        assert all(v is None or np.isfinite(v) for v in stats.values())
-
-    def wrong_shape(key, index, system, controller):
-        return phadapt.Sample(jnp.zeros(3), jnp.zeros(2), system.real)
-
-    with pytest.raises(ValueError, match="sampler"):
-        phadapt.monte_carlo(system, controller, 2, sampler=wrong_shape, t1=0.5, num_save=5)

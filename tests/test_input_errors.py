@@ -1,10 +1,6 @@
-"""Bad input to the public API is refused at the call, naming the argument and its value,
-instead of a deep JAX/diffrax traceback, a NaN, a hang or a silently wrong answer.
-
-Every case here was accepted (or failed deep inside) before its check was added; each
-is refused before anything compiles, so the file stays fast. tests/test_errors.py and
-tests/test_reliability.py hold the older checks.
-"""
+"""Bad input is refused at the call, naming the argument and its value, instead of a deep
+JAX/diffrax traceback, a NaN, a hang or a silently wrong answer: the public API, the
+models' eager checks and the command line's arguments."""
 
 import types
 
@@ -13,17 +9,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TUNE
 
 import phadapt
 from phadapt import robots
 from phadapt._batch import save_results, summarize
+from phadapt._systems import (
+    PAPER_CONSTANTS,
+    RobotDynamics,
+    planar_2r_damping,
+    planar_2r_mass_matrix,
+)
+from phadapt._tuning import TuningCost, tune
+from phadapt.cli import main
 from phadapt.paper import RadialSampler
-
-
-@pytest.fixture(scope="module")
-def loop(paper):
-    system, gains, trajectory = paper
-    return system, phadapt.AdaptivePH(system, trajectory, gains)
 
 
 @pytest.fixture(scope="module")
@@ -51,16 +50,16 @@ SAMPLED = phadapt.Deployment  # built inside the tests: no arrays at import
         (dict(throw="no"), r"`throw` must be True or False, got 'no'"),  # was truthy
     ],
 )
-def test_simulate_names_the_bad_argument(loop, kwargs, message):
-    system, law = loop
+def test_simulate_names_the_bad_argument(paper_loop, kwargs, message):
+    system, law = paper_loop
     with pytest.raises(ValueError, match=message):
         phadapt.simulate(system, law, **{"t1": 0.2, "num_save": 3, **kwargs})
 
 
-def test_a_controller_built_for_another_system_is_refused(loop, pendulum):
+def test_a_controller_built_for_another_system_is_refused(paper_loop, pendulum):
     """The controller keeps the sizes it was built for; used with a plant of other sizes
     it failed deep in a JVP ("jvp called with different primal and tangent shapes")."""
-    system, law = loop
+    system, law = paper_loop
     message = (
         r"built for a system with dof=2 and 4 uncertain parameters; this `system` has dof=1"
     )
@@ -82,8 +81,8 @@ def test_a_controller_built_for_another_system_is_refused(loop, pendulum):
         phadapt.simulate(system, law.gains)
 
 
-def test_solve_checks_its_inputs_before_diffrax(loop):
-    system, law = loop
+def test_solve_checks_its_inputs_before_diffrax(paper_loop):
+    system, law = paper_loop
     x0 = phadapt.initial_state(system, law)
     ts = jnp.linspace(0.0, 0.2, 3)
     options = phadapt.solver_options()
@@ -102,8 +101,8 @@ def test_solve_checks_its_inputs_before_diffrax(loop):
             phadapt.solve(system, law, bad_x0, bad_ts, options=bad_options)
 
 
-def test_a_key_that_is_not_a_key_is_refused(loop):
-    system, law = loop
+def test_a_key_that_is_not_a_key_is_refused(paper_loop):
+    system, law = paper_loop
     deployment = SAMPLED(sample_rate=100.0)
     with pytest.raises(ValueError, match=r"`key` must be a jax\.random\.key, got 0"):
         phadapt.simulate(system, law, t1=0.2, num_save=3, deployment=deployment, key=0)
@@ -171,11 +170,40 @@ def test_adaptations_refuse_values_that_break_the_law(paper):
         )
 
 
+# -- gains and solver options: the cause named ----------------------------------------
+
+
+def test_gains_refuse_non_symmetric_and_non_finite():
+    eye = np.eye(2)
+    for name, bad in (
+        ("kp", dict(kp=[[20.0, 15.0], [-15.0, 20.0]])),
+        ("kd", dict(kd=[[10.0, 1.0], [0.0, 10.0]])),
+        ("ka", dict(ka=np.eye(4) + np.triu(np.ones((4, 4)), 1) * 0.1)),
+    ):
+        gains = {"kp": 20 * eye, "kd": 10 * eye, "ka": np.eye(4), **bad}
+        with pytest.raises(ValueError, match=f"`{name}` must be symmetric"):
+            phadapt.Gains(**gains)
+    with pytest.raises(ValueError, match="`kp` must be finite"):
+        phadapt.Gains(np.diag([0.0, np.inf]), eye, np.eye(4))
+    phadapt.Gains(20 * eye, 10 * eye, np.eye(4))  # symmetric PD is fine
+
+
+def test_solver_options_refuse_nonsense():
+    for kwargs, match in (
+        (dict(rtol=-1e-6), "rtol"),
+        (dict(atol=0.0), "atol"),
+        (dict(max_steps=0), "max_steps"),
+        (dict(fixed_step=-0.01), "fixed_step"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            phadapt.solver_options(**kwargs)
+
+
 # -- deployment, hardware, solver options ---------------------------------------------
 
 
-def test_hardware_refuses_what_failed_inside_the_sampled_loop(loop):
-    system, law = loop
+def test_hardware_refuses_what_failed_inside_the_sampled_loop(paper_loop):
+    system, law = paper_loop
     sensor, actuator = phadapt.Sensor, phadapt.Actuator
     for build, message in (
         (lambda: sensor(encoder_counts=2.5), r"`encoder_counts` must be an integer, got 2\.5"),
@@ -283,6 +311,134 @@ def test_case_name_must_be_a_string():
         phadapt.case(123)
 
 
+# -- models: the eager checks of a new MechanicalSystem, assumption A.4 ---------------------
+
+
+def test_non_affine_parameter_is_named(paper):
+    _, gains, trajectory = paper
+    constants = {k: v for k, v in PAPER_CONSTANTS.items() if k != "l1"}
+    system = phadapt.MechanicalSystem(
+        mass_matrix=planar_2r_mass_matrix,
+        damping=planar_2r_damping,
+        dof=2,
+        uncertain={
+            "m1": (1.2, 1.0),
+            "m2": (1.2, 1.0),
+            "d1": (0, 1),
+            "d2": (0, 1),
+            "l1": (1.1, 1.0),
+        },
+        constants=constants,
+    )
+    ka = phadapt.Gains.diagonal([20.0, 20.0], [10.0, 10.0], [1.0] * 5)
+    with pytest.raises(ValueError, match=r"A\.4.*mass_matrix.*'l1'"):
+        phadapt.AdaptivePH(system, trajectory, ka)
+    del gains
+
+
+def test_product_of_parameters_is_not_affine():
+    with pytest.raises(ValueError, match=r"A\.4.*\['a', 'b'\]"):
+        system = phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.reshape(1.0 + th["a"] * th["b"], (1, 1)),
+            dof=1,
+            uncertain={"a": (1.0, 1.0), "b": (1.0, 2.0)},
+        )
+        phadapt.AdaptivePH(
+            system, phadapt.Sinusoid([1.0]), phadapt.Gains.diagonal([1.0], [1.0], [1.0, 1.0])
+        )
+
+
+def test_mass_matrix_not_positive_definite():
+    with pytest.raises(ValueError, match="not positive definite"):
+        phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.array([[1.0, 2.0], [2.0, 1.0]]) * th["m"],
+            dof=2,
+            uncertain={"m": (1.0, 1.0)},
+        )
+
+
+def test_mass_matrix_wrong_shape():
+    with pytest.raises(ValueError, match=r"must return a \(2, 2\) array"):
+        phadapt.MechanicalSystem(
+            mass_matrix=lambda q, th: jnp.eye(3) * th["m"], dof=2, uncertain={"m": (1.0, 1.0)}
+        )
+
+
+def _diag_mass(q, th):
+    return jnp.diag(jnp.array([2.0, 1.0 + jnp.cos(q[1]) ** 2])) * th["m"]
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (
+            {"mass_matrix": lambda q, th: jnp.array([[2.0, 0.5], [0.0, 2.0]]) * th["m"]},
+            r"`mass_matrix` is not symmetric at q=",
+        ),
+        ({"damping": lambda q, qd, th: -jnp.eye(2)}, r"`damping` is not positive semidefinite"),
+        ({"damping": lambda q, qd, th: jnp.eye(3)}, r"`damping` must return a \(2, 2\) array"),
+        ({"potential": lambda q, th: q * th["m"]}, r"`potential` must return a scalar"),
+        (
+            {
+                "fast_paths": RobotDynamics(
+                    mass_action=lambda q, v, th: 2.0 * _diag_mass(q, th) @ v
+                )
+            },
+            r"`mass_action\(q, v, params\)` must equal",
+        ),
+        ({"uncertain": {"m": (1.0, float("nan"))}}, r"real parameter values contain NaN"),
+        ({"constants": {"g": float("inf")}}, r"constant `g` is NaN or inf"),
+        ({"constants": {"g": float("nan")}}, r"constant `g` is NaN or inf"),
+        (
+            {"damping": lambda q, qd, th: jnp.eye(2) / q[0]},
+            r"`damping` returns NaN or inf at q=",
+        ),
+        (
+            {"mass_matrix": lambda q, th: _diag_mass(q, th) * th["m"] ** 5000},
+            r"`mass_matrix` returns NaN or inf at q=\[0\. 0\.\] with the real parameters",
+        ),
+    ],
+)
+def test_each_model_check_refuses_its_case(changes, message):
+    """Every eager check of a new MechanicalSystem, against a model broken in that way
+    only (the others pass: the unbroken model builds)."""
+    model = dict(
+        mass_matrix=_diag_mass,
+        dof=2,
+        uncertain={"m": (1.0, 1.2)},
+        potential=lambda q, th: th["m"] * jnp.sum(1.0 - jnp.cos(q)),
+        damping=lambda q, qd, th: 0.1 * jnp.eye(2),
+        fast_paths=RobotDynamics(mass_action=lambda q, v, th: _diag_mass(q, th) @ v),
+    )
+    phadapt.MechanicalSystem(**model)
+    with pytest.raises(ValueError, match=message):
+        phadapt.MechanicalSystem(**{**model, **changes})
+
+
+def test_wrong_shapes_of_state_and_gains(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    with pytest.raises(ValueError, match=r"`q0` must have shape \(2,\)"):
+        phadapt.simulate(system, controller, q0=[0.0, 0.0, 0.0])
+    bad = phadapt.Gains.diagonal([1.0, 1.0], [1.0, 1.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match=r"`ka` must be \(4, 4\)"):
+        phadapt.AdaptivePH(system, trajectory, bad)
+    with pytest.raises(ValueError, match="trajectory returns shape"):
+        phadapt.AdaptivePH(system, phadapt.Sinusoid([1.0, 1.0, 1.0]), gains)
+
+
+def test_nan_initial_state(paper):
+    system, gains, trajectory = paper
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
+    with pytest.raises(ValueError, match="`p0` contains NaN"):
+        phadapt.simulate(system, controller, p0=[np.nan, 0.0])
+
+
+def test_gains_must_be_positive_definite():
+    with pytest.raises(ValueError, match="`kd` must be positive definite"):
+        phadapt.Gains.diagonal([1.0, 1.0], [-1.0, 1.0], [1.0])
+
+
 # -- batches: Monte Carlo, samplers, results, compare ---------------------------------
 
 
@@ -298,15 +454,15 @@ def test_case_name_must_be_a_string():
         (dict(trajectories=5), "`trajectories` must be a sequence of member indices, got 5"),
     ],
 )
-def test_monte_carlo_names_the_bad_argument(loop, kwargs, message):
-    system, law = loop
+def test_monte_carlo_names_the_bad_argument(paper_loop, kwargs, message):
+    system, law = paper_loop
     args = {"n": 2, "t1": 0.2, "num_save": 3, "progress": False, **kwargs}
     with pytest.raises(ValueError, match=message):
         phadapt.monte_carlo(system, law, args.pop("n"), **args)
 
 
-def test_samplers_refuse_what_they_would_draw_wrongly(loop):
-    system, law = loop
+def test_samplers_refuse_what_they_would_draw_wrongly(paper_loop):
+    system, law = paper_loop
     for build, message in (
         (lambda: phadapt.UniformSampler(q0_spread=[0.1, 0.2]), "`q0_spread` must be a number"),
         (lambda: phadapt.UniformSampler(velocity_spread="a"), "`velocity_spread` must be a n"),
@@ -354,8 +510,8 @@ def test_results_are_not_written_or_listed_wrongly(tmp_path, monkeypatch):
         summarize(result, -1)
 
 
-def test_compare_refuses_a_string_and_an_unused_adaptation():
-    system = phadapt.planar_2r()
+def test_compare_refuses_a_string_and_an_unused_adaptation(paper):
+    system = paper[0]
     with pytest.raises(ValueError, match=r"`names` must be a sequence of names.*'nominal'"):
         phadapt.default_controllers(system, names="nominal")
     with pytest.raises(ValueError, match="`controllers` must be a sequence or a name"):
@@ -384,8 +540,8 @@ def test_tuning_cost_refuses_a_meaningless_cost():
             phadapt.TuningCost(**kwargs)
 
 
-def test_tune_and_its_helpers_name_the_bad_argument(loop):
-    system, law = loop
+def test_tune_and_its_helpers_name_the_bad_argument(paper_loop):
+    system, law = paper_loop
     cost = phadapt.TuningCost(horizon=0.2)
     run = dict(steps=1, train_batch=1, heldout_batch=1, cost=cost, progress=False)
     for changes, message in (
@@ -421,6 +577,39 @@ def test_tune_and_its_helpers_name_the_bad_argument(loop):
         phadapt.error_envelope(system, law, law.gains, x0s, 0.0, num=3)
     with pytest.raises(ValueError, match="`num` must be an integer >= 2, got 1"):
         phadapt.error_envelope(system, law, law.gains, x0s, 0.2, num=1)
+
+
+# -- tune: arguments, and failures named by their cause --------------------------------
+
+
+@pytest.fixture(scope="module")
+def case(paper_loop):
+    """The paper's loop under the tuning tests' name for it."""
+    return paper_loop
+
+
+@pytest.mark.slow  # a few tuning steps, each compiled
+def test_tune_arguments_and_messages(case):
+    system, controller = case
+    for bad in (dict(learning_rate=-0.5), dict(learning_rate=np.nan), dict(checkpoint_every=0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            tune(system, controller, steps=1, **{**TUNE, **bad})
+    # lr 1e6: the cause is the learning rate, not "kp must be positive definite".
+    with pytest.raises(RuntimeError, match="finite range.*lower the learning rate"):
+        tune(system, controller, steps=2, **{**TUNE, "learning_rate": 1e6})
+    # A step budget too small for the horizon: advise max_steps, not the learning rate.
+    short = TuningCost(horizon=1.0, max_steps=3)
+    with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED.*raise `max_steps`") as err:
+        tune(system, controller, steps=1, **{**TUNE, "cost": short})
+    assert "learning rate" not in str(err.value)
+    # Defect 5: held-out failures are counted, the cost is None, never inf.
+    result = tune(system, controller, steps=0, **{**TUNE, "cost": short})
+    assert result.heldout == {
+        "initial": None,
+        "failed_initial": 2,
+        "final": None,
+        "failed_final": 2,
+    }
 
 
 # -- robots -----------------------------------------------------------------------------
@@ -498,6 +687,22 @@ def test_excitation_paper_and_plots_name_the_bad_argument(paper, tmp_path, monke
     solution = types.SimpleNamespace(parameter_names=system.parameter_names)
     with pytest.raises(ValueError, match=r"`real` must hold one value per parameter"):
         phadapt.plot.plot_estimates(solution, system)  # `system` for `system.real`
+
+
+# -- the command line's arguments ------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", ["montecarlo", "tune", "compare"])
+def test_seed_out_of_range_is_refused_by_the_parser(command, capsys):
+    with pytest.raises(SystemExit) as refused:
+        main([command, "--out", "x", "--seed", "99999999999999999999999"])
+    assert refused.value.code == 2
+    assert "--seed: must lie in" in capsys.readouterr().err
+
+
+def test_compare_num_save_one_is_a_clear_error(tmp_path, capsys):
+    assert main(["compare", "--out", str(tmp_path / "c"), "--num-save", "1"]) == 1
+    assert "--num-save must be at least 2" in capsys.readouterr().err
 
 
 # -- what stays valid -------------------------------------------------------------------
