@@ -21,8 +21,8 @@ SETUP = dict(n=3, key=jax.random.key(5), t1=6.0, num_save=61, chunk=2)
 
 
 @pytest.fixture(scope="module")
-def comparison():
-    system = phadapt.planar_2r()
+def comparison(paper):
+    system = paper[0]
     return compare(system, default_controllers(system, names=CONTROLLERS), **SETUP)
 
 
@@ -81,8 +81,8 @@ def test_compare_table_rows(comparison):
     assert format_table(comparison, markdown=True).count("\n") == len(CONTROLLERS) + 1
 
 
-def test_compare_rejects_bad_input():
-    system = phadapt.planar_2r()
+def test_compare_rejects_bad_input(paper):
+    system = paper[0]
     with pytest.raises(ValueError, match="Unknown controller"):
         default_controllers(system, names=("pid",))
     laws = default_controllers(system, names=("nominal", "pd_plus"))
@@ -98,11 +98,11 @@ def test_compare_rejects_bad_input():
         compare(system, laws, n=1, seed=0)
 
 
-def test_compare_names_a_sequence_by_its_laws():
+def test_compare_names_a_sequence_by_its_laws(paper):
     """A sequence is named as `CONTROLLERS` names the laws, other laws by class name."""
     from phadapt._batch._compare import _named
 
-    system = phadapt.planar_2r()
+    system = paper[0]
     laws = default_controllers(system, names=("slotine_li", "nominal"))
     assert list(_named(list(laws.values()))) == ["slotine_li", "nominal"]
     assert list(_named({"mine": laws["nominal"]})) == ["mine"]

@@ -22,8 +22,8 @@ def _sine_samples(k, n=80):
     return np.sin(t), np.cos(t), -np.sin(t)
 
 
-def test_planar_2r_all_identifiable_torque_regressor():
-    system = phadapt.planar_2r()
+def test_planar_2r_all_identifiable_torque_regressor(paper):
+    system = paper[0]
     result = identifiable_parameters(system, *_sine_samples(2))
     assert result.rank == 4
     assert result.independent == ("m1", "m2", "d1", "d2")
@@ -31,13 +31,9 @@ def test_planar_2r_all_identifiable_torque_regressor():
     np.testing.assert_allclose(result.base_parameters(system.real), system.real)
 
 
-def test_planar_2r_all_identifiable_eq31_regressor():
+def test_planar_2r_all_identifiable_eq31_regressor(paper):
     """The paper's regressor (31) along q = qd = sin t: all four parameters excite."""
-    system, gains, trajectory = (
-        phadapt.planar_2r(),
-        phadapt.paper_gains(),
-        phadapt.paper_trajectory(),
-    )
+    system, gains, trajectory = paper
     ts = jnp.linspace(0.0, 2 * np.pi, 80)
     q, y, _ = jax.vmap(trajectory.derivatives)(ts)
     delta = check_jit(
@@ -48,10 +44,10 @@ def test_planar_2r_all_identifiable_eq31_regressor():
         assert result.rank == 4 and set(result.independent) == set(system.parameter_names)
 
 
-def test_constant_configuration_is_not_exciting():
+def test_constant_configuration_is_not_exciting(paper):
     """At rest (q' = q'' = 0, no gravity) nothing is identifiable; a column of zeros is
     reported as a dependent with no combination, and spans the null space."""
-    system = phadapt.planar_2r()
+    system = paper[0]
     zeros = np.zeros((10, 2))
     result = identifiable_parameters(system, zeros + 0.3, zeros, zeros)
     assert result.rank == 0 and result.independent == ()
@@ -59,6 +55,7 @@ def test_constant_configuration_is_not_exciting():
     assert result.null_space.shape == (4, 4)
 
 
+@pytest.mark.slow
 def test_panda_flange_payload_is_collinear_with_link7(panda_path):
     """A payload on the flange moves with body 7: its 10 columns are link 7's columns
     times the constant map T(link7 <- payload frame), so 20 columns have rank <= 10."""
@@ -91,8 +88,8 @@ def test_panda_flange_payload_is_collinear_with_link7(panda_path):
     assert groups[0].startswith("panda_link7.m ") and "payload.m" in groups[0]
 
 
-def test_bad_shapes():
-    system = phadapt.planar_2r()
+def test_bad_shapes(paper):
+    system = paper[0]
     with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
         identifiable_parameters(system, np.zeros(2), np.zeros(2), np.zeros(2))
     with pytest.raises(ValueError, match="3 columns for 4"):

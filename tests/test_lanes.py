@@ -253,9 +253,8 @@ def test_unsupported_functions_raise_and_fall_back_to_vmap(fn):
     )
 
 
-def test_a_non_finite_member_stays_in_its_own_lane():
-    system = phadapt.planar_2r()
-    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), phadapt.paper_gains())
+def test_a_non_finite_member_stays_in_its_own_lane(paper_loop):
+    system, controller = paper_loop
     xs = jnp.asarray(RNG.normal(size=(11, N)) * 0.5)
     bad = xs.at[1, 0].set(jnp.nan)  # member 0's q2: the lane that feeds cos(q2)
     thetas = jnp.tile(system.real[:, None], (1, N))
@@ -319,6 +318,7 @@ def test_solve_on_lanes_under_vmap_equals_solve():
         )
 
 
+@pytest.mark.slow
 def test_reverse_mode_through_lanes_equals_plain_solve():
     """The custom_vjp of `lane_batched`: d(mean ISE)/d(Kp, Ka) under vmap, on lanes."""
     system, controller = _closed_loop_cases()["2r-adaptive"]
