@@ -43,6 +43,7 @@ def _batch(case, solver, stepsize_controller, dt0, max_steps=20_000, x0s=None):
     return solve_batch(system, controller, x0s, TS, thetas, options=options)
 
 
+@pytest.mark.slow
 def test_equals_loop_of_simulate_at_tight_tolerance(case):
     system, controller, q0, p0, thetas, _ = case
     sol = eqx.filter_jit(_batch)(case, diffrax.Tsit5(), _pid(1e-10, 1e-12), 0.01)
@@ -80,6 +81,7 @@ def test_vmapped_solve_agrees_within_tolerance(case):
     np.testing.assert_array_equal(sol.num_steps, sol.num_steps[0])
 
 
+@pytest.mark.slow
 def test_a_diverging_member_does_not_stall_the_shared_step(case):
     """Member 1 starts NaN: the adaptive shared step ignores it and the others are
     solved as they would be on their own."""
@@ -95,6 +97,7 @@ def test_a_diverging_member_does_not_stall_the_shared_step(case):
         np.testing.assert_allclose(sol.q[i], ref.q, rtol=1e-8, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_fixed_step_rk4_and_per_member_status(case):
     system, controller, q0, p0, thetas, x0s = case
     bad = x0s.at[1, 0].set(jnp.nan)

@@ -74,6 +74,7 @@ def test_missing_extra_names_the_install_command(monkeypatch):
         phadapt.case("panda")
 
 
+@pytest.mark.slow
 def test_panda_case_with_first_joints_and_uncertain():
     uncertain = {"payload.m": None, "payload.mcz": None, "d1": (0.0, 0.5)}
     with pytest.raises(ValueError, match="`uncertain` must be a mapping"):
@@ -95,6 +96,7 @@ def test_systems_subcommand(capsys):
         assert name in out
 
 
+@pytest.mark.slow
 def test_system_flags_on_the_command_line(tmp_path, capsys):
     """--system reaches the Monte Carlo (a 2-link chain: the robot closed loop is the
     notebook's, which the suite also runs); robot flags fail with one clear line."""

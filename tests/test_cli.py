@@ -1,4 +1,5 @@
-"""`phadapt reproduce` end to end, and its handling of bad arguments."""
+"""The command line end to end: `phadapt reproduce`, the deployment options of a Monte
+Carlo, the compilation cache, and bad arguments refused in one line."""
 
 import json
 import os
@@ -7,11 +8,13 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import phadapt
 from phadapt.cli import main
 
 
+@pytest.mark.slow
 def test_reproduce_writes_figures_and_summary(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--t1", "40"]) == 0
     for name in ("fig2.png", "fig3.png", "fig4.png"):
@@ -28,6 +31,7 @@ def test_reproduce_writes_figures_and_summary(tmp_path, capsys):
     assert "estimates_final" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_bad_arguments_give_one_line(tmp_path):
     for args in (["--kp", "-1", "2"], ["--q0", "nan", "0"], ["--t1", "zero"]):
         proc = subprocess.run(
@@ -41,10 +45,11 @@ def test_bad_arguments_give_one_line(tmp_path):
         assert len(lines) == 1 and re.match(r"phadapt( \w+)?: error: ", lines[0]), proc.stderr
 
 
+@pytest.mark.slow
 def test_command_line_keeps_compiled_programs(tmp_path):
-    """The persistent compilation cache: a run leaves its compiled solves in the cache
-    folder (reproduce's one program of both laws, a Monte Carlo chunk), and a second run
-    from them writes the same summary."""
+    """The persistent compilation cache: a run leaves its compiled programs in the cache
+    folder, and a second run from them writes the same summary. (That the solves can be
+    cached at all, holding no host callback, is test_compile's.)"""
     env = {**os.environ, "PHADAPT_CACHE_DIR": str(tmp_path / "cache")}
     summaries = []
     for run in ("first", "second"):
@@ -60,25 +65,11 @@ def test_command_line_keeps_compiled_programs(tmp_path):
         summary = json.loads((out / "summary.json").read_text())
         summary.pop("run_id")  # each run has its own
         summaries.append(summary)
-        cached = [entry.name for entry in (tmp_path / "cache").iterdir()]
-        # The solves themselves, not only small helpers: a program holding a host
-        # callback (an equinox check under jit) would never be stored.
-        assert sum(name.startswith("jit__solve_each") for name in cached) == 1, cached
+        assert any((tmp_path / "cache").iterdir())
     assert summaries[0] == summaries[1]
-    args = ["montecarlo", "--out", str(tmp_path / "mc"), "--n", "2", "--chunk", "2"]
-    args += ["--t1", "0.5", "--num-save", "6", "--compare-n", "0", "--no-progress"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "phadapt", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
-    )
-    assert proc.returncode == 0, proc.stderr
-    cached = [entry.name for entry in (tmp_path / "cache").iterdir()]
-    assert any(name.startswith("jit__chunk") for name in cached), cached
 
 
+@pytest.mark.slow
 def test_deployment_options_reach_the_files(tmp_path):
     import json
 

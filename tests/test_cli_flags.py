@@ -91,6 +91,7 @@ def base(tmp_path_factory):
 # -- the solver: --rtol, --atol, --fixed-step ----------------------------------------------
 
 
+@pytest.mark.slow
 def test_rtol_and_atol_reach_the_step_size_controller(base, tmp_path, monkeypatch):
     options = []
     real_monte_carlo = phadapt.monte_carlo
@@ -115,6 +116,7 @@ def test_rtol_and_atol_reach_the_step_size_controller(base, tmp_path, monkeypatc
     assert not np.array_equal(results["qbar_final"], base[0]["qbar_final"])
 
 
+@pytest.mark.slow
 def test_fixed_step_takes_t1_over_h_steps(base, tmp_path):
     results, _, arguments = montecarlo(tmp_path / "mc", "--fixed-step", "0.0625")
     assert arguments["fixed_step"] == 0.0625
@@ -158,6 +160,7 @@ def kept(tmp_path_factory):
     return results, summary, arguments, trajectories
 
 
+@pytest.mark.slow
 def test_settle_tol_sets_the_settling_times(base, kept):
     results, summary, arguments, trajectories = kept
     assert arguments["settle_tol"] == 0.5 and summary["settle_tol"] == 0.5
@@ -174,6 +177,7 @@ def test_settle_tol_sets_the_settling_times(base, kept):
         np.testing.assert_array_equal(results[name], base[0][name])
 
 
+@pytest.mark.slow
 def test_trajectories_keeps_the_first_members(base, kept):
     results, _, arguments, trajectories = kept
     assert arguments["trajectories"] == 2
@@ -210,6 +214,7 @@ def nominal_run(tmp_path_factory):
     return montecarlo(tmp_path_factory.mktemp("nominal") / "mc", "--nominal")
 
 
+@pytest.mark.slow
 def test_nominal_runs_the_nominal_law(base, nominal_run, paper):
     results, summary, arguments = nominal_run
     assert arguments["nominal"] is True
@@ -223,6 +228,7 @@ def test_nominal_runs_the_nominal_law(base, nominal_run, paper):
     assert not np.allclose(results["qbar_final"], base[0]["qbar_final"], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_p0_spread_draws_the_initial_momentum(base, tmp_path):
     results, _, arguments = montecarlo(tmp_path / "mc", "--p0-spread", "0.3")
     assert arguments["p0_spread"] == 0.3
@@ -241,6 +247,7 @@ def test_p0_spread_draws_the_initial_momentum(base, tmp_path):
     assert not np.allclose(results["lyapunov_initial"], base[0]["lyapunov_initial"])
 
 
+@pytest.mark.slow
 def test_param_center_nominal_draws_around_the_nominal_values(base, tmp_path, paper):
     results, _, arguments = montecarlo(tmp_path / "mc", "--param-center", "nominal")
     assert arguments["param_center"] == "nominal" and base[2]["param_center"] == "real"
@@ -289,6 +296,7 @@ def reproduced(tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_kd_sets_the_damping_of_the_bound(reproduced):
     default, _ = reproduced()
     summary, arguments = reproduced("--kd", "5", "7")
@@ -306,6 +314,7 @@ def test_kd_sets_the_damping_of_the_bound(reproduced):
         assert not np.allclose(summary[law]["qbar_final"], default[law]["qbar_final"])
 
 
+@pytest.mark.slow
 def test_ka_sets_the_adaptation_gain(reproduced):
     default, _ = reproduced()
     summary, arguments = reproduced("--ka", "1", "2", "3", "4")
@@ -340,6 +349,7 @@ def test_gains_refused_and_negative_numbers_accepted(refused):
 CMP = ["--n", "4", "--chunk", "4", "--t1", "1", "--num-save", "11", "--controllers", "nominal"]
 
 
+@pytest.mark.slow
 def test_model_selects_the_system_of_compare(tmp_path, nominal_run):
     from phadapt._cases import case
 
@@ -382,6 +392,7 @@ def test_model_is_refused_with_another_system(refused):
 # -- long ones: --sweep, --lr, --no-baseline -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_sweep_writes_the_sec5_sweep(base, tmp_path, reproduced):
     out = tmp_path / "mc"
     _, _, arguments = montecarlo(out, "--sweep", "--settle-tol", "0.5")
@@ -401,6 +412,7 @@ def test_sweep_writes_the_sec5_sweep(base, tmp_path, reproduced):
         )
 
 
+@pytest.mark.slow
 def test_sweep_runs_the_loop_of_the_run(tmp_path, monkeypatch):
     """``--sweep`` sweeps the deployed loop of the main run (its sample rate, batching and
     chunk), not the paper's continuous one."""

@@ -25,10 +25,12 @@ def _devices(env_changes: dict, script: str = SCRIPT) -> str:
     return proc.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_default_is_one_device_per_core():
     assert _devices({}) == str(cpu_cores())
 
 
+@pytest.mark.slow
 def test_import_turns_off_the_eigen_pool_unless_chosen():
     script = "import os, phadapt; print(os.environ['XLA_FLAGS'])"
     assert _devices({}, script) == "--xla_cpu_multi_thread_eigen=false"
@@ -36,6 +38,7 @@ def test_import_turns_off_the_eigen_pool_unless_chosen():
     assert _devices({"XLA_FLAGS": chosen}, script) == chosen
 
 
+@pytest.mark.slow
 def test_the_users_choice_wins():
     assert _devices({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}) == "3"
     assert _devices({"PHADAPT_CPU_DEVICES": "3"}) == "3"
@@ -44,6 +47,7 @@ def test_the_users_choice_wins():
     assert _devices({}, chosen) == "3"
 
 
+@pytest.mark.slow
 def test_import_leaves_the_choice_open():
     """Importing phadapt starts no JAX computation, so the count can still be chosen."""
     script = (
@@ -56,6 +60,7 @@ def test_import_leaves_the_choice_open():
     assert _devices({}, script) == "3"
 
 
+@pytest.mark.slow
 def test_the_command_lines_device_count_is_used(tmp_path):
     args = ["montecarlo", "--out", str(tmp_path), "--n", "3", "--chunk", "3", "--t1", "0.5"]
     args += ["--num-save", "6", "--compare-n", "0", "--no-progress", "--devices", "3"]
@@ -73,6 +78,7 @@ def test_the_command_lines_device_count_is_used(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["devices"] == 3
 
 
+@pytest.mark.slow
 def test_too_late_is_a_warning_not_a_silent_change():
     script = (
         "import jax, warnings; jax.devices()\n"
@@ -95,6 +101,7 @@ def test_bad_counts_are_refused(monkeypatch):
         _config.configure_process()
 
 
+@pytest.mark.slow
 def test_import_configures_the_process_and_loads_no_command_line():
     """``import phadapt`` sets float64 and leaves `phadapt.cli` unloaded until it is used
     (``phadapt.cli`` then imports on first access)."""

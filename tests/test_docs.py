@@ -138,6 +138,7 @@ def _python_blocks(page: pathlib.Path) -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", page.read_text(), flags=re.M | re.S)
 
 
+@pytest.mark.slow
 def test_getting_started_code_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the figure block writes errors.png
     monkeypatch.setenv("MPLBACKEND", "agg")
@@ -340,14 +341,8 @@ def test_every_page_with_python_code_is_run():
     assert pages == {"index.md", *PAGES}
 
 
-# On 2 cores: tuning.md ~50 s (the gradient's compile), systems.md ~23 s (two Panda
-# builds); the others 7-23 s.
-SLOW_PAGES = {"systems.md", "tuning.md"}
-
-
-@pytest.mark.parametrize(
-    "page", [pytest.param(p, marks=[pytest.mark.slow] * (p in SLOW_PAGES)) for p in PAGES]
-)
+@pytest.mark.slow  # each page's code runs whole, compiles included
+@pytest.mark.parametrize("page", PAGES)
 def test_page_code_runs_and_says_what_it_does(page, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # res.save("mc")
     monkeypatch.setenv("MPLBACKEND", "agg")
@@ -493,6 +488,7 @@ def test_version_is_defined_once():
     )
 
 
+@pytest.mark.slow
 def test_float64_can_be_turned_off_and_simulate_warns():
     script = textwrap.dedent(
         """
@@ -518,6 +514,7 @@ def test_float64_can_be_turned_off_and_simulate_warns():
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_float64_is_on_by_default():
     out = subprocess.run(
         [sys.executable, "-c", "import jax, phadapt; print(jax.config.jax_enable_x64)"],

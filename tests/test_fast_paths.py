@@ -114,6 +114,7 @@ def test_stages_are_unrolled_only_in_a_vmapped_solve_compiled_to_run_long(paper,
     assert solver_of(rolled, x0s) is diffrax.Tsit5
 
 
+@pytest.mark.slow
 def test_a_monte_carlo_unrolls_the_stages_only_when_it_runs_long(
     paper, solvers_seen, monkeypatch
 ):

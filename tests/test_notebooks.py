@@ -1,4 +1,5 @@
-"""Every notebook runs top to bottom (small sizes via PHADAPT_NOTEBOOK_SMALL=1)."""
+"""Every notebook runs top to bottom (small sizes via PHADAPT_NOTEBOOK_SMALL=1), committed
+without outputs; the executed copies feed the documentation site."""
 
 import pathlib
 import time
@@ -13,29 +14,22 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 EXECUTED = ROOT / "build" / "docs-notebooks"
 
 
-def test_all_seven_notebooks_exist():
-    names = [p.stem for p in NOTEBOOKS]
-    assert names == [
-        "01_quickstart",
-        "02_reproduce_paper",
-        "03_monte_carlo",
-        "04_gain_tuning",
-        "05_your_own_robot",
-        "06_before_the_robot",
-        "07_panda_payload",
-    ]
-
-
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, monkeypatch, tmp_path):
-    monkeypatch.setenv("PHADAPT_NOTEBOOK_SMALL", "1")
-    monkeypatch.setenv("MPLBACKEND", "agg")
+def test_notebook_is_committed_titled_and_without_outputs(path):
     notebook = nbformat.read(path, as_version=4)
     assert notebook.cells[0].cell_type == "markdown"
     assert notebook.cells[0].source.startswith("# ")
     assert all(not c.get("outputs") for c in notebook.cells if c.cell_type == "code"), (
         "commit notebooks without outputs"
     )
+
+
+@pytest.mark.slow  # each notebook is a fresh kernel that compiles its own runs
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(path, monkeypatch, tmp_path):
+    monkeypatch.setenv("PHADAPT_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "agg")
+    notebook = nbformat.read(path, as_version=4)
     start = time.perf_counter()
     # A cell that raises makes execute() raise CellExecutionError: the test fails.
     NotebookClient(

@@ -52,6 +52,7 @@ def _own(case, options, x0s=None, **kwargs):
     return run(x0s, thetas, options)
 
 
+@pytest.mark.slow
 def test_takes_the_steps_of_the_vmapped_solve(case):
     """The same accepted steps per member (not a shared count) and the same states, to
     rounding, as ``jax.vmap(solve)`` at the Monte Carlo defaults and at a tight tolerance."""
@@ -82,6 +83,7 @@ def test_a_member_short_of_max_steps_fails_alone(case):
     np.testing.assert_allclose(np.asarray(sol.q)[ok], np.asarray(ref.q)[ok], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_a_member_with_a_non_finite_rate_stops_and_is_flagged_alone(case):
     """Member 1 starts NaN: it is flagged NON_FINITE after no accepted step (it does not
     reject steps up to `max_steps`), and the others are solved as on their own."""
@@ -135,6 +137,7 @@ def _needs_vmap(system):
     )
 
 
+@pytest.mark.slow
 def test_a_monte_carlo_takes_own_steps_where_the_lanes_apply(paper, monkeypatch):
     """The default Monte Carlo solves on lanes with each member's own steps (no
     ``diffeqsolve``); a right-hand side that needs vmap falls back to the vmapped solve
@@ -163,6 +166,7 @@ def test_a_monte_carlo_takes_own_steps_where_the_lanes_apply(paper, monkeypatch)
         )
 
 
+@pytest.mark.slow
 def test_members_in_groups_take_the_same_steps(case):
     """Five members in loops of two (three groups, the last padded): the same steps and
     numbers as the vmapped solve, each member in its own place."""

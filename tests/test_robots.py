@@ -1,4 +1,4 @@
-"""Robots from URDF (issue 12) against Pinocchio: mass matrix, gravity, Coriolis, inverse
+"""Robots from URDF against Pinocchio: mass matrix, gravity, Coriolis, inverse
 dynamics, inertial-parameter order, with and without a payload; phadapt's own chains
 against Pinocchio models built by hand; bad input."""
 
@@ -121,7 +121,12 @@ def _batched_dynamics(system):
     return check_jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
 
 
-@pytest.fixture(scope="module", params=sorted(ROBOTS))
+# The catalog's arms have 6 and 7 joints: slow to build and compile. The 2-3 joint chains
+# against Pinocchio below (and the double pendulum's URDF) stay in the fast tier.
+@pytest.fixture(
+    scope="module",
+    params=[pytest.param(name, marks=pytest.mark.slow) for name in sorted(ROBOTS)],
+)
 def robot(request):
     spec = ROBOTS[request.param]
     model = load_robot(
@@ -287,6 +292,7 @@ def test_builtin_chains_match_pinocchio(system, gravity):
 # -- assumption A.4 ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_affine_check_on_panda_payload():
     spec = ROBOTS["panda"]
     system = load_robot(
@@ -322,6 +328,7 @@ def test_affine_check_catches_nonlinearity():
 # -- friction ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_friction_is_dissipative_smoothed_coulomb():
     spec = ROBOTS["ur5"]
     system = load_robot(
@@ -407,6 +414,7 @@ def test_mass_action_against_pinocchio(robot):
         assert np.abs(grad - generic).max() < TOL * np.abs(generic).max()
 
 
+@pytest.mark.slow
 def test_prismatic_joint_mass_action():
     """A Panda finger left moving (a prismatic 8th joint): M, the mass action and its
     tangent, rho against Pinocchio and autodiff."""
@@ -445,6 +453,7 @@ def test_prismatic_joint_mass_action():
         np.testing.assert_allclose(rate, generic, atol=TOL * np.abs(generic).max())
 
 
+@pytest.mark.slow
 def test_recursive_closed_loop_equals_generic():
     """The closed-loop right-hand side with the mass action, the written-out kinetic
     gradients and parameter covector (``recursive=True``) equals the generic one that
@@ -658,6 +667,7 @@ def test_written_out_derivatives_must_be_right():
         build(inertial_torque=lambda q, a, u, w, p: inertial_torque(q, a, u, 1.1 * w, p))
 
 
+@pytest.mark.slow
 def test_written_out_lyapunov_rate_on_a_robot():
     """On a chain with a mass action, the PH law's written-out H (36) and its rate equal
     a JVP of `lyapunov` along the field (which differentiates ``M(q)^{-1}``)."""
@@ -687,6 +697,7 @@ def test_written_out_lyapunov_rate_on_a_robot():
         assert abs(float(rate - rate_ref)) <= 1e-12 * abs(float(rate_ref))
 
 
+@pytest.mark.slow
 def test_large_right_hand_sides_keep_the_stage_loop():
     """`fast_solver` unrolls the stages of a small right-hand side, keeps diffrax's own
     loop for one of more than `UNROLL_MAX_EQUATIONS` equations (the Panda's adaptive loop)."""
@@ -742,7 +753,13 @@ MORE_ARMS = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(MORE_ARMS))
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(name, marks=[pytest.mark.slow] * (name != "double_pendulum"))
+        for name in sorted(MORE_ARMS)
+    ],
+)
 def test_more_arms_against_pinocchio(name):
     """M, gravity, C q' and the inverse dynamics of each URDF in `MORE_ARMS`, bare and
     with a payload at its tip, against Pinocchio's model of the same file."""

@@ -176,6 +176,7 @@ def test_bad_deployments_are_refused(paper):
         Deployment(sample_rate=-5.0)
 
 
+@pytest.mark.slow
 def test_tune_through_the_sampled_loop(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)
@@ -203,6 +204,7 @@ def test_tune_through_the_sampled_loop(paper):
     assert any(np.any(g != 0) for g in leaves)
 
 
+@pytest.mark.slow
 def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
     """Zero sensor noise skips the draws (statically, or by a branch on a traced
     `q_noise`): the same loop as with the draws read as ``0 * w``; a traced nonzero
@@ -227,6 +229,7 @@ def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
     assert np.max(np.abs(noisy - static)) > 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sample_rate", [1000.0, 40.0])
 def test_the_loop_on_lanes_equals_the_plain_loop_member_by_member(paper, sample_rate):
     """`solve_sampled` on batch-last lanes under vmap (what `monte_carlo` runs: the RK4

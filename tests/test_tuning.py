@@ -28,6 +28,7 @@ def paper_case():
     return system, controller
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences(paper_case):
     """jax.grad through diffrax against central differences, paper case, T = 20 s."""
     system, controller = paper_case
@@ -66,6 +67,7 @@ def test_positive_gains_round_trip_and_stay_positive(parameterization):
         assert np.all(np.linalg.eigvalsh(np.asarray(g)) > 0)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     system, controller = paper_case
     kwargs = dict(
@@ -120,6 +122,7 @@ def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
         assert np.all(np.isfinite(values)) and np.all(np.asarray(values) > 0)
 
 
+@pytest.mark.slow
 def test_tune_cli_writes_report(tmp_path):
     out = tmp_path / "tune"
     args = [
@@ -219,6 +222,7 @@ def test_members_are_the_samplers_draws(paper_case):
     assert not np.allclose(members.theta[0], members.theta[1])
 
 
+@pytest.mark.slow
 def test_member_cost_equals_a_member_simulated_by_hand(paper_case):
     """Each part of J_i against the member re-simulated with `simulate` and the formula
     of `TuningCost` written out with numpy on the same grid."""
@@ -354,6 +358,7 @@ def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
     phadapt.Gains.diagonal(**result.final_gains)  # what Gains loads
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("search", ["nelder_mead_tune", "cma_es_tune"])
 def test_gradient_free_baselines_keep_their_budgets(paper_case, search):
     """Keyword-based as `tune`, on its members: the same key draws the same batches; the
@@ -508,6 +513,7 @@ def test_tune_cli_on_a_robot_draws_payloads_and_respects_limits(tmp_path):
     assert 0 < parts["peak_torque_ratio"] < 1 and parts["penalty"] == 0.0
 
 
+@pytest.mark.slow
 def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, monkeypatch):
     """The second evaluation fails: the run goes back to the first step's gains and takes
     that update again at half the length (Adam's first update is lr * sign(grad))."""
