@@ -1,4 +1,4 @@
-"""Identifiability from the regressor (issue 12): rank, null space, base parameters."""
+"""Identifiability from the regressor: rank, null space, base parameters."""
 
 import jax
 import jax.numpy as jnp

@@ -461,6 +461,18 @@ def test_monte_carlo_names_the_bad_argument(paper_loop, kwargs, message):
         phadapt.monte_carlo(system, law, args.pop("n"), **args)
 
 
+def test_monte_carlo_refuses_a_bad_spread_count_controller_or_times(paper_loop):
+    system, adaptive = paper_loop
+    with pytest.raises(ValueError, match="param_spread"):
+        phadapt.UniformSampler(param_spread=1.5)
+    with pytest.raises(ValueError, match="`n`"):
+        phadapt.monte_carlo(system, adaptive, 0)
+    with pytest.raises(ValueError, match="controller"):
+        phadapt.monte_carlo(system, "adaptive", 4)
+    with pytest.raises(ValueError, match="`ts`"):
+        phadapt.monte_carlo(system, adaptive, 4, ts=[1.0, 2.0])
+
+
 def test_samplers_refuse_what_they_would_draw_wrongly(paper_loop):
     system, law = paper_loop
     for build, message in (

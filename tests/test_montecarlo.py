@@ -328,18 +328,6 @@ def test_sec5_sweep_inputs_and_members(paper_loop):
     assert finding["ise_median"][1] == pytest.approx(sweep.stats["ise"][1, 1])
 
 
-def test_bad_input_is_refused(paper_loop):
-    system, adaptive = paper_loop
-    with pytest.raises(ValueError, match="param_spread"):
-        phadapt.UniformSampler(param_spread=1.5)
-    with pytest.raises(ValueError, match="`n`"):
-        phadapt.monte_carlo(system, adaptive, 0)
-    with pytest.raises(ValueError, match="controller"):
-        phadapt.monte_carlo(system, "adaptive", 4)
-    with pytest.raises(ValueError, match="`ts`"):
-        phadapt.monte_carlo(system, adaptive, 4, ts=[1.0, 2.0])
-
-
 def test_cli_passes_batching_through(tmp_path, monkeypatch):
     """`phadapt montecarlo --batching shared-step` reaches `monte_carlo`; bad values are
     refused by the parser."""

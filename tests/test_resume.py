@@ -37,7 +37,7 @@ def test_checkpoint_kill_and_corruption(paper_loop, tmp_path, monkeypatch):
     resumed = tune(system, controller, steps=3, checkpoint_dir=split, resume=True, **TUNE)
     assert resumed.loss_history == full.loss_history
     leaves_equal(resumed.params, full.params)
-    # Defect 6: fewer steps than the checkpoint is refused; more continues the run.
+    # Fewer steps than the checkpoint is refused; more continues the run.
     with pytest.raises(ValueError, match="at step 3 and this run asks for steps=2"):
         tune(system, controller, steps=2, checkpoint_dir=split, resume=True, **TUNE)
     # A corrupt or truncated checkpoint names the file.
@@ -89,7 +89,7 @@ def test_monte_carlo_resumes_bitwise(paper_loop, tmp_path, monkeypatch):
     last.write_bytes(b"PK broken")
     with pytest.raises(ValueError, match=last.name):
         phadapt.monte_carlo(system, controller, 5, chunk=2, checkpoint_dir=chunks, **MC)
-    # Defect 9: another chunk size agrees to rounding (the documented guarantee).
+    # Another chunk size agrees to rounding (the documented guarantee).
     other = phadapt.monte_carlo(system, controller, 5, chunk=5, **MC)
     np.testing.assert_array_equal(other.status, whole.status)
     for name in ("qbar_final", "estimates_final", "ise", "settling_time"):
