@@ -160,6 +160,7 @@ def test_excitation_matches_a_loop(paper):
         excitation(system, trajectory, gains, ts, q, y, window=4.01)
 
 
+@pytest.mark.slow
 def test_excitation_explains_parameter_convergence(paper):
     """The paper's sinusoid is persistently exciting and the estimates converge; on a
     constant reference Delta vanishes on the desired motion and they do not."""

@@ -256,9 +256,9 @@ def _gravity_columns_2r(q):
     return G * np.array([[c1, c1 + c12], [0.0, c12]])
 
 
-def test_vertical_2r_regressor_is_planar_plus_gravity():
+def test_vertical_2r_regressor_is_planar_plus_gravity(paper):
+    _, gains, trajectory = paper
     system = phadapt.vertical_2r()
-    trajectory, gains = phadapt.paper_trajectory(), phadapt.paper_gains()
     for _ in range(5):
         q, y, t = _point(2)
         delta = _regressor(system, trajectory, gains, t, jnp.asarray(q), jnp.asarray(y))
@@ -298,8 +298,9 @@ def test_chain_mass_matrix_matches_hand_jacobians(k):
         np.testing.assert_allclose(mass, ref, rtol=1e-12, atol=1e-12)
 
 
-def test_chain_with_two_links_is_the_paper_arm():
-    chain, arm = phadapt.planar_chain(2), phadapt.planar_2r()
+def test_chain_with_two_links_is_the_paper_arm(paper):
+    arm, gains, trajectory = paper
+    chain = phadapt.planar_chain(2)
     assert chain.parameter_names == arm.parameter_names
     np.testing.assert_array_equal(chain.nominal, arm.nominal)
     np.testing.assert_array_equal(chain.real, arm.real)
@@ -318,7 +319,6 @@ def test_chain_with_two_links_is_the_paper_arm():
                 chain.damping_matrix(q_, y_, th), arm.damping_matrix(q_, y_, th), rtol=0
             )
         # Hence the same regressor (31) and the same closed loop.
-        trajectory, gains = phadapt.paper_trajectory(), phadapt.paper_gains()
         np.testing.assert_allclose(
             _regressor(chain, trajectory, gains, t, q_, y_),
             _regressor(arm, trajectory, gains, t, q_, y_),
@@ -402,10 +402,10 @@ def test_chain_rejects_bad_k():
 # -- energy balance (38) with gravity --------------------------------------------------
 
 
-def test_vertical_arm_energy_balance_eq38():
+def test_vertical_arm_energy_balance_eq38(paper):
+    _, gains, trajectory = paper
     system = phadapt.vertical_2r()
-    gains = phadapt.paper_gains()
-    controller = phadapt.AdaptivePH(system, phadapt.paper_trajectory(), gains)
+    controller = phadapt.AdaptivePH(system, trajectory, gains)
     sol = phadapt.simulate(system, controller, q0=[0.4, -0.3], p0=[0.2, 0.1], t1=20.0)
     scale = float(np.max(sol.dissipation))
     assert scale > 1.0

@@ -199,6 +199,7 @@ def test_montecarlo_all_failed_exits_non_zero(tmp_path, capsys):
     assert (out / "envelope.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
     import phadapt._tuning._run as tuning
 

@@ -51,6 +51,7 @@ def test_zoh_step_of_a_linear_system_matches_the_matrix_exponential():
     np.testing.assert_allclose(sol.q[:, 0], qs, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("law", [phadapt.AdaptivePH])
 def test_converges_to_the_continuous_loop_at_first_order(paper, law):
     system, gains, trajectory = paper

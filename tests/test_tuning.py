@@ -104,6 +104,7 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
         tune(system, controller, steps=1, seed=5)
 
 
+@pytest.mark.slow
 def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
     system, controller = paper_case
     result = tune(
