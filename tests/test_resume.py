@@ -4,17 +4,12 @@ and the Monte Carlo chunks, killed, stopped between chunks or damaged."""
 import jax
 import numpy as np
 import pytest
-from helpers import Killed, kill_at
+from helpers import TUNE, Killed, kill_at
 
 import phadapt
 from phadapt._batch._checkpoint import ChunkStore
-from phadapt._tuning import TuningCost, tune
+from phadapt._tuning import tune
 from phadapt._tuning._checkpoint import checkpoint_path
-
-TINY = TuningCost(horizon=1.0)
-
-
-TUNE = dict(train_batch=2, heldout_batch=2, cost=TINY, progress=False, checkpoint_every=1)
 
 
 def leaves_equal(a, b):

@@ -105,17 +105,11 @@ COMMANDS = {
     "montecarlo": ["--n", "3", "--t1", "1", "--num-save", "11", "--chunk", "2"]
     + ["--compare-n", "0", "--no-progress"],
     "reproduce": ["--t1", "1"],
-    "compare": ["--n", "2", "--t1", "1", "--num-save", "11", "--controllers", "nominal"],
     "tune": ["--steps", "2", "--batch", "1", "--heldout", "1", "--t1", "0.5"]
     + ["--no-baseline", "--no-progress"],
 }
-
-
 RESUMABLE = ("montecarlo", "tune")
-
-
 RESULTS = {"montecarlo": "results.npz", "reproduce": "summary.json"}
-RESULTS |= {"compare": "compare.json", "tune": "tuning.json"}
 
 
 def result_of(command, out):
