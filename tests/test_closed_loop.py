@@ -1,4 +1,5 @@
-"""The closed loop against scipy, the energy balance (38), and the exact-model case."""
+"""The closed loop against scipy, the energy balance (38), the exact-model case, and a
+failed solve named by its cause."""
 
 import equinox as eqx
 import jax

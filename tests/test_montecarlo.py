@@ -1,5 +1,6 @@
 """Monte Carlo: batch = loop of single simulations, chunk/device invariance, the L2 bound
-(45) member by member, failures flagged and excluded, the CLI and the Sec. V sweep."""
+(45) member by member, failures flagged, excluded and drawn as such, the CLI (its comparison
+run alongside) and the Sec. V sweep."""
 
 import json
 import os
