@@ -122,6 +122,7 @@ def test_fixed_step_rk4_and_per_member_status(case):
     np.testing.assert_array_equal(short.status, phadapt.Status.MAX_STEPS_REACHED)
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences(case):
     system, controller, _, _, thetas, x0s = case
     pid = _pid(1e-10, 1e-12)
@@ -144,6 +145,7 @@ def test_gradient_matches_central_differences(case):
     assert abs(float(grad)) > 1e-6
 
 
+@pytest.mark.slow
 def test_monte_carlo_shared_step_agrees_with_per_member(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)

@@ -220,6 +220,7 @@ class _ThreeTimesTheEnergy(phadapt.AbstractNominalLaw):
         return 3.0 * super().lyapunov(system, t, q, p, zhat)
 
 
+@pytest.mark.slow
 def test_written_out_lyapunov_rate_equals_its_jvp():
     """The PH laws' H (36) and its rate along the field, written out
     (`ph_lyapunov_and_rate`: ``1/2 ybar^T M ybar``, no ``M^{-1}``), equal a JVP of
@@ -259,6 +260,7 @@ def test_written_out_lyapunov_rate_equals_its_jvp():
             assert abs(float(obs.lyapunov_rate - rate)) <= 1e-12 * abs(float(rate))
 
 
+@pytest.mark.slow
 def test_simulate_each_solves_the_laws_in_one_compiled_program(paper):
     """`simulate_each` (what `phadapt reproduce` runs) gives each law's `simulate` to
     rounding, from one XLA compile holding both solves."""

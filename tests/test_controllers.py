@@ -67,6 +67,7 @@ def test_slotine_li_control_matches_hand_formula(paper):
         np.testing.assert_allclose(zdot, -np.asarray(gains.ka) @ np.asarray(big_y).T @ s)
 
 
+@pytest.mark.slow
 def test_slotine_li_converges_with_exact_parameters(exact):
     """Exact model, an initial error: qbar -> 0, V never increases, and dV/dt equals
     -(s^T D s + ybar^T Kd ybar + qbar^T Kp Kd^-1 Kp qbar) at every saved state.
@@ -115,6 +116,7 @@ def test_slotine_li_exact_parameters_on_trajectory_stay_put(exact):
     assert np.max(np.abs(sol.zhat)) < 1e-9
 
 
+@pytest.mark.slow
 def test_slotine_li_adapts_on_the_paper_case(paper):
     system, gains, trajectory = paper
     sol = phadapt.simulate(system, phadapt.SlotineLi(system, trajectory, gains), t1=40.0)
@@ -175,6 +177,7 @@ def test_pd_plus_exact_model_satisfies_energy_balance(exact):
     assert np.max(np.abs(sol.qbar[-1])) < 1e-4
 
 
+@pytest.mark.slow
 def test_new_controllers_vmap_like_a_loop(paper):
     """phadapt.solve under jax.vmap over initial states equals single solves (computed
     torque goes through vmap in tests/test_compare.py)."""

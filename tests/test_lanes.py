@@ -295,6 +295,7 @@ def test_observation_on_lanes_equals_vmap():
         )
 
 
+@pytest.mark.slow
 def test_solve_on_lanes_under_vmap_equals_solve():
     """`solve_on_lanes` (lanes under vmap, via custom_vmap) against the plain `solve`."""
     system, controller = _closed_loop_cases()["2r-adaptive"]

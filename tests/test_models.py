@@ -91,8 +91,13 @@ MODELS = {
     "chain_5": lambda: phadapt.planar_chain(5),
     "pendulum": phadapt.pendulum,
 }
-# chain_5 only in the (cheap) mass-matrix test: compiling its regressors is slow.
-FD_MODELS = [name for name in MODELS if name != "chain_5"]
+# chain_5 only in the (cheap) mass-matrix test: compiling its regressors is slow; chain_3's
+# are in the slow tier, the other models' in the fast one.
+FD_MODELS = [
+    pytest.param(name, marks=[pytest.mark.slow] * (name == "chain_3"))
+    for name in MODELS
+    if name != "chain_5"
+]
 
 
 # -- finite-difference references (numpy, no autodiff) ---------------------------------
@@ -298,6 +303,7 @@ def test_chain_mass_matrix_matches_hand_jacobians(k):
         np.testing.assert_allclose(mass, ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_chain_with_two_links_is_the_paper_arm(paper):
     arm, gains, trajectory = paper
     chain = phadapt.planar_chain(2)
@@ -417,7 +423,7 @@ def test_vertical_arm_energy_balance_eq38(paper):
     assert float(sol.lyapunov[-1]) < 0.5 * float(sol.lyapunov[0])
 
 
-@pytest.mark.parametrize("k", [5, 8])
+@pytest.mark.parametrize("k", [5, pytest.param(8, marks=pytest.mark.slow)])
 def test_large_spd_solve_without_lapack(k):
     """`solve_spd` beyond the unrolled size (`_cholesky_solve`, loops instead of
     LAPACK) against numpy, in value, under vmap and in a symmetric direction's gradient."""

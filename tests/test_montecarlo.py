@@ -351,6 +351,7 @@ def test_cli_passes_batching_through(tmp_path, monkeypatch):
         main(["montecarlo", "--out", str(tmp_path), "--batching", "lanes"])
 
 
+@pytest.mark.slow
 def test_strategy_objects_give_the_numbers_of_the_names(batch, adaptive):
     """Each batching object gives the numbers of the name that means it: ``None`` and
     ``"per-member"`` are `automatic_batching`'s `OwnSteps` (bitwise), ``"shared-step"``

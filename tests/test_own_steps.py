@@ -69,6 +69,7 @@ def test_takes_the_steps_of_the_vmapped_solve(case):
     assert int(_own(case, tight).num_steps.min()) > int(_own(case, BATCH).num_steps.max())
 
 
+@pytest.mark.slow
 def test_a_member_short_of_max_steps_fails_alone(case):
     """With a step budget (accepted and rejected steps) that some members need more of,
     exactly those fail with MAX_STEPS_REACHED, as in the vmapped solve."""
