@@ -145,7 +145,6 @@ def test_gradient_matches_central_differences(case):
     assert abs(float(grad)) > 1e-6
 
 
-@pytest.mark.slow
 def test_monte_carlo_shared_step_agrees_with_per_member(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)

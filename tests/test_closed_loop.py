@@ -220,7 +220,6 @@ class _ThreeTimesTheEnergy(phadapt.AbstractNominalLaw):
         return 3.0 * super().lyapunov(system, t, q, p, zhat)
 
 
-@pytest.mark.slow
 def test_written_out_lyapunov_rate_equals_its_jvp():
     """The PH laws' H (36) and its rate along the field, written out
     (`ph_lyapunov_and_rate`: ``1/2 ybar^T M ybar``, no ``M^{-1}``), equal a JVP of

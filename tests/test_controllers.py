@@ -67,7 +67,6 @@ def test_slotine_li_control_matches_hand_formula(paper):
         np.testing.assert_allclose(zdot, -np.asarray(gains.ka) @ np.asarray(big_y).T @ s)
 
 
-@pytest.mark.slow
 def test_slotine_li_converges_with_exact_parameters(exact):
     """Exact model, an initial error: qbar -> 0, V never increases, and dV/dt equals
     -(s^T D s + ybar^T Kd ybar + qbar^T Kp Kd^-1 Kp qbar) at every saved state.

@@ -303,7 +303,6 @@ def test_chain_mass_matrix_matches_hand_jacobians(k):
         np.testing.assert_allclose(mass, ref, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.slow
 def test_chain_with_two_links_is_the_paper_arm(paper):
     arm, gains, trajectory = paper
     chain = phadapt.planar_chain(2)
