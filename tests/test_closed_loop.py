@@ -1,4 +1,5 @@
-"""The closed loop against scipy, the energy balance (38), and the exact-model case."""
+"""The closed loop against scipy, the energy balance (38), the exact-model case, and a
+failed solve named by its cause."""
 
 import equinox as eqx
 import jax
@@ -258,6 +259,7 @@ def test_written_out_lyapunov_rate_equals_its_jvp():
             assert abs(float(obs.lyapunov_rate - rate)) <= 1e-12 * abs(float(rate))
 
 
+@pytest.mark.slow
 def test_simulate_each_solves_the_laws_in_one_compiled_program(paper):
     """`simulate_each` (what `phadapt reproduce` runs) gives each law's `simulate` to
     rounding, from one XLA compile holding both solves."""
@@ -290,3 +292,11 @@ def test_simulate_each_solves_the_laws_in_one_compiled_program(paper):
             )
     with pytest.raises(ValueError, match="at least one controller"):
         simulate_each(system, (), **kwargs)
+
+
+def test_overflow_is_non_finite_not_max_steps(paper_loop):
+    system, controller = paper_loop
+    with pytest.raises(RuntimeError, match="NON_FINITE after 0 steps.*will not help"):
+        phadapt.simulate(system, controller, q0=[1e300, 0.0], t1=1.0, num_save=5)
+    sol = phadapt.simulate(system, controller, q0=[1e300, 0.0], t1=1.0, num_save=5, throw=False)
+    assert sol.status == phadapt.Status.NON_FINITE

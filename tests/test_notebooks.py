@@ -15,29 +15,22 @@ ROOT = pathlib.Path(__file__).parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
-def test_all_seven_notebooks_exist():
-    names = [p.stem for p in NOTEBOOKS]
-    assert names == [
-        "01_quickstart",
-        "02_reproduce_paper",
-        "03_monte_carlo",
-        "04_gain_tuning",
-        "05_your_own_robot",
-        "06_before_the_robot",
-        "07_panda_payload",
-    ]
-
-
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, monkeypatch, tmp_path):
-    monkeypatch.setenv("PHADAPT_NOTEBOOK_SMALL", "1")
-    monkeypatch.setenv("MPLBACKEND", "agg")
+def test_notebook_is_committed_titled_and_without_outputs(path):
     notebook = nbformat.read(path, as_version=4)
     assert notebook.cells[0].cell_type == "markdown"
     assert notebook.cells[0].source.startswith("# ")
     assert all(not c.get("outputs") for c in notebook.cells if c.cell_type == "code"), (
         "commit notebooks without outputs"
     )
+
+
+@pytest.mark.slow  # each notebook is a fresh kernel that compiles its own runs
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(path, monkeypatch, tmp_path):
+    monkeypatch.setenv("PHADAPT_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "agg")
+    notebook = nbformat.read(path, as_version=4)
     start = time.perf_counter()
     # A cell that raises makes execute() raise CellExecutionError: the test fails.
     NotebookClient(

@@ -51,6 +51,7 @@ def test_zoh_step_of_a_linear_system_matches_the_matrix_exponential():
     np.testing.assert_allclose(sol.q[:, 0], qs, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("law", [phadapt.AdaptivePH])
 def test_converges_to_the_continuous_loop_at_first_order(paper, law):
     system, gains, trajectory = paper
@@ -176,6 +177,7 @@ def test_bad_deployments_are_refused(paper):
         Deployment(sample_rate=-5.0)
 
 
+@pytest.mark.slow
 def test_tune_through_the_sampled_loop(paper):
     system, gains, trajectory = paper
     controller = phadapt.AdaptivePH(system, trajectory, gains)
@@ -203,6 +205,7 @@ def test_tune_through_the_sampled_loop(paper):
     assert any(np.any(g != 0) for g in leaves)
 
 
+@pytest.mark.slow
 def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
     """Zero sensor noise skips the draws (statically, or by a branch on a traced
     `q_noise`): the same loop as with the draws read as ``0 * w``; a traced nonzero
@@ -227,6 +230,7 @@ def test_noise_free_samples_skip_the_draws_without_changing_the_loop(paper):
     assert np.max(np.abs(noisy - static)) > 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sample_rate", [1000.0, 40.0])
 def test_the_loop_on_lanes_equals_the_plain_loop_member_by_member(paper, sample_rate):
     """`solve_sampled` on batch-last lanes under vmap (what `monte_carlo` runs: the RK4
