@@ -162,8 +162,7 @@ def test_importing_phadapt_does_not_import_matplotlib():
 
 
 #: Modules allowed over `MAX_MODULE_LINES` for now, each with why; split them and empty it.
-LONG_MODULES = {
-}
+LONG_MODULES = {}
 MAX_MODULE_LINES = 500
 
 
