@@ -18,7 +18,7 @@ import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._checks import is_concrete
+from .._checks import is_concrete, is_integer
 
 
 class JobDefaults(eqx.Module):
@@ -163,8 +163,9 @@ def solver_options(
     if not isinstance(solver, diffrax.AbstractSolver):
         raise ValueError(f"`solver` must be a diffrax solver, got {type(solver).__name__}.")
     max_steps = defaults.max_steps if max_steps is None else max_steps
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+    if not is_integer(max_steps) or max_steps < 1:
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}.")
+    max_steps = int(max_steps)  # a NumPy integer too; a static field stays a Python int
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if not isinstance(adjoint, diffrax.AbstractAdjoint):
         raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
