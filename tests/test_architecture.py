@@ -195,19 +195,31 @@ def _source_nodes():
         yield path, ast.walk(ast.parse(path.read_text()))
 
 
+def _uses_thread_local(nodes) -> bool:
+    """Whether the AST nodes use ``threading.local`` (as an attribute or imported)."""
+    for node in nodes:
+        if isinstance(node, ast.Attribute) and node.attr == "local":
+            if isinstance(node.value, ast.Name) and node.value.id == "threading":
+                return True
+        if isinstance(node, ast.ImportFrom) and node.module == "threading":
+            if any(alias.name == "local" for alias in node.names):
+                return True
+    return False
+
+
 def test_no_thread_local_state():
     """No ``threading.local`` anywhere in phadapt: what a thread set must never change
     what another call traces (execution choices are arguments, e.g. `OwnSteps`)."""
-    found = []
-    for path, nodes in _source_nodes():
-        for node in nodes:
-            if isinstance(node, ast.Attribute) and node.attr == "local":
-                if isinstance(node.value, ast.Name) and node.value.id == "threading":
-                    found.append(str(path.relative_to(ROOT)))
-            if isinstance(node, ast.ImportFrom) and node.module == "threading":
-                if any(alias.name == "local" for alias in node.names):
-                    found.append(str(path.relative_to(ROOT)))
-    assert not found, f"threading.local in {sorted(set(found))}"
+    found = [
+        str(path.relative_to(ROOT))
+        for path, nodes in _source_nodes()
+        if _uses_thread_local(nodes)
+    ]
+    assert not found, f"threading.local in {sorted(found)}"
+    # The check can fail: both spellings are found, a lock is not.
+    assert _uses_thread_local(ast.walk(ast.parse("import threading\ns = threading.local()")))
+    assert _uses_thread_local(ast.walk(ast.parse("from threading import local")))
+    assert not _uses_thread_local(ast.walk(ast.parse("import threading\nk = threading.Lock()")))
 
 
 def _private_import(node) -> str | None:
