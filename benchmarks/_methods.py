@@ -188,7 +188,6 @@ def bench_shared(system, controller, x0, theta, ts, kind, sizes, repeats, n_chec
         system,
         controller,
         n,
-        t1=float(ts[-1]),
         ts=ts,
         chunk=n,
         batching=batching,
