@@ -219,6 +219,35 @@ def _phadapt_classes(base):
     return found
 
 
+def _pattern_violations(classes) -> list:
+    """Where `classes` break equinox's abstract/final pattern: a concrete class that is
+    subclassed, or whose fields or ``__init__`` are not all defined in one class of its
+    hierarchy (the class itself, or one abstract base holding them for several laws)."""
+    import dataclasses
+
+    def declares_fields(cls):
+        if not dataclasses.is_dataclass(cls):
+            return False
+        names = {f.name for f in dataclasses.fields(cls)}
+        return bool(names & set(vars(cls).get("__annotations__", {})))
+
+    def writes_init(cls):  # a hand-written __init__, not the dataclass-made one
+        code = getattr(vars(cls).get("__init__"), "__code__", None)
+        return code is not None and code.co_filename != "<string>"
+
+    found = []
+    for cls in classes:
+        if cls.__name__.startswith("Abstract"):
+            continue
+        if any(c in classes for c in cls.__subclasses__()):
+            found.append((cls, "subclassed"))
+        homes = {c for c in cls.__mro__ if declares_fields(c)}
+        inits = {c for c in cls.__mro__ if writes_init(c)}
+        if len(homes) > 1 or not inits <= homes:
+            found.append((cls, "fields or __init__ in several classes"))
+    return found
+
+
 @pytest.mark.parametrize(
     "base",
     [
@@ -228,21 +257,30 @@ def _phadapt_classes(base):
     ],
 )
 def test_abstract_final_pattern(base):
-    """Abstract classes have no fields and no ``__init__``; concrete ones are final (no
-    phadapt class subclasses a concrete one), as in equinox's abstract/final pattern."""
-    import dataclasses
-
+    """Every phadapt class below `base` is abstract or final, with its fields and
+    ``__init__`` in one class (equinox's abstract/final pattern)."""
     classes = _phadapt_classes(base)
     assert len(classes) >= 4
-    for cls in classes:
-        abstract = cls.__name__.startswith("Abstract")
-        if abstract:
-            assert dataclasses.fields(cls) == (), cls
-            init = vars(cls).get("__init__")  # dataclass-made (no source file) or none
-            assert init is None or init.__code__.co_filename == "<string>", cls
-        else:
-            subclasses = [c for c in cls.__subclasses__() if c.__module__.startswith("phadapt")]
-            assert subclasses == [], (cls, subclasses)
+    assert _pattern_violations(classes) == []
+
+
+def test_the_pattern_check_can_fail():
+    """A law adding a field to a base that holds the fields, and a subclassed law, are
+    caught."""
+    from phadapt._controllers._base import AbstractStandardNominalLaw
+
+    class Extra(AbstractStandardNominalLaw):
+        extra: float = 1.0
+
+        def control(self, system, t, q, y, zhat):
+            return y, zhat
+
+    class Tweaked(phadapt.NominalTracking):
+        pass
+
+    found = _pattern_violations([Extra, phadapt.NominalTracking, Tweaked])
+    assert (Extra, "fields or __init__ in several classes") in found
+    assert (phadapt.NominalTracking, "subclassed") in found
 
 
 def test_adaptations_check_that_they_fit(paper):

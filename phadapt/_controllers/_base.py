@@ -2,10 +2,12 @@
 
 `AbstractController` declares the fields every law has (the trajectory, the gains, the
 system's sizes) as abstract variables; its `__check_init__` checks the gain sizes and the
-trajectory's shape. Concrete laws are final: they declare those fields, build them with
-`controller_fields` (and an adaptive law its `adaptation` with `adaptation_field`, which
-also checks assumption A.4), and implement only abstract members (the equinox
-abstract/final pattern):
+trajectory's shape. Concrete laws are final and implement only abstract members; the
+fields and the constructor are declared in one class (the equinox abstract/final
+pattern): the law itself, built with `controller_fields` (and an adaptive law's
+`adaptation` with `adaptation_field`, which also checks assumption A.4), or, for the
+built-in laws that take no other arguments, `AbstractStandardNominalLaw` and
+`AbstractStandardAdaptiveLaw`:
 
 - `AbstractNominalLaw`: no adaptive state, the nominal model (laws (30), computed torque,
   PD+); certificate: the error energy (36) without the estimation term.
@@ -331,6 +333,45 @@ class AbstractAdaptiveLaw(AbstractController):
 
     def estimates(self, system, zhat):
         return system.nominal + zhat
+
+
+class AbstractStandardNominalLaw(AbstractNominalLaw):
+    """A nominal law built as ``Law(system, trajectory, gains)`` with no fields of its
+    own: the common fields and their constructor in one class, for the built-in laws
+    (subclasses implement `control` and are final)."""
+
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+
+    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+
+
+class AbstractStandardAdaptiveLaw(AbstractAdaptiveLaw):
+    """An adaptive law built as ``Law(system, trajectory, gains, adaptation=None)`` with
+    no fields of its own: the common fields, the `adaptation` and their constructor in one
+    class, for the built-in laws (subclasses implement `control`, `lyapunov` and
+    `dissipation` and are final)."""
+
+    trajectory: AbstractTrajectory
+    gains: Gains
+    dof: int = eqx.field(static=True)
+    num_parameters: int = eqx.field(static=True)
+    adaptation: AbstractAdaptation
+
+    def __init__(
+        self,
+        system: MechanicalSystem,
+        trajectory,
+        gains: Gains,
+        adaptation: AbstractAdaptation | None = None,
+    ):
+        fields = controller_fields(system, trajectory, gains)
+        self.trajectory, self.gains, self.dof, self.num_parameters = fields
+        self.adaptation = adaptation_field(system, gains, adaptation)
 
 
 def parameter_jacobian(torque, system, trajectory, gains, t, q, y):

@@ -12,7 +12,12 @@ from typing import Literal
 import equinox as eqx
 
 from .._systems import MechanicalSystem, coriolis
-from ._base import AbstractNominalLaw, controller_fields, ph_lyapunov_and_rate
+from ._base import (
+    AbstractNominalLaw,
+    AbstractStandardNominalLaw,
+    controller_fields,
+    ph_lyapunov_and_rate,
+)
 from ._gains import Gains
 from ._trajectory import AbstractTrajectory
 
@@ -78,7 +83,7 @@ class ComputedTorque(AbstractNominalLaw):
         return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
 
-class PDPlusFeedforward(AbstractNominalLaw):
+class PDPlusFeedforward(AbstractStandardNominalLaw):
     """PD plus model feedforward (Paden-Panja) with the nominal model::
 
         u = M0(q) qd'' + C0(q, q') qd' + D0(q, q') qd' + rho0(q) - Kp qbar - Kd ybar.
@@ -92,15 +97,6 @@ class PDPlusFeedforward(AbstractNominalLaw):
 
     **Raises:** as `AbstractNominalLaw`.
     """
-
-    trajectory: AbstractTrajectory
-    gains: Gains
-    dof: int = eqx.field(static=True)
-    num_parameters: int = eqx.field(static=True)
-
-    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
-        fields = controller_fields(system, trajectory, gains)
-        self.trajectory, self.gains, self.dof, self.num_parameters = fields
 
     def control(self, system, t, q, y, zhat):
         qd, qd1, qd2 = self.trajectory.derivatives(t)

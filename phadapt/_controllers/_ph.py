@@ -1,23 +1,19 @@
 """The paper's laws: the tracking input (30), the regressor (31) and the adaptive law
 (33)-(34)."""
 
-import equinox as eqx
 import jax
 
 from .._custom_types import ParamVector, Regressor, ScalarLike, Vector
 from .._systems import MechanicalSystem, matvec, parameter_covector, quadratic
 from ._base import (
-    AbstractAdaptiveLaw,
-    AbstractNominalLaw,
-    adaptation_field,
-    controller_fields,
+    AbstractStandardAdaptiveLaw,
+    AbstractStandardNominalLaw,
     parameter_jacobian,
     ph_dissipation,
     ph_lyapunov,
     ph_lyapunov_and_rate,
 )
 from ._gains import Gains
-from ._robust import AbstractAdaptation
 from ._trajectory import AbstractTrajectory
 
 
@@ -164,22 +160,13 @@ def regressor(
     return parameter_jacobian(tracking_input, system, trajectory, gains, t, q, y)
 
 
-class NominalTracking(AbstractNominalLaw):
+class NominalTracking(AbstractStandardNominalLaw):
     """The tracking input (30) with the nominal parameters, no adaptation (paper Fig. 2).
 
     **Arguments:** `system`, `trajectory`, `gains` as `AbstractNominalLaw`.
 
     **Raises:** as `AbstractNominalLaw`.
     """
-
-    trajectory: AbstractTrajectory
-    gains: Gains
-    dof: int = eqx.field(static=True)
-    num_parameters: int = eqx.field(static=True)
-
-    def __init__(self, system: MechanicalSystem, trajectory, gains: Gains):
-        fields = controller_fields(system, trajectory, gains)
-        self.trajectory, self.gains, self.dof, self.num_parameters = fields
 
     def control(self, system, t, q, y, zhat):
         u = tracking_input(system, system.nominal, self.trajectory, self.gains, t, q, y)
@@ -189,7 +176,7 @@ class NominalTracking(AbstractNominalLaw):
         return ph_lyapunov_and_rate(self, system, t, q, p, zhat, rates)
 
 
-class AdaptivePH(AbstractAdaptiveLaw):
+class AdaptivePH(AbstractStandardAdaptiveLaw):
     """The adaptive tracking law (33) with the adaptation law (34)::
 
         u = u0(q, y, t) + Delta(q, y, t) zhat,    zhat' = -Ka Delta^T ybar.
@@ -203,23 +190,6 @@ class AdaptivePH(AbstractAdaptiveLaw):
 
     **Raises:** as `AbstractAdaptiveLaw`.
     """
-
-    trajectory: AbstractTrajectory
-    gains: Gains
-    dof: int = eqx.field(static=True)
-    num_parameters: int = eqx.field(static=True)
-    adaptation: AbstractAdaptation
-
-    def __init__(
-        self,
-        system: MechanicalSystem,
-        trajectory,
-        gains: Gains,
-        adaptation: AbstractAdaptation | None = None,
-    ):
-        fields = controller_fields(system, trajectory, gains)
-        self.trajectory, self.gains, self.dof, self.num_parameters = fields
-        self.adaptation = adaptation_field(system, gains, adaptation)
 
     def control(self, system, t, q, y, zhat):
         if system.fast_paths.inertia_covector is not None:

@@ -18,15 +18,13 @@ so that ``K s = Kd ybar + Kp qbar``: at the same state the feedback torque is th
 the PH laws (30) and (33).
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._custom_types import Matrix, Regressor, Scalar, Vector
-from .._systems import MechanicalSystem, inverse_dynamics, parameter_covector, solve_spd
-from ._base import AbstractAdaptiveLaw, adaptation_field, controller_fields, parameter_jacobian
+from .._systems import inverse_dynamics, parameter_covector, solve_spd
+from ._base import AbstractStandardAdaptiveLaw, parameter_jacobian
 from ._gains import Gains
-from ._robust import AbstractAdaptation
 from ._trajectory import AbstractTrajectory
 
 
@@ -73,7 +71,7 @@ def slotine_li_regressor(system, trajectory, gains, t, q, y) -> Regressor:
     return parameter_jacobian(reference_torque, system, trajectory, gains, t, q, y)
 
 
-class SlotineLi(AbstractAdaptiveLaw):
+class SlotineLi(AbstractStandardAdaptiveLaw):
     """The Slotine-Li adaptive controller (not from the paper; for comparison)::
 
         u = Y theta_hat - K s,   zhat' = -Gamma Y^T s,   theta_hat = nominal + zhat,
@@ -103,23 +101,6 @@ class SlotineLi(AbstractAdaptiveLaw):
 
     **Raises:** as `AbstractAdaptiveLaw`.
     """
-
-    trajectory: AbstractTrajectory
-    gains: Gains
-    dof: int = eqx.field(static=True)
-    num_parameters: int = eqx.field(static=True)
-    adaptation: AbstractAdaptation
-
-    def __init__(
-        self,
-        system: MechanicalSystem,
-        trajectory,
-        gains: Gains,
-        adaptation: AbstractAdaptation | None = None,
-    ):
-        fields = controller_fields(system, trajectory, gains)
-        self.trajectory, self.gains, self.dof, self.num_parameters = fields
-        self.adaptation = adaptation_field(system, gains, adaptation)
 
     def control(self, system, t, q, y, zhat):
         if system.fast_paths.inertia_covector is not None:
