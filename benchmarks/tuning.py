@@ -133,16 +133,16 @@ def baseline_rows(setup, steps, seed=0):
     """Adam, Nelder-Mead and CMA-ES at Adam's wall time, on the same members."""
     case, controller, cost, batch, heldout, parameterization, lr, options = setup
     system = case.system
-    common = dict(
+    problem = phadapt.TuningProblem(
+        cost=cost,
         train_batch=batch,
         heldout_batch=heldout,
         key=jax.random.key(seed),
-        cost=cost,
         options=options,
         parameterization=parameterization,
     )
     result = phadapt.tune(
-        system, controller, steps=steps, learning_rate=lr, progress=False, **common
+        system, controller, problem=problem, steps=steps, learning_rate=lr, progress=False
     )
     rows = {
         "case": case.name,
@@ -157,7 +157,11 @@ def baseline_rows(setup, steps, seed=0):
         ("cma_es", phadapt.cma_es_tune),
     ):
         found = search(
-            system, controller, max_evals=10**6, max_seconds=result.wall_time_s, **common
+            system,
+            controller,
+            problem=problem,
+            max_evals=10**6,
+            max_seconds=result.wall_time_s,
         )
         rows[name] = {
             "wall_s": found.evaluations[-1][1],
@@ -252,12 +256,14 @@ def study(quick, ph_result, steps):
             result = phadapt.tune(
                 case.system,
                 controller,
+                problem=phadapt.TuningProblem(
+                    cost=cost,
+                    train_batch=batch,
+                    heldout_batch=heldout,
+                    options=options,
+                    parameterization=parameterization,
+                ),
                 steps=steps,
-                train_batch=batch,
-                heldout_batch=heldout,
-                cost=cost,
-                options=options,
-                parameterization=parameterization,
                 learning_rate=lr,
                 progress=False,
             )

@@ -11,7 +11,7 @@ import pathlib
 
 import numpy as np
 
-from phadapt._tuning import TuningCost
+from phadapt._tuning import TuningCost, TuningProblem
 
 
 def mass_2r(q, m1, m2):
@@ -131,4 +131,5 @@ def kill_at(monkeypatch, k, names=("replace", "rename")):
 
 # A tuning run small enough to kill and resume in a test.
 TINY = TuningCost(horizon=1.0)
-TUNE = dict(train_batch=2, heldout_batch=2, cost=TINY, progress=False, checkpoint_every=1)
+TINY_PROBLEM = TuningProblem(train_batch=2, heldout_batch=2, cost=TINY)
+TUNE = dict(problem=TINY_PROBLEM, progress=False, checkpoint_every=1)

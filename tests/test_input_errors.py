@@ -554,10 +554,20 @@ def test_tuning_cost_refuses_a_meaningless_cost():
 def test_tune_and_its_helpers_name_the_bad_argument(paper_loop):
     system, law = paper_loop
     cost = phadapt.TuningCost(horizon=0.2)
-    run = dict(steps=1, train_batch=1, heldout_batch=1, cost=cost, progress=False)
+    tiny = dict(train_batch=1, heldout_batch=1, cost=cost)
     for changes, message in (
         (dict(cost={"horizon": 0.2}), "`cost` must be a TuningCost, got dict"),
         (dict(key=1.5), r"`key` must be a jax\.random\.key, got 1\.5"),
+        (dict(train_batch=0), "`train_batch` must be an integer >= 1, got 0"),
+        (dict(parameterization="exp"), "`parameterization` must be one of"),
+        (dict(options={"rtol": 1e-6}), "`options` must be a SolverOptions, got dict"),
+        (dict(deployment="100 Hz"), "`deployment` must be a phadapt.Deployment or None"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            phadapt.TuningProblem(**{**tiny, **changes})
+    run = dict(steps=1, problem=phadapt.TuningProblem(**tiny), progress=False)
+    for changes, message in (
+        (dict(problem=cost), "`problem` must be a phadapt.TuningProblem, got TuningCost"),
         (dict(optimizer="adam"), "`optimizer` must be an optax GradientTransformation"),
         (dict(callback=1), r"`callback` must be callable\(step, J\), got int"),
         (dict(learning_rate="a"), "`learning_rate` must be a number, got 'a'"),
@@ -572,13 +582,11 @@ def test_tune_and_its_helpers_name_the_bad_argument(paper_loop):
     states = r"`x0s` must be a batch of flat initial states, shape \(n, 11\) with n >= 1"
     with pytest.raises(ValueError, match=states + r".*got \(0, 11\)"):
         phadapt.batch_cost(params, system, law, x0s[:0], cost)  # was a ZeroDivisionError
-    search = dict(train_batch=1, heldout_batch=1, cost=cost)
+    search = dict(problem=phadapt.TuningProblem(**tiny))
     for changes, message in (
         (dict(max_evals=0), "`max_evals` must be a positive integer, got 0"),
         (dict(max_seconds=-1.0), "`max_seconds` must be a positive number, got -1.0"),
-        (dict(train_batch=0), "`train_batch` must be an integer >= 1, got 0"),
-        (dict(key=3), r"`key` must be a jax\.random\.key, got 3"),
-        (dict(parameterization="exp"), "`parameterization` must be one of"),
+        (dict(problem="tiny"), "`problem` must be a phadapt.TuningProblem, got str"),
     ):
         with pytest.raises(ValueError, match=message):
             phadapt.nelder_mead_tune(system, law, **{**search, **changes})
@@ -610,8 +618,12 @@ def test_tune_arguments_and_messages(case):
         tune(system, controller, steps=2, **{**TUNE, "learning_rate": 1e6})
     # A step budget too small for the horizon: advise max_steps, not the learning rate.
     short = {
-        "cost": TuningCost(horizon=1.0),
-        "options": phadapt.solver_options("tuning", max_steps=3),
+        "problem": phadapt.TuningProblem(
+            train_batch=2,
+            heldout_batch=2,
+            cost=TuningCost(horizon=1.0),
+            options=phadapt.solver_options("tuning", max_steps=3),
+        )
     }
     with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED.*raise `max_steps`") as err:
         tune(system, controller, steps=1, **{**TUNE, **short})

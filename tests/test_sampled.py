@@ -186,11 +186,10 @@ def test_tune_through_the_sampled_loop(paper):
     result = phadapt.tune(
         system,
         controller,
+        problem=phadapt.TuningProblem(
+            train_batch=2, heldout_batch=2, cost=cost, deployment=deployment
+        ),
         steps=1,
-        train_batch=2,
-        heldout_batch=2,
-        cost=cost,
-        deployment=deployment,
         progress=False,
     )
     assert np.all(np.isfinite(result.loss_history))

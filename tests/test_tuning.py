@@ -1,5 +1,6 @@
 """Gain tuning: gradients against finite differences, positivity, exact resume."""
 
+import dataclasses
 import json
 
 import jax
@@ -11,6 +12,7 @@ import phadapt
 from phadapt._tuning import (
     PositiveGains,
     TuningCost,
+    TuningProblem,
     batch_cost,
     batch_cost_and_grad,
     sample_initial_states,
@@ -70,14 +72,8 @@ def test_positive_gains_round_trip_and_stay_positive(parameterization):
 @pytest.mark.slow
 def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
     system, controller = paper_case
-    kwargs = dict(
-        train_batch=4,
-        heldout_batch=4,
-        key=jax.random.key(5),
-        cost=SHORT,
-        progress=False,
-        checkpoint_every=2,
-    )
+    problem = TuningProblem(train_batch=4, heldout_batch=4, key=jax.random.key(5), cost=SHORT)
+    kwargs = dict(problem=problem, progress=False, checkpoint_every=2)
     full = tune(system, controller, steps=4, checkpoint_dir=tmp_path / "full", **kwargs)
     tune(system, controller, steps=2, checkpoint_dir=tmp_path / "split", **kwargs)
     resumed = tune(
@@ -96,10 +92,12 @@ def test_resume_equals_uninterrupted_run(paper_case, tmp_path):
         ({"key": jax.random.key(6)}, "another key"),
         ({"options": phadapt.solver_options("tuning", rtol=1e-6)}, "another rtol"),
     ):
+        changed = dict(kwargs, problem=dataclasses.replace(problem, **changes))
         with pytest.raises(ValueError, match=message):
-            tune(system, controller, **split, **{**kwargs, **changes})
-    with pytest.raises(TypeError, match="seed"):
-        tune(system, controller, steps=1, seed=5)
+            tune(system, controller, **split, **changed)
+    for old in ("seed", "key", "train_batch"):  # the problem's now
+        with pytest.raises(TypeError, match=old):
+            tune(system, controller, steps=1, **{old: 5})
 
 
 @pytest.mark.slow
@@ -108,11 +106,10 @@ def test_descent_lowers_cost_and_keeps_gains_positive(paper_case):
     result = tune(
         system,
         controller,
+        problem=TuningProblem(
+            train_batch=4, heldout_batch=8, key=jax.random.key(1), cost=SHORT
+        ),
         steps=8,
-        train_batch=4,
-        heldout_batch=8,
-        key=jax.random.key(1),
-        cost=SHORT,
         progress=False,
     )
     assert result.loss_history[-1] < 0.9 * result.loss_history[0]
@@ -332,11 +329,10 @@ def test_limit_penalty_keeps_the_tuned_gains_inside_the_limits(paper_case):
     result = tune(
         system,
         controller,
+        problem=TuningProblem(
+            train_batch=2, heldout_batch=2, key=jax.random.key(3), cost=LIMITED
+        ),
         steps=6,
-        train_batch=2,
-        heldout_batch=2,
-        key=jax.random.key(3),
-        cost=LIMITED,
         progress=False,
         learning_rate=0.1,
     )
@@ -352,13 +348,15 @@ def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
     result = tune(
         system,
         controller,
+        problem=TuningProblem(
+            train_batch=2,
+            heldout_batch=2,
+            key=jax.random.key(0),
+            cost=SHORT,
+            parameterization="natural",
+        ),
         steps=3,
-        train_batch=2,
-        heldout_batch=2,
-        key=jax.random.key(0),
-        cost=SHORT,
         progress=False,
-        parameterization="natural",
     )
     assert result.loss_history[-1] < result.loss_history[0]
     assert result.tuned["parameterization"] == "natural_frequency"
@@ -369,11 +367,11 @@ def test_slotine_li_is_tuned_through_the_same_cost(paper_case):
 @pytest.mark.slow
 @pytest.mark.parametrize("search", ["nelder_mead_tune", "cma_es_tune"])
 def test_gradient_free_baselines_keep_their_budgets(paper_case, search):
-    """Keyword-based as `tune`, on its members: the same key draws the same batches; the
-    result is a `TuningResult` whose histories follow the best cost met."""
+    """They take `tune`'s problem: the same key draws the same batches; the result is a
+    `TuningResult` whose histories follow the best cost met."""
     system, controller = paper_case
     key = jax.random.key(4)
-    run = dict(train_batch=2, heldout_batch=2, key=key, cost=SHORT)
+    run = dict(problem=TuningProblem(train_batch=2, heldout_batch=2, key=key, cost=SHORT))
     train = phadapt.sample_members(system, controller, SHORT, 2, jax.random.split(key)[0])
     params0 = PositiveGains.from_gains(controller.gains)
     j0 = float(batch_cost(params0, system, controller, train, SHORT)[0])
@@ -403,9 +401,8 @@ def test_resume_refuses_another_system_and_an_edited_history(paper_case, tmp_pat
     from phadapt._tuning._checkpoint import checkpoint_path
 
     system, controller = paper_case
-    kwargs = dict(
-        train_batch=2, heldout_batch=2, key=jax.random.key(5), cost=SHORT, progress=False
-    )
+    problem = TuningProblem(train_batch=2, heldout_batch=2, key=jax.random.key(5), cost=SHORT)
+    kwargs = dict(problem=problem, progress=False)
     tune(system, controller, steps=2, checkpoint_dir=tmp_path, **kwargs)
     heavier = system.with_real(system.real * 1.1)
     with pytest.raises(ValueError, match="closed_loop"):
@@ -541,9 +538,8 @@ def test_an_update_that_fails_a_solve_is_taken_back_at_half_length(paper_case, m
         return value, status, grads
 
     monkeypatch.setattr(tuning, "batch_cost_and_grad", flaky)
-    kwargs = dict(
-        train_batch=2, heldout_batch=2, key=jax.random.key(0), cost=SHORT, progress=False
-    )
+    problem = TuningProblem(train_batch=2, heldout_batch=2, key=jax.random.key(0), cost=SHORT)
+    kwargs = dict(problem=problem, progress=False)
     result = tune(system, controller, steps=3, learning_rate=0.2, **kwargs)
     assert len(calls) == 4 and len(result.loss_history) == 3
     full = np.asarray(calls[1].kp_raw - calls[0].kp_raw)  # the update taken back
@@ -626,11 +622,11 @@ def test_tuning_takes_the_solver_options_of_every_job(paper_case):
         assert float(value) == pytest.approx(float(default), rel=1e-6)
         grads[mode] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
     np.testing.assert_allclose(grads["forward"], grads["reverse"], rtol=1e-9, atol=1e-14)
-    small = dict(train_batch=2, heldout_batch=2, progress=False)
-    result = tune(system, controller, steps=1, cost=cost, options=fixed, **small)
+    small = TuningProblem(train_batch=2, heldout_batch=2, cost=cost, options=fixed)
+    result = tune(system, controller, problem=small, steps=1, progress=False)
     assert result.cost["solver"] == "Tsit5, constant step, dt0=0.01"
     backsolve = phadapt.solver_options("tuning", adjoint=diffrax.BacksolveAdjoint())
     with pytest.raises(ValueError, match="BacksolveAdjoint.*`adjoint=`"):
         batch_cost(params, system, controller, x0s, cost, options=backsolve)
     with pytest.raises(ValueError, match="`options` must be a SolverOptions, got dict"):
-        tune(system, controller, steps=1, options={"rtol": 1e-6}, progress=False)
+        TuningProblem(options={"rtol": 1e-6})

@@ -24,9 +24,6 @@ from ._parameters import (
     PositiveGains as PositiveGains,
     parameter_kind as parameter_kind,
 )
-from ._run import (
-    PARAMETERIZATIONS as PARAMETERIZATIONS,
-    TuningResult as TuningResult,
-    start_parameters as start_parameters,
-)
+from ._problem import PARAMETERIZATIONS as PARAMETERIZATIONS, TuningProblem as TuningProblem
+from ._run import TuningResult as TuningResult, start_parameters as start_parameters
 from ._tune import tune as tune

@@ -10,11 +10,10 @@ import numpy as np
 
 from .._checks import is_integer
 from .._controllers import AbstractController
-from .._sim import Deployment, SolverOptions
 from .._systems import MechanicalSystem
 from ._batch_cost import batch_cost, training_deployment
-from ._cost import TuningCost
 from ._parameters import flat_parameters
+from ._problem import TuningProblem
 from ._run import TuningResult, prepare_run
 
 #: Where CMA-ES's own random seed comes from: ``fold_in(key, SEARCH_STREAM)``, apart from
@@ -72,7 +71,7 @@ def _objective(system, controller, run, max_seconds) -> _Objective:
     return _Objective(run, system, controller, trained_on, max_seconds)
 
 
-def _result(system, controller, run, objective, method, parameterization, started):
+def _result(system, controller, run, objective, method, started):
     flat0 = flat_parameters(run.params0)[0]
     best_flat = flat0 if objective.best_flat is None else jnp.asarray(objective.best_flat)
     best = objective.unravel(best_flat)
@@ -87,7 +86,7 @@ def _result(system, controller, run, objective, method, parameterization, starte
         optimizer={
             "name": method,
             "learning_rate": None,
-            "parameterization": parameterization,
+            "parameterization": run.problem.parameterization,
             "gradient": None,
         },
         evaluations=[list(row) for row in objective.history],
@@ -107,25 +106,18 @@ def nelder_mead_tune(
     system: MechanicalSystem,
     controller: AbstractController,
     *,
+    problem: TuningProblem | None = None,
     max_evals: int = 1000,
     max_seconds: float | None = None,
-    train_batch: int = 64,
-    heldout_batch: int = 256,
-    key: jax.Array | None = None,
-    cost: TuningCost | None = None,
-    options: SolverOptions | None = None,
-    parameterization: str = "log",
-    deployment: Deployment | None = None,
 ) -> TuningResult:
     """Minimize `tune`'s batch cost with scipy's Nelder-Mead (adaptive) over the flattened
     parameters: a gradient-free baseline of `tune`. Each evaluation simulates the whole
     training batch once, as one forward pass of a gradient step.
 
-    **Main arguments:** as `tune`: `system`, `controller` (its gains are the start),
-    `train_batch`, `heldout_batch`, `key` (with the same key, the same training and
-    held-out members as `tune`), `cost`, `options` (how each solve is integrated),
-    `parameterization` and `deployment` (trained without the actuator's torque limit,
-    evaluated with it, as `tune` does).
+    **Main arguments:** as `tune`: `system`, `controller` (its gains are the start) and
+    `problem` (with the same problem, the same training and held-out members as `tune`;
+    its deployment is trained without the actuator's torque limit and evaluated with it,
+    as `tune` does).
 
     **Other arguments:** `max_evals`: the budget of cost evaluations (1000);
     `max_seconds`: a wall-time budget (``None``: none), checked before each evaluation.
@@ -135,22 +127,12 @@ def nelder_mead_tune(
     ``tuned["best_step"]`` is the evaluation that met it, `optimizer` names
     ``"nelder-mead"``; `heldout` as `tune`'s.
 
-    **Raises:** `ValueError` as `tune` for the shared arguments, or for a `max_evals`
+    **Raises:** `ValueError` as `tune` for the shared arguments (`problem`), or for a `max_evals`
     that is not a positive integer or a `max_seconds` that is not positive.
     """
     started = time.perf_counter()
     _check_budget(max_evals, max_seconds)
-    run = prepare_run(
-        system,
-        controller,
-        cost=cost,
-        options=options,
-        key=key,
-        train_batch=train_batch,
-        heldout_batch=heldout_batch,
-        parameterization=parameterization,
-        deployment=deployment,
-    )
+    run = prepare_run(system, controller, problem)
     objective = _objective(system, controller, run, max_seconds)
     flat0 = np.asarray(flat_parameters(run.params0)[0])
 
@@ -170,29 +152,23 @@ def nelder_mead_tune(
         )
     except _OutOfTime:
         pass
-    return _result(system, controller, run, objective, "nelder-mead", parameterization, started)
+    return _result(system, controller, run, objective, "nelder-mead", started)
 
 
 def cma_es_tune(
     system: MechanicalSystem,
     controller: AbstractController,
     *,
+    sigma0: float = 0.3,
+    problem: TuningProblem | None = None,
     max_evals: int = 1000,
     max_seconds: float | None = None,
-    sigma0: float = 0.3,
-    train_batch: int = 64,
-    heldout_batch: int = 256,
-    key: jax.Array | None = None,
-    cost: TuningCost | None = None,
-    options: SolverOptions | None = None,
-    parameterization: str = "log",
-    deployment: Deployment | None = None,
 ) -> TuningResult:
     """Minimize `tune`'s batch cost with CMA-ES (pycma) over the flattened parameters
     (log-gains or log frequencies, so `sigma0` = 0.3 is a ~30 % first spread).
 
     **Arguments:** as `nelder_mead_tune`, and `sigma0`, the initial step. CMA-ES's own
-    sampling is seeded from ``fold_in(key, SEARCH_STREAM)``.
+    sampling is seeded from ``fold_in(problem.key, SEARCH_STREAM)``.
 
     **Returns:** a `TuningResult` as `nelder_mead_tune`'s (`optimizer` names
     ``"cma-es"``).
@@ -208,17 +184,7 @@ def cma_es_tune(
         raise ModuleNotFoundError(
             'CMA-ES needs pycma: pip install "phadapt[bench]" (or pip install cma).'
         ) from None
-    run = prepare_run(
-        system,
-        controller,
-        cost=cost,
-        options=options,
-        key=key,
-        train_batch=train_batch,
-        heldout_batch=heldout_batch,
-        parameterization=parameterization,
-        deployment=deployment,
-    )
+    run = prepare_run(system, controller, problem)
     objective = _objective(system, controller, run, max_seconds)
     flat0 = np.asarray(flat_parameters(run.params0)[0], float)
     search_key = jax.random.fold_in(run.key, SEARCH_STREAM)
@@ -235,4 +201,4 @@ def cma_es_tune(
         if len(values) < len(candidates):
             break
         strategy.tell(candidates, values)
-    return _result(system, controller, run, objective, "cma-es", parameterization, started)
+    return _result(system, controller, run, objective, "cma-es", started)

@@ -1,4 +1,4 @@
-"""What every tuning run shares, gradient or not: its checked arguments and members
+"""What every tuning run shares, gradient or not: its checked problem and members
 (`prepare_run`), the start parameters, the held-out evaluation and the `TuningResult`."""
 
 import dataclasses
@@ -10,7 +10,6 @@ import jax
 import numpy as np
 
 from .._batch import key_json
-from .._checks import is_integer
 from .._controllers import AbstractController
 from .._sim import (
     Deployment,
@@ -18,22 +17,18 @@ from .._sim import (
     Status,
     check_closed_loop,
     check_deployment,
-    check_key,
 )
 from .._systems import MechanicalSystem
 from ._batch_cost import batch_cost_parts
 from ._cost import TuningCost
 from ._members import TuningMembers, sample_members
-from ._options import tuning_options
 from ._parameters import (
     AbstractGainParameters,
     NaturalFrequencyGains,
     PositiveGains,
     diagonals,
 )
-
-#: The `parameterization` names `tune` and the baselines take.
-PARAMETERIZATIONS = ("log", "cholesky", "natural")
+from ._problem import PARAMETERIZATIONS, TuningProblem, as_problem
 
 
 @dataclasses.dataclass
@@ -138,15 +133,29 @@ def _finite_or_none(value):
 
 
 class PreparedRun(eqx.Module):
-    """The checked inputs of one tuning run (`prepare_run`)."""
+    """The checked inputs of one tuning run (`prepare_run`): its problem, start
+    parameters and members."""
 
-    cost: TuningCost = eqx.field(static=True)
-    options: SolverOptions
-    key: jax.Array
-    deployment: Deployment | None
+    problem: TuningProblem
     params0: AbstractGainParameters
     train: TuningMembers
     heldout: TuningMembers
+
+    @property
+    def cost(self) -> TuningCost:
+        return self.problem.cost
+
+    @property
+    def options(self) -> SolverOptions:
+        return self.problem.options
+
+    @property
+    def key(self) -> jax.Array:
+        return self.problem.key
+
+    @property
+    def deployment(self) -> Deployment | None:
+        return self.problem.deployment
 
     def result(self, system, controller, best, *, started: float, **fields) -> TuningResult:
         """The `TuningResult` of the best parameters met, evaluated on the held-out batch;
@@ -174,45 +183,32 @@ class PreparedRun(eqx.Module):
 
 
 def prepare_run(
-    system: MechanicalSystem,
-    controller: AbstractController,
-    *,
-    cost: TuningCost | None,
-    options: SolverOptions | None,
-    key: jax.Array | None,
-    train_batch: int,
-    heldout_batch: int,
-    parameterization: str,
-    deployment: Deployment | None,
+    system: MechanicalSystem, controller: AbstractController, problem: TuningProblem | None
 ) -> PreparedRun:
-    """Check what every tuning run takes and draw its members: the training and held-out
-    batches from the two halves of ``jax.random.split(key)`` (``None``:
-    ``jax.random.key(0)``), so `tune` and the baselines with one key train on one batch;
-    `options` checked by `tuning_options` (``None``: ``solver_options("tuning")``)."""
-    for name, value in (("train_batch", train_batch), ("heldout_batch", heldout_batch)):
-        if not is_integer(value) or value < 1:
-            raise ValueError(f"`{name}` must be an integer >= 1, got {value!r}.")
+    """Check `problem` (``None``: ``TuningProblem()``) against the closed loop and draw its
+    members: the training and held-out batches from the two halves of
+    ``jax.random.split(problem.key)``, so `tune` and the baselines with one problem train
+    on one batch."""
+    problem = as_problem(problem)
     check_closed_loop(system, controller)
-    cost = TuningCost() if cost is None else cost
-    if not isinstance(cost, TuningCost):
-        raise ValueError(f"`cost` must be a TuningCost, got {type(cost).__name__}.")
-    options = tuning_options(options)
-    check_key(key)
-    key = jax.random.key(0) if key is None else key
+    cost = problem.cost
     if cost.torque_limits is not None and len(cost.torque_limits) not in (1, system.dof):
         raise ValueError(
             f"`torque_limits` of the cost must be one per joint ({system.dof}), got "
             f"{len(cost.torque_limits)}."
         )
-    deployment = check_deployment(deployment, np.asarray(cost.save_times(deployment)), system)
-    params0 = start_parameters(system, controller, parameterization)
-    key_train, key_heldout = jax.random.split(key)
+    grid = np.asarray(cost.save_times(problem.deployment))
+    problem = eqx.tree_at(
+        lambda p: p.deployment,
+        problem,
+        check_deployment(problem.deployment, grid, system),
+        is_leaf=lambda x: x is None,
+    )
+    params0 = start_parameters(system, controller, problem.parameterization)
+    key_train, key_heldout = jax.random.split(problem.key)
     return PreparedRun(
-        cost=cost,
-        options=options,
-        key=key,
-        deployment=deployment,
+        problem=problem,
         params0=params0,
-        train=sample_members(system, controller, cost, train_batch, key_train),
-        heldout=sample_members(system, controller, cost, heldout_batch, key_heldout),
+        train=sample_members(system, controller, cost, problem.train_batch, key_train),
+        heldout=sample_members(system, controller, cost, problem.heldout_batch, key_heldout),
     )

@@ -17,7 +17,7 @@ from .._batch import key_json
 from .._checks import is_integer
 from .._compile import jit
 from .._controllers import AbstractController
-from .._sim import SolverOptions, Status
+from .._sim import Status
 from .._systems import MechanicalSystem
 from ._batch_cost import (
     batch_cost,
@@ -26,13 +26,13 @@ from ._batch_cost import (
     training_deployment,
 )
 from ._checkpoint import closed_loop_identity, load_checkpoint, save_checkpoint
-from ._cost import TuningCost
 from ._options import options_identity
 from ._parameters import (
     AbstractGainParameters,
     all_finite,
     diagonals,
 )
+from ._problem import TuningProblem
 from ._run import TuningResult, prepare_run
 
 #: Updates that led to a failed training solve are taken back, each time at half the
@@ -67,14 +67,9 @@ def tune(
     system: MechanicalSystem,
     controller: AbstractController,
     *,
+    problem: TuningProblem | None = None,
     steps: int = 200,
-    train_batch: int = 64,
-    heldout_batch: int = 256,
-    key: jax.Array | None = None,
-    cost: TuningCost | None = None,
-    options: SolverOptions | None = None,
     learning_rate: float = 0.05,
-    parameterization: str = "log",
     adjoint: diffrax.AbstractAdjoint | None = None,
     optimizer: optax.GradientTransformation | None = None,
     checkpoint_dir=None,
@@ -82,64 +77,49 @@ def tune(
     resume: bool = False,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
-    deployment=None,
 ) -> TuningResult:
     """Tune the gains of `controller` (any law: `AdaptivePH`, `SlotineLi`, ...) by
-    gradient descent on `cost` (Adam by default).
-
-    The training batch and the held-out batch are drawn from `key` (disjoint keys).
+    gradient descent on the cost of `problem` (Adam by default).
 
     **Main arguments:**
 
     - `system`, `controller`: the closed loop; the controller's gains are the start.
+    - `problem`: a `TuningProblem` (``None``: ``TuningProblem()``): the cost, the training
+      and held-out batches and their key, the solver options, what is tuned and the
+      deployment.
     - `steps`: optimizer steps (200).
-    - `train_batch`, `heldout_batch`: batch sizes (64, 256).
-    - `key`: the draws, a ``jax.random.key`` (``None``: ``jax.random.key(0)``): the
-      members, and their sensor and disturbance noise under a `deployment`.
-    - `cost`: a `TuningCost` (default `TuningCost()`): what is minimized.
-    - `options`: how each closed loop is solved, a `SolverOptions` (``None``:
-      ``solver_options("tuning")``); its adjoint stays the default one, `adjoint` says how
-      the gradient is taken.
-    - `parameterization`: what is tuned: ``"log"`` (the diagonals, log-transformed),
-      ``"cholesky"`` (full matrices, `PositiveGains`) or ``"natural"`` (per-joint
-      natural frequency and damping ratio and an adaptation gain per kind of parameter,
-      `NaturalFrequencyGains`).
 
     **Other arguments:**
 
     - `learning_rate`: Adam's (0.05); `optimizer`: any optax transformation instead.
     - `adjoint`: how the gradient goes through the solve: ``diffrax.ForwardMode()``
-      (forward sensitivities under the step control of `options`), another diffrax
-      adjoint for reverse mode, or ``None`` (`default_adjoint`).
+      (forward sensitivities under the step control of the problem's `options`), another
+      diffrax adjoint for reverse mode, or ``None`` (`default_adjoint`).
     - `checkpoint_dir`, `checkpoint_every`: the parameters, optimizer state and loss
       history are saved every `checkpoint_every` steps as one file (`CHECKPOINT_NAME`,
       replaced atomically, with its step, configuration, the closed loop's identity and
-      a checksum inside); ``resume=True`` verifies it (the same cost, `options`, ...)
-      and continues to `steps` (which must be >= the saved step), ending with exactly
-      the result of an uninterrupted run.
-    - `deployment`: a `Deployment`: the training solves run its sampled-data loop
-      without the actuator's torque limit (a clipped torque has no gradient: the cost's
-      limit penalty stands in), the held-out evaluation runs it as given. The horizon
-      must be a whole number of samples; gradients pass through the scan, zero through
-      encoder rounding.
+      a checksum inside); ``resume=True`` verifies it (the same problem, ...) and
+      continues to `steps` (which must be >= the saved step), ending with exactly the
+      result of an uninterrupted run.
     - `progress`: a tqdm bar (step, training J);
       `callback`: ``callback(step, J)`` after each step.
+
+    Under a `deployment`, gradients pass through the sampled loop's scan (zero through
+    encoder rounding).
 
     **Returns:** a `TuningResult`; its `heldout` holds the held-out cost before and after
     (None where a member failed), its parts and the counts ``failed_initial``,
     ``failed_final`` of failed held-out members.
 
     **Raises:** `ValueError` for bad arguments (counts that are not integers, a learning
-    rate that is not positive, a `cost` that is not a `TuningCost`, `options` that are
-    not a `SolverOptions` or carry an adjoint of their own, a `key` that is not a
-    ``jax.random.key``, an unknown `parameterization`, an `optimizer` that is not an optax
-    transformation, a `callback` that is not callable, a controller built for a system of
-    other sizes) or a checkpoint that is corrupt or from another configuration;
-    `RuntimeError` when a training solve fails at the start gains or the gains leave the
-    finite range (the message names the cause: step budget, overflow, learning rate). An
-    update after which a training solve fails is taken back and taken again at half the
-    length; after `MAX_REJECTED_STEPS` of them the run stops with the best gains met
-    (`TuningResult.stopped` says so).
+    rate that is not positive, a `problem` that is not a `TuningProblem` or does not fit
+    the system, an `optimizer` that is not an optax transformation, a `callback` that is
+    not callable, a controller built for a system of other sizes) or a checkpoint that is
+    corrupt or from another configuration; `RuntimeError` when a training solve fails at
+    the start gains or the gains leave the finite range (the message names the cause: step
+    budget, overflow, learning rate). An update after which a training solve fails is
+    taken back and taken again at half the length; after `MAX_REJECTED_STEPS` of them the
+    run stops with the best gains met (`TuningResult.stopped` says so).
     """
     _check_tune_arguments(steps, learning_rate, checkpoint_every)
     if optimizer is not None and not (
@@ -153,19 +133,9 @@ def tune(
         raise ValueError(
             f"`callback` must be callable(step, J), got {type(callback).__name__}."
         )
-    run = prepare_run(
-        system,
-        controller,
-        cost=cost,
-        options=options,
-        key=key,
-        train_batch=train_batch,
-        heldout_batch=heldout_batch,
-        parameterization=parameterization,
-        deployment=deployment,
-    )
+    run = prepare_run(system, controller, problem)
     cost, deployment, params0, train = run.cost, run.deployment, run.params0, run.train
-    options = run.options
+    options, parameterization = run.options, run.problem.parameterization
     adjoint = default_adjoint(system, params0) if adjoint is None else adjoint
     if not isinstance(adjoint, diffrax.AbstractAdjoint):
         raise ValueError(f"`adjoint` must be a diffrax adjoint, got {type(adjoint).__name__}.")
@@ -181,7 +151,7 @@ def tune(
     retreat = _Retreat(params0, opt_state, params0, 1.0, 0)
     meta = {
         "key": key_json(run.key),
-        "train_batch": train_batch,
+        "train_batch": run.problem.train_batch,
         "learning_rate": learning_rate,
         "parameterization": parameterization,
         "gradient": gradient,

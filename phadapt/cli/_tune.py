@@ -104,7 +104,7 @@ def run_tuning(args) -> dict:
     import jax
     import numpy as np
 
-    from .. import cma_es_tune, error_envelope, nelder_mead_tune, tune
+    from .. import TuningProblem, cma_es_tune, error_envelope, nelder_mead_tune, tune
     from .._batch import CONTROLLERS
     from .._io import write_json
     from .._tuning import CHECKPOINT_NAME, sample_members
@@ -139,11 +139,11 @@ def run_tuning(args) -> dict:
         shutil.copyfile(source, out / CHECKPOINT_NAME)
     times, start = [], time.perf_counter()
     key = jax.random.key(args.seed)
-    shared = dict(
+    problem = TuningProblem(
+        cost=cost,
         train_batch=batch,
         heldout_batch=heldout,
         key=key,
-        cost=cost,
         options=options,
         parameterization=values["parameterization"],
         deployment=deployment,
@@ -151,6 +151,7 @@ def run_tuning(args) -> dict:
     result = tune(
         system,
         controller,
+        problem=problem,
         steps=steps,
         learning_rate=values["lr"],
         adjoint=adjoint,
@@ -159,7 +160,6 @@ def run_tuning(args) -> dict:
         resume=args.resume is not None and (out / CHECKPOINT_NAME).exists(),
         progress=not args.no_progress,
         callback=lambda step, value: times.append(time.perf_counter() - start),
-        **shared,
     )
     # tuning.json names the command line's --seed (the key is jax.random.key(seed)).
     report = {("seed" if k == "key" else k): v for k, v in result.to_json().items()}
@@ -176,9 +176,9 @@ def run_tuning(args) -> dict:
         baseline = search(
             system,
             controller,
+            problem=problem,
             max_evals=10**6,  # the wall time is the budget
             max_seconds=budget,
-            **shared,
         )
         baseline_history = baseline.evaluations
         base_failed = baseline.heldout["failed_final"]
