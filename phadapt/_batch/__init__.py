@@ -3,7 +3,7 @@ results and statistics and the controller comparison. Imports the
 systems, controllers and simulation layers."""
 
 from ._checkpoint import (
-    arrays_sha256 as arrays_sha256,
+    identity as identity,
     key_json as key_json,
     read_sealed as read_sealed,
     refuse_other as refuse_other,

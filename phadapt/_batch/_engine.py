@@ -357,18 +357,32 @@ def run_chunks(
     solve_args = eqx.partition(problem.without_draws(), eqx.is_array)
     chunk_jit = _chunk_jit.one_shot if batching.compile_once else _chunk_jit
 
+    filled = np.zeros(len(indices), bool)
+
     def store(start, part):
         # Into one preallocated array per output (filled chunk by chunk), not a list of
-        # parts concatenated at the end, which would hold every result twice.
+        # parts concatenated at the end, which would hold every result twice. NaN (or
+        # zero) until filled, and every row's filling tracked: nothing uninitialised
+        # can reach a result.
         if "out" not in assembled:
             assembled["out"] = jax.tree_util.tree_map(
-                lambda x: np.empty((len(indices), *x.shape[1:]), x.dtype), part
+                lambda x: np.full((len(indices), *x.shape[1:]), _unfilled(x.dtype), x.dtype),
+                part,
             )
+        rows = min(chunk, len(indices) - start)
 
         def put(buffer, x):
-            buffer[start : start + x.shape[0]] = x
+            x = np.asarray(x)
+            if x.shape != (rows, *buffer.shape[1:]) or x.dtype != buffer.dtype:
+                raise ValueError(
+                    f"The chunk of members {start}..{start + rows - 1} has an output of "
+                    f"shape {x.shape} and dtype {x.dtype}, the run's others "
+                    f"{(rows, *buffer.shape[1:])} and {buffer.dtype}."
+                )
+            buffer[start : start + rows] = x
 
         jax.tree_util.tree_map(put, assembled["out"], part)
+        filled[start : start + rows] = True
 
     def finish(start, out, count):
         part = _host_part(out, count)
@@ -415,7 +429,13 @@ def run_chunks(
     finally:
         if traced is not None:
             traced.set()
+    if not filled.all():  # a bug, not an input: never return a member not solved
+        raise RuntimeError(f"members {np.flatnonzero(~filled)[:5].tolist()}... not filled")
     return assembled["out"]
+
+
+def _unfilled(dtype):
+    return np.nan if np.issubdtype(dtype, np.inexact) else 0
 
 
 def chunk_size(chunk: int, n: int, num_devices: int) -> int:

@@ -223,7 +223,8 @@ def monte_carlo(
                 deployment,
             )
             config = fingerprint(args, n, size, mesh.size, repr(batching))
-            store = ChunkStore(checkpoint_dir, config)
+            dims = {"k": system.dof, "m": system.num_parameters, "t": ts.shape[0]}
+            store = ChunkStore(checkpoint_dir, config, dims)
             saved = store.load()
         metrics = run_chunks(
             problem,

@@ -5,11 +5,12 @@ and the loss history; its payload the ``eqx.tree_serialise_leaves`` bytes of the
 parameters and optimizer state."""
 
 import io
+import math
 import pathlib
 
 import equinox as eqx
 
-from .._batch import arrays_sha256, read_sealed, refuse_other, write_sealed
+from .._batch import identity, read_sealed, refuse_other, write_sealed
 from .._io import json_safe
 
 CHECKPOINT_NAME = "checkpoint.eqx"
@@ -21,15 +22,9 @@ def checkpoint_path(directory) -> pathlib.Path:
 
 
 def closed_loop_identity(system, controller) -> dict:
-    """What identifies the closed loop a checkpoint was tuned on: the types, the
-    parameter names and a SHA-256 of every array of the system and controller."""
-    return {
-        "system": type(system).__name__,
-        "controller": type(controller).__name__,
-        "dof": int(system.dof),
-        "parameter_names": list(system.parameter_names),
-        "arrays_sha256": arrays_sha256((system, controller)),
-    }
+    """What identifies the closed loop a checkpoint was tuned on: the system and the
+    controller whole (`identity`: every field, static or not, nested)."""
+    return {"system": identity(system), "controller": identity(controller)}
 
 
 def save_checkpoint(directory, params, opt_state, history, step, meta):
@@ -45,7 +40,7 @@ def read_checkpoint(path: pathlib.Path):
     history = header.get("loss_history")
     consistent = (
         isinstance(history, list)
-        and all(isinstance(v, int | float) for v in history)
+        and all(type(v) in (int, float) and math.isfinite(v) for v in history)
         and header.get("step") == len(history)
     )
     if not consistent:
