@@ -71,7 +71,7 @@ def test_monte_carlo_resumes_bitwise(paper_loop, tmp_path, monkeypatch):
     # Another configuration is refused, naming what differs; a damaged chunk names its file.
     with pytest.raises(ValueError, match="another chunk"):
         phadapt.monte_carlo(system, controller, 5, chunk=3, checkpoint_dir=chunks, **MC)
-    with pytest.raises(ValueError, match="arrays_sha256"):
+    with pytest.raises(ValueError, match="another key \\(\\[0, 3\\] -> \\[0, 4\\]\\)"):
         phadapt.monte_carlo(
             system,
             controller,

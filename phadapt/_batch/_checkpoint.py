@@ -29,9 +29,9 @@ import json
 import math
 import pathlib
 import re
+import types
 import typing
 
-import equinox as eqx
 import jax
 import numpy as np
 
@@ -83,9 +83,11 @@ def _function_identity(fn, seen) -> dict:
     fn = inspect.unwrap(fn)
     try:
         code = inspect.getsource(fn).encode()
-    except (OSError, TypeError):
-        code = getattr(fn, "__code__", None)
-        code = repr(fn).encode() if code is None else code.co_code + repr(code.co_consts).encode()
+    except (OSError, TypeError):  # built in, or defined at a prompt
+        compiled = getattr(fn, "__code__", None)
+        code = repr(fn).encode()
+        if compiled is not None:
+            code = compiled.co_code + repr(compiled.co_consts).encode()
     described = {
         "function": f"{getattr(fn, '__module__', None)}.{getattr(fn, '__qualname__', fn)}",
         "source_sha256": hashlib.sha256(_ADDRESS.sub(b"", code)).hexdigest(),
@@ -123,11 +125,16 @@ def _identity(obj, seen):
     if isinstance(obj, int):
         return obj
     if isinstance(obj, float):
-        return obj if math.isfinite(obj) else {"float": repr(obj)}
+        # nan != nan and -0.0 == 0.0: described by name, so that equal means equal.
+        if math.isfinite(obj) and (obj != 0 or math.copysign(1.0, obj) > 0):
+            return obj
+        return {"float": repr(obj)}
     if isinstance(obj, enum.Enum):
         return {"enum": f"{type(obj).__qualname__}.{obj.name}"}
     if isinstance(obj, type):
         return {"class": f"{obj.__module__}.{obj.__qualname__}"}
+    if isinstance(obj, types.ModuleType):  # e.g. in a closure: by name, not its contents
+        return {"module": obj.__name__}
     if id(obj) in seen:  # a cycle: named, not followed
         return {"cycle": type(obj).__qualname__}
     seen = seen | {id(obj)}
@@ -180,8 +187,10 @@ def differences(saved, wanted, path=()) -> list[tuple[str, object, object]]:
 
 
 def _shown(value) -> str:
+    if isinstance(value, dict) and "float" in value:
+        return value["float"]
     if isinstance(value, dict) and "values" in value:
-        values = value["values"]
+        values = [float(v["float"]) if isinstance(v, dict) else v for v in value["values"]]
         return repr(values[0] if value["shape"] == [] else values)
     if isinstance(value, dict):
         for key in ("type", "function", "object", "class", "enum"):
