@@ -10,17 +10,26 @@ import json
 import math
 import os
 import pathlib
+import re
 import shutil
+import socket
 import tempfile
 import time
 import uuid
 from collections.abc import Callable
 
+#: Every temporary file `write_atomic` makes is named ``.NAME.phadapt-XXXXXXXX.tmp``: a
+#: resumed run deletes those a kill left behind, and nothing else.
+_TMP_INFIX = ".phadapt-"
+_TMP_NAME = re.compile(r"^\..+\.phadapt-[a-z0-9_]{8}\.tmp$")
+
 
 def write_atomic(path, write: Callable[[object], None], *, binary: bool = True) -> pathlib.Path:
     """Call ``write(file)`` on a temporary file beside `path`, then rename it onto `path`."""
     path = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}{_TMP_INFIX}", suffix=".tmp"
+    )
     try:
         with os.fdopen(fd, "wb" if binary else "w") as f:
             write(f)
@@ -142,21 +151,98 @@ def _is_empty(folder: pathlib.Path) -> bool:
     return not folder.exists() or not any(folder.iterdir())
 
 
+#: The lock of an unfinished run: which process writes ``OUT.partial`` (created with
+#: ``O_EXCL``, so one process holds it at a time).
+LOCK = ".phadapt.lock"
+
+
+def _phadapt_temp_files(folder: pathlib.Path) -> list[pathlib.Path]:
+    """The temporary files `write_atomic` left in `folder` (a write killed before its
+    rename), found without following symbolic links."""
+    found = []
+    for root, _, names in os.walk(folder):  # os.walk follows no links by default
+        found += [pathlib.Path(root) / n for n in names if _TMP_NAME.match(n)]
+    return found
+
+
+def _holds_only_scraps(folder: pathlib.Path) -> bool:
+    """Whether `folder` holds nothing but what a run killed before its manifest leaves (its
+    lock, a temporary file): a folder that phadapt created and may take on."""
+    scraps = {*_phadapt_temp_files(folder), folder / LOCK}
+    return all(p in scraps for p in folder.iterdir())
+
+
+def _lock_holder(folder: pathlib.Path) -> dict | None:
+    """The process that holds `folder`'s lock, where it is alive (or may be: on another
+    host), else None: no lock, an unreadable one, one of a process that has ended, or one
+    of this very process (an earlier attempt in the same interpreter, which is over)."""
+    try:
+        holder = json.loads((folder / LOCK).read_text())
+        pid, host = int(holder["pid"]), str(holder["host"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    if host != socket.gethostname():
+        return holder
+    if pid == os.getpid():
+        return None
+    if os.name != "posix":  # no cheap liveness test: assume alive
+        return holder
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # alive, another user's
+        return holder
+    return holder
+
+
+def _refuse_if_locked(folder: pathlib.Path) -> None:
+    holder = _lock_holder(folder)
+    if holder is not None:
+        raise ValueError(
+            f"Run {holder.get('run_id')} (pid {holder['pid']} on {holder['host']}) is "
+            f"writing {folder}; wait for it to end or stop it (if it has ended, delete "
+            f"{folder / LOCK})."
+        )
+
+
+def _take_lock(folder: pathlib.Path, run_id: str) -> None:
+    """Hold `folder`'s lock for this process, replacing a stale one; **raises**
+    `ValueError` naming the run that holds it."""
+    text = json.dumps({"run_id": run_id, "pid": os.getpid(), "host": socket.gethostname()})
+    for _ in range(2):
+        try:
+            fd = os.open(folder / LOCK, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            _refuse_if_locked(folder)
+            (folder / LOCK).unlink(missing_ok=True)  # stale: its process has ended
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return
+    _refuse_if_locked(folder)
+    raise ValueError(f"Another run is taking {folder}; wait for it.")
+
+
 class RunFolder:
     """One command's output folder, written as one unit.
 
     Every file goes into ``OUT.partial`` beside ``OUT`` (created with ``os.mkdir``, so
-    two runs cannot share it); `commit` writes the manifest ``run.json`` (run id,
-    command and its `arguments`, versions, devices, the files and their sizes) and
-    renames the folder onto
-    ``OUT``. A reader sees the previous complete run or the new complete one; a run
-    killed before `commit` leaves ``OUT.partial``, which ``resume=True`` continues (or
-    ``overwrite=True`` discards).
+    two runs cannot share it, and locked by the process that writes it: an O_EXCL lock
+    file naming the run id, pid and host); `commit` writes the manifest ``run.json`` (run
+    id, command, the `arguments` of the attempt that completed the run and those of the
+    earlier attempts it resumed, versions, devices, the files and their sizes) and renames
+    the folder onto ``OUT``. A reader sees the previous complete run or the new complete
+    one; a run killed before `commit` leaves ``OUT.partial``, which ``resume=True``
+    continues (or ``overwrite=True`` discards).
 
-    **Raises** `ValueError`, before anything is computed, for an output location that
-    cannot be written, a folder holding files that are not a phadapt run, a folder
-    holding another run (unless `overwrite`), or an unfinished run (unless `resume` or
-    `overwrite`).
+    Everything is checked before the disk is touched; **raises** `ValueError` for an output
+    location that cannot be written, a symbolic link, a folder (``OUT`` or
+    ``OUT.partial``) holding files that are not a phadapt run, a run of another command,
+    an unfinished run that a live process is writing, a folder holding another run (unless
+    `overwrite`), an unfinished run (unless `resume` or `overwrite`), or a complete run to
+    resume that cannot be extended (`extend` names the files a complete run needs for
+    ``resume=True`` to extend it; None: it cannot be).
     """
 
     def __init__(
@@ -167,60 +253,109 @@ class RunFolder:
         overwrite: bool = False,
         resume: bool = False,
         arguments: dict | None = None,
+        extend: tuple[str, ...] | None = None,
     ):
+        if out is not None and str(out).strip():
+            name = pathlib.Path(out).name.removesuffix(_PARTIAL)
+            for path in (
+                pathlib.Path(out).with_name(name),
+                pathlib.Path(out).with_name(name + _PARTIAL),
+            ):
+                if path.is_symlink():
+                    raise ValueError(
+                        f"{path} is a symbolic link; phadapt writes only into a folder of "
+                        "its own: choose another --out."
+                    )
         out = check_output_location(out)
         self.arguments = arguments
         if out.name.endswith(_PARTIAL):
             out = out.with_name(out.name[: -len(_PARTIAL)])
         self.final, self.command = out, command
         self.dir = out.with_name(out.name + _PARTIAL)
-        self.resumed_complete = False
         final = read_manifest(out) if out.exists() else None
         if not _is_empty(out) and final is None:
             raise ValueError(
                 f"{out} holds files that are not a phadapt run; choose a new or empty folder."
             )
-        staged = read_manifest(self.dir) if self.dir.exists() else None
-        if self.dir.exists() and resume:
-            for stale in self.dir.rglob(".*.tmp"):  # a write killed before its rename
-                stale.unlink()
-            self._manifest = staged or self._new_manifest()
-            if staged is None:
-                self._write_manifest(complete=False)
-            return
-        if resume and final is None:
-            raise ValueError(
-                f"Nothing to resume in {out}: there is no unfinished run ({self.dir}) and no "
-                "complete run."
-            )
+        staged = None
         if self.dir.exists():
-            if not overwrite:
-                what = f"run {staged['run_id']}" if staged else "run"
+            if not self.dir.is_dir():
+                raise ValueError(f"{self.dir} exists and is not a folder; remove it first.")
+            staged = read_manifest(self.dir)
+            if staged is None and not _holds_only_scraps(self.dir):
                 raise ValueError(
-                    f"{self.dir} holds an unfinished {what} (interrupted, or still running); "
-                    "continue it with --resume, or pass --overwrite to discard it."
+                    f"{self.dir} holds files that are not a phadapt run; move it away first."
                 )
-            shutil.rmtree(self.dir)
+            _refuse_if_locked(self.dir)
+        earlier = staged if self.dir.exists() else final
+        if resume and earlier is not None and earlier.get("command") != command:
+            theirs = earlier.get("command")
+            raise ValueError(
+                f"{self.dir if self.dir.exists() else out} holds a run of `phadapt {theirs}`, "
+                f"not of `phadapt {command}`: resume it with its own command, or choose "
+                "another folder."
+            )
+        if resume and not self.dir.exists():
+            if final is None:
+                raise ValueError(
+                    f"Nothing to resume in {out}: there is no unfinished run ({self.dir}) "
+                    "and no complete run."
+                )
+            missing = [n for n in extend or () if not (out / n).exists()]
+            if extend is None or missing:
+                raise ValueError(
+                    f"{out} holds a complete run"
+                    + (f" without {', '.join(missing)}" if missing else "")
+                    + ": nothing to resume (pass --overwrite instead of --resume to run it "
+                    "again)."
+                )
+        if self.dir.exists() and not (resume or overwrite):
+            what = f"run {staged['run_id']}" if staged else "run"
+            raise ValueError(
+                f"{self.dir} holds an unfinished {what} (interrupted); continue it with "
+                "--resume, or pass --overwrite to discard it."
+            )
         if final is not None and not (overwrite or resume):
             raise ValueError(
                 f"{out} holds run {final['run_id']} of `phadapt {final.get('command')}`; "
                 "pass --overwrite to replace it, or choose another --out."
             )
-        self.resumed_complete = resume
+        # -- checked: from here on the disk is touched ---------------------------------
+        self.resumed_complete = resume and not self.dir.exists()
+        if self.dir.exists() and resume:  # continue the unfinished run
+            self._manifest = self._new_manifest(staged, same_run=True)
+            _take_lock(self.dir, self.run_id)
+            for stale in _phadapt_temp_files(self.dir):  # a write killed before its rename
+                stale.unlink(missing_ok=True)
+            self._write_manifest(complete=False)
+            return
+        if self.dir.exists():  # --overwrite: discard the unfinished run, once it is ours
+            _take_lock(self.dir, "discarding")
+            shutil.rmtree(self.dir)
         self.dir.parent.mkdir(parents=True, exist_ok=True)
         try:
             os.mkdir(self.dir)
         except FileExistsError:
             raise ValueError(f"Another run is writing {self.dir}; wait for it.") from None
-        self._manifest = self._new_manifest()
+        # Extending a complete run is a new run that carries the old one's history.
+        self._manifest = self._new_manifest(final if self.resumed_complete else None)
+        _take_lock(self.dir, self.run_id)
         self._write_manifest(complete=False)
 
-    def _new_manifest(self) -> dict:
-        run_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
+    def _new_manifest(self, earlier: dict | None, same_run: bool = False) -> dict:
+        """This attempt's manifest, after the attempts of `earlier` (a manifest; None: the
+        first attempt), under `earlier`'s run id where `same_run`."""
         started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        run_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
+        attempts = []
+        if earlier is not None:
+            run_id = earlier["run_id"] if same_run else run_id
+            attempts = [*earlier.get("earlier_attempts", ()), _attempt(earlier)]
         manifest = {"run_id": run_id, "command": self.command, "started": started}
         if self.arguments is not None:
             manifest["arguments"] = self.arguments
+        if attempts:
+            manifest["earlier_attempts"] = attempts
         return manifest
 
     @property
@@ -242,7 +377,7 @@ class RunFolder:
         files = {
             p.relative_to(self.dir).as_posix(): p.stat().st_size
             for p in sorted(self.dir.rglob("*"))
-            if p.is_file() and p.name != MANIFEST
+            if p.is_file() and p.name not in (MANIFEST, LOCK)
         }
         self._write_manifest(complete=True, files=files)
         old = self.final.with_name(f".{self.final.name}.old-{self.run_id}")
@@ -256,6 +391,13 @@ class RunFolder:
             if moved:
                 os.rename(old, self.final)
             raise
+        # The lock goes with the folder: until the rename the unfinished run is held.
+        (self.final / LOCK).unlink(missing_ok=True)
         if moved:
             shutil.rmtree(old, ignore_errors=True)
         return self.final
+
+
+def _attempt(manifest: dict) -> dict:
+    """One earlier attempt of a run, as its manifest recorded it."""
+    return {k: manifest[k] for k in ("run_id", "started", "arguments") if k in manifest}

@@ -105,8 +105,8 @@ def test_system_flags_on_the_command_line(tmp_path, capsys):
     args += ["--t1", "0.2", "--num-save", "5", "--compare-n", "0", "--no-progress"]
     assert main(args) == 0
     assert (out / "summary.json").exists()
-    assert main(["montecarlo", "--system", "nope", "--out", str(out)]) == 1
+    assert main(["montecarlo", "--system", "nope", "--out", str(out)]) == 2
     assert "Unknown system" in capsys.readouterr().err
     bad = ["compare", "--system", "panda", "--uncertain", "d1=0", "--out", str(out)]
-    assert main(bad) == 1
+    assert main(bad) == 2
     assert "NAME=NOMINAL:REAL" in capsys.readouterr().err

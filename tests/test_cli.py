@@ -109,7 +109,7 @@ def test_bad_deployment_values_are_refused_in_one_line(capsys):
         ["--sample-rate", "-5"],
     ):
         try:
-            assert main(["compare", "--out", "unused", "--n", "1", *bad]) == 1
+            assert main(["compare", "--out", "unused", "--n", "1", *bad]) == 2
         except SystemExit as exit_:
             assert exit_.code != 0
         err = capsys.readouterr().err.strip().splitlines()

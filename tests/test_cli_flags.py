@@ -143,7 +143,7 @@ def test_bad_solver_values_are_refused(command, bad, refused):
 @pytest.mark.parametrize("tolerance", [["--rtol", "1e-3"], ["--atol", "1e-3"]])
 def test_fixed_step_with_tolerances_is_refused(command, tolerance, refused):
     """A constant step has no error control: a tolerance given with it would be ignored."""
-    line = refused(command, "--fixed-step", "0.01", *tolerance, code=1)
+    line = refused(command, "--fixed-step", "0.01", *tolerance)
     assert "--fixed-step takes no --rtol or --atol" in line
 
 
@@ -201,7 +201,7 @@ def test_trajectories_keeps_the_first_members(base, kept):
 
 
 def test_negative_trajectories_is_refused(refused):
-    line = refused("montecarlo", "--trajectories", "-1", code=1)
+    line = refused("montecarlo", "--trajectories", "-1")
     assert "--trajectories must be >= 0" in line
 
 

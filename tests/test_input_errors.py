@@ -715,7 +715,7 @@ def test_seed_out_of_range_is_refused_by_the_parser(command, capsys):
 
 
 def test_compare_num_save_one_is_a_clear_error(tmp_path, capsys):
-    assert main(["compare", "--out", str(tmp_path / "c"), "--num-save", "1"]) == 1
+    assert main(["compare", "--out", str(tmp_path / "c"), "--num-save", "1"]) == 2
     assert "--num-save must be at least 2" in capsys.readouterr().err
 
 

@@ -151,7 +151,7 @@ def test_kill_at_every_write_of_a_command(command, tmp_path, monkeypatch, capsys
             monkeypatch.undo()
             assert_complete(out, old)  # the old complete run, untouched
             # A plain rerun is refused with the reason; --resume (or --overwrite) goes on.
-            assert main(args) == 1
+            assert main(args) == 2
             err = capsys.readouterr().err
             assert "unfinished run" in err or "holds run" in err
             if command in RESUMABLE:
@@ -175,11 +175,11 @@ def test_monte_carlo_refuses_up_front(paper, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(phadapt, "monte_carlo", never)
     (tmp_path / "file").write_text("")
     for out, match in (("", "empty"), (str(tmp_path / "file"), "not a folder")):
-        assert main(["montecarlo", "--out", out, "--n", "2", "--no-progress"]) == 1
+        assert main(["montecarlo", "--out", out, "--n", "2", "--no-progress"]) == 2
         assert match in capsys.readouterr().err
     with pytest.raises(ValueError, match="GB"):
         phadapt._batch.check_memory(paper[0], 10**12, 401)
-    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--n", str(10**12)]) == 1
+    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--n", str(10**12)]) == 2
 
 
 @pytest.mark.slow
@@ -211,7 +211,7 @@ def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
     # Defect 6 at the command line: a resume with fewer steps is refused.
     monkeypatch.undo()
     fewer = ["--steps", "1", *COMMANDS["tune"][2:]]
-    assert main(["tune", "--resume", str(out), *fewer]) == 1
+    assert main(["tune", "--resume", str(out), *fewer]) == 2
     assert "at step 2 and this run asks for steps=1" in capsys.readouterr().err
 
 

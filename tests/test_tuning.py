@@ -154,9 +154,9 @@ def test_tune_cli_writes_report(tmp_path, capsys):
     arguments = json.loads((out / "run.json").read_text())["arguments"]
     recorded = [arguments[name] for name in ("rtol", "atol", "max_steps")]
     assert recorded == [1e-7, 1e-9, 20_000]
-    assert main([*args, "--steps", "4", "--resume", str(out), "--rtol", "1e-6"]) == 1
+    assert main([*args, "--steps", "4", "--resume", str(out), "--rtol", "1e-6"]) == 2
     assert "another rtol" in capsys.readouterr().err
-    assert main([*args, "--fixed-step", "0.01", "--rtol", "1e-6"]) == 1
+    assert main([*args, "--fixed-step", "0.01", "--rtol", "1e-6"]) == 2
     assert "--fixed-step takes no --rtol or --atol" in capsys.readouterr().err
 
 

@@ -147,9 +147,21 @@ def run_folder(args, command: str):
         overwrite=args.overwrite,
         resume=resume is not None,
         arguments=recorded_arguments(args),
+        extend=_extends(command),
     )
     args.out = str(folder.final)
+    args._run_folder = folder  # `main` names it when the run is interrupted
     return folder
+
+
+def _extends(command: str) -> tuple[str, ...] | None:
+    """What a complete run of `command` needs for ``--resume`` to extend it (None: it
+    cannot be): a tuning run goes on from its checkpoint."""
+    if command != "tune":
+        return None
+    from .._tuning import CHECKPOINT_NAME
+
+    return (CHECKPOINT_NAME,)
 
 
 def recorded_arguments(args) -> dict:
@@ -160,7 +172,7 @@ def recorded_arguments(args) -> dict:
 
     recorded = {}
     for name, value in sorted(vars(args).items()):
-        if callable(value):  # the subcommand's handler
+        if callable(value) or name.startswith("_"):  # the handler, the run folder
             continue
         try:
             json.dumps(value)

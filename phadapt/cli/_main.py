@@ -7,7 +7,6 @@ import os
 import re
 import sys
 
-from .._robots._validation import URDFError
 from . import _compare, _montecarlo, _reproduce, _systems, _tune
 
 #: The subcommand modules, in the order shown by ``phadapt --help``.
@@ -72,15 +71,19 @@ def main(argv=None) -> int:
     ``python -m phadapt``).
 
     Keeps compiled programs in the persistent compilation cache, then runs the
-    subcommand (XLA's configuration is the one importing phadapt sets). Errors (`ValueError`, `RuntimeError`,
-    `OSError`) are printed as one line on stderr instead of a traceback.
+    subcommand (XLA's configuration is the one importing phadapt sets). Errors are printed
+    as one line on stderr instead of a traceback; an interrupted run (Ctrl-C) names the
+    folder to resume.
 
     **Arguments:**
 
     - `argv`: the arguments (default ``sys.argv[1:]``).
 
-    **Returns:** the exit status: 0 on success, 1 on an error, 2 for a usage error (from
-    argparse, which exits) or a refused ``--urdf`` file.
+    **Returns:** the exit status: 0 on success; 2 when the input is refused (a wrong
+    option or combination of options, a refused ``--urdf`` file, an output folder that
+    holds something else: every `ValueError`, raised before the run or on resuming it);
+    1 when the run fails (`RuntimeError`, `OSError`, `ImportError`, or no usable result);
+    130 when it is interrupted.
     """
     args = build_parser().parse_args(argv)
     try:
@@ -90,12 +93,25 @@ def main(argv=None) -> int:
 
             use_cpu_devices(args.devices)
         return args.handler(args)
-    except URDFError as err:  # the --urdf file is refused: bad input, as argparse's
+    except ValueError as err:  # the input is refused (a URDFError too), as by argparse
         print(f"phadapt: error: {err}", file=sys.stderr)
         return 2
-    except (ValueError, RuntimeError, OSError, ImportError) as err:
+    except (RuntimeError, OSError, ImportError) as err:
         print(f"phadapt: error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"phadapt: {_interrupted(args)}", file=sys.stderr)
+        return 130
+
+
+def _interrupted(args) -> str:
+    """What an interrupted command tells: the unfinished folder and how to go on."""
+    folder = getattr(args, "_run_folder", None)
+    if folder is None or not folder.dir.exists():
+        return "interrupted"
+    if hasattr(args, "resume"):
+        return f"interrupted; resume with --resume {folder.final}"
+    return f"interrupted; {folder.dir} is unfinished: rerun with --overwrite to start again"
 
 
 if __name__ == "__main__":

@@ -112,6 +112,8 @@ def run(args) -> int:
 
     if args.compare_n < 0 or args.trajectories < 0:
         raise ValueError("--compare-n and --trajectories must be >= 0.")
+    if args.num_save < 2:  # refused before OUT.partial is made, as compare does
+        raise ValueError(f"--num-save must be at least 2, got {args.num_save}.")
     system, laws, sampler, options, deployment = _setup(args)
     main_law = "nominal" if args.nominal else "adaptive"
     other_law = "adaptive" if args.nominal else "nominal"
@@ -129,12 +131,7 @@ def run(args) -> int:
     )
     n_other = min(args.compare_n, args.n)
     check_size(system, args.n, args.num_save)
-    folder = run_folder(args, "montecarlo")
-    if folder.resumed_complete:
-        raise ValueError(
-            f"{folder.final} holds a complete run: nothing to resume (pass --overwrite "
-            "instead of --resume to run it again)."
-        )
+    folder = run_folder(args, "montecarlo")  # a complete run is not resumed: refused
     out = folder.dir
     comparison = None
     main_traced = threading.Event()
