@@ -172,15 +172,24 @@ def _holds_only_scraps(folder: pathlib.Path) -> bool:
     return all(p in scraps for p in folder.iterdir())
 
 
+def _read_lock(folder: pathlib.Path) -> dict | None:
+    """The lock of `folder` (run id, command, pid, host), or None: none, or unreadable."""
+    try:
+        lock = json.loads((folder / LOCK).read_text())
+        lock["pid"], lock["host"] = int(lock["pid"]), str(lock["host"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return lock
+
+
 def _lock_holder(folder: pathlib.Path) -> dict | None:
     """The process that holds `folder`'s lock, where it is alive (or may be: on another
     host), else None: no lock, an unreadable one, one of a process that has ended, or one
     of this very process (an earlier attempt in the same interpreter, which is over)."""
-    try:
-        holder = json.loads((folder / LOCK).read_text())
-        pid, host = int(holder["pid"]), str(holder["host"])
-    except (OSError, ValueError, TypeError, KeyError):
+    holder = _read_lock(folder)
+    if holder is None:
         return None
+    pid, host = holder["pid"], holder["host"]
     if host != socket.gethostname():
         return holder
     if pid == os.getpid():
@@ -192,7 +201,7 @@ def _lock_holder(folder: pathlib.Path) -> dict | None:
     except ProcessLookupError:
         return None
     except PermissionError:  # alive, another user's
-        return holder
+        pass
     return holder
 
 
@@ -206,10 +215,11 @@ def _refuse_if_locked(folder: pathlib.Path) -> None:
         )
 
 
-def _take_lock(folder: pathlib.Path, run_id: str) -> None:
+def _take_lock(folder: pathlib.Path, run_id: str, command: str) -> None:
     """Hold `folder`'s lock for this process, replacing a stale one; **raises**
     `ValueError` naming the run that holds it."""
-    text = json.dumps({"run_id": run_id, "pid": os.getpid(), "host": socket.gethostname()})
+    host = socket.gethostname()
+    text = json.dumps({"run_id": run_id, "command": command, "pid": os.getpid(), "host": host})
     for _ in range(2):
         try:
             fd = os.open(folder / LOCK, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -255,23 +265,18 @@ class RunFolder:
         arguments: dict | None = None,
         extend: tuple[str, ...] | None = None,
     ):
-        if out is not None and str(out).strip():
-            name = pathlib.Path(out).name.removesuffix(_PARTIAL)
-            for path in (
-                pathlib.Path(out).with_name(name),
-                pathlib.Path(out).with_name(name + _PARTIAL),
-            ):
-                if path.is_symlink():
-                    raise ValueError(
-                        f"{path} is a symbolic link; phadapt writes only into a folder of "
-                        "its own: choose another --out."
-                    )
         out = check_output_location(out)
         self.arguments = arguments
         if out.name.endswith(_PARTIAL):
             out = out.with_name(out.name[: -len(_PARTIAL)])
         self.final, self.command = out, command
         self.dir = out.with_name(out.name + _PARTIAL)
+        for path in (out, self.dir):  # never followed: phadapt writes only its own folder
+            if path.is_symlink():
+                raise ValueError(
+                    f"{path} is a symbolic link; phadapt writes only into a folder of its "
+                    "own: choose another --out."
+                )
         final = read_manifest(out) if out.exists() else None
         if not _is_empty(out) and final is None:
             raise ValueError(
@@ -287,9 +292,10 @@ class RunFolder:
                     f"{self.dir} holds files that are not a phadapt run; move it away first."
                 )
             _refuse_if_locked(self.dir)
-        earlier = staged if self.dir.exists() else final
-        if resume and earlier is not None and earlier.get("command") != command:
-            theirs = earlier.get("command")
+        # A run killed before its manifest is named by its lock.
+        earlier = (staged or _read_lock(self.dir)) if self.dir.exists() else final
+        theirs = (earlier or {}).get("command", command)
+        if resume and theirs != command:
             raise ValueError(
                 f"{self.dir if self.dir.exists() else out} holds a run of `phadapt {theirs}`, "
                 f"not of `phadapt {command}`: resume it with its own command, or choose "
@@ -324,13 +330,13 @@ class RunFolder:
         self.resumed_complete = resume and not self.dir.exists()
         if self.dir.exists() and resume:  # continue the unfinished run
             self._manifest = self._new_manifest(staged, same_run=True)
-            _take_lock(self.dir, self.run_id)
+            _take_lock(self.dir, self.run_id, command)
             for stale in _phadapt_temp_files(self.dir):  # a write killed before its rename
                 stale.unlink(missing_ok=True)
             self._write_manifest(complete=False)
             return
         if self.dir.exists():  # --overwrite: discard the unfinished run, once it is ours
-            _take_lock(self.dir, "discarding")
+            _take_lock(self.dir, "discarding", command)
             shutil.rmtree(self.dir)
         self.dir.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -339,7 +345,7 @@ class RunFolder:
             raise ValueError(f"Another run is writing {self.dir}; wait for it.") from None
         # Extending a complete run is a new run that carries the old one's history.
         self._manifest = self._new_manifest(final if self.resumed_complete else None)
-        _take_lock(self.dir, self.run_id)
+        _take_lock(self.dir, self.run_id, command)
         self._write_manifest(complete=False)
 
     def _new_manifest(self, earlier: dict | None, same_run: bool = False) -> dict:

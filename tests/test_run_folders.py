@@ -112,6 +112,14 @@ RESUMABLE = ("montecarlo", "tune")
 RESULTS = {"montecarlo": "results.npz", "reproduce": "summary.json"}
 
 
+def disk(folder):
+    """Every path under `folder` and the bytes of its files."""
+    return {
+        p: p.read_bytes() if p.is_file() else None
+        for p in sorted(pathlib.Path(folder).rglob("*"))
+    }
+
+
 def result_of(command, out):
     if command == "montecarlo":
         with np.load(out / "results.npz") as data:
@@ -150,12 +158,20 @@ def test_kill_at_every_write_of_a_command(command, tmp_path, monkeypatch, capsys
         except Killed:
             monkeypatch.undo()
             assert_complete(out, old)  # the old complete run, untouched
-            # A plain rerun is refused with the reason; --resume (or --overwrite) goes on.
+            # A plain rerun is refused with the reason, and so is a resume by another
+            # command, both leaving the disk as it was; --resume (or --overwrite) goes on.
+            before = disk(tmp_path)
             assert main(args) == 2
             err = capsys.readouterr().err
             assert "unfinished run" in err or "holds run" in err
+            other = "tune" if command == "montecarlo" else "montecarlo"
+            assert main([other, "--resume", str(out), *COMMANDS[other]]) == 2
+            assert f"not of `phadapt {other}`" in capsys.readouterr().err
+            assert disk(tmp_path) == before
             if command in RESUMABLE:
                 assert main([command, "--resume", str(out), *COMMANDS[command]]) == 0
+                if pathlib.Path(f"{out}.partial", MANIFEST) in before:  # a recorded attempt
+                    assert "earlier_attempts" in read_manifest(out)
             else:
                 assert main([*args, "--overwrite"]) == 0
             old = assert_complete(out)["run_id"]

@@ -203,6 +203,12 @@ def test_a_partial_killed_before_its_manifest_is_taken_on(tmp_path):
     (tmp_path / "out.partial" / ".run.json.phadapt-0a1b2c3d.tmp").write_text("{")
     folder = RunFolder(out, "fake", resume=True)
     assert folder.commit() == out and set(assert_complete(out)["files"]) == set()
+    # Killed between its lock and its manifest: the lock names the command.
+    (RunFolder(out, "fake", overwrite=True).dir / "run.json").unlink()
+    with pytest.raises(ValueError, match="run of `phadapt fake`, not of `phadapt other`"):
+        RunFolder(out, "other", resume=True)
+    RunFolder(out, "fake", resume=True).commit()
+    assert_complete(out)
 
 
 # -- 11: a live run's folder is its own ------------------------------------------------------
