@@ -328,6 +328,7 @@ class RunFolder:
             )
         # -- checked: from here on the disk is touched ---------------------------------
         self.resumed_complete = resume and not self.dir.exists()
+        self.created = False  # whether this attempt made OUT.partial (`discard_refused`)
         if self.dir.exists() and resume:  # continue the unfinished run
             self._manifest = self._new_manifest(staged, same_run=True)
             _take_lock(self.dir, self.run_id, command)
@@ -341,6 +342,7 @@ class RunFolder:
         self.dir.parent.mkdir(parents=True, exist_ok=True)
         try:
             os.mkdir(self.dir)
+            self.created = True
         except FileExistsError:
             raise ValueError(f"Another run is writing {self.dir}; wait for it.") from None
         # Extending a complete run is a new run that carries the old one's history.
@@ -363,6 +365,14 @@ class RunFolder:
         if attempts:
             manifest["earlier_attempts"] = attempts
         return manifest
+
+    def discard_refused(self) -> None:
+        """Remove ``OUT.partial`` where this attempt made it and its input was then
+        refused (a refusal leaves the disk as it was); an unfinished run it continued
+        stays, to resume."""
+        if self.created and self.dir.is_dir():
+            shutil.rmtree(self.dir)
+            self.created = False
 
     @property
     def run_id(self) -> str:

@@ -229,6 +229,7 @@ def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
     fewer = ["--steps", "1", *COMMANDS["tune"][2:]]
     assert main(["tune", "--resume", str(out), *fewer]) == 2
     assert "at step 2 and this run asks for steps=1" in capsys.readouterr().err
+    assert not (tmp_path / "t.partial").exists()  # the refusal left the disk as it was
 
 
 def test_the_manifest_names_the_version_of_a_source_checkout(monkeypatch):

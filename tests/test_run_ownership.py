@@ -78,6 +78,24 @@ def test_refused_resume_creates_no_partial(tmp_path, monkeypatch, capsys):
     assert snapshot(out) == before and read_manifest(out)["run_id"] == run_id
 
 
+def test_input_refused_after_the_folder_leaves_none(tmp_path, monkeypatch, capsys):
+    """A refusal that comes once OUT.partial is made (the API's own checks) removes it;
+    an unfinished run that a refused resume continued stays."""
+
+    def refuses(*args, **kwargs):
+        raise ValueError("`t1` must be positive")
+
+    monkeypatch.setattr(phadapt, "monte_carlo", refuses)
+    out = tmp_path / "mc"
+    assert main(["montecarlo", *MC, "--out", str(out)]) == 2
+    one_line_error(capsys, "`t1` must be positive")
+    assert list(tmp_path.iterdir()) == []
+    unfinished(out, "montecarlo")
+    before = snapshot(tmp_path / "mc.partial")
+    assert main(["montecarlo", *MC, "--resume", str(out)]) == 2
+    assert snapshot(tmp_path / "mc.partial").keys() == before.keys()
+
+
 def test_tune_extends_only_a_run_with_its_checkpoint(tmp_path):
     out = tmp_path / "t"
     complete_run(out, "tune", {"tuning.json": "{}"})

@@ -94,6 +94,9 @@ def main(argv=None) -> int:
             use_cpu_devices(args.devices)
         return args.handler(args)
     except ValueError as err:  # the input is refused (a URDFError too), as by argparse
+        folder = getattr(args, "_run_folder", None)
+        if folder is not None:
+            folder.discard_refused()
         print(f"phadapt: error: {err}", file=sys.stderr)
         return 2
     except (RuntimeError, OSError, ImportError) as err:
