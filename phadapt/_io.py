@@ -371,7 +371,7 @@ class RunFolder:
         refused (a refusal leaves the disk as it was); an unfinished run it continued
         stays, to resume."""
         if self.created and self.dir.is_dir():
-            shutil.rmtree(self.dir)
+            shutil.rmtree(self.dir, ignore_errors=True)  # the refusal is what is reported
             self.created = False
 
     @property

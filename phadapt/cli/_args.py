@@ -150,7 +150,7 @@ def run_folder(args, command: str):
         extend=_extends(command),
     )
     args.out = str(folder.final)
-    args._run_folder = folder  # `main` names it when the run is interrupted
+    args._run_folder = folder  # `main` discards it on a refusal, names it on Ctrl-C
     return folder
 
 
