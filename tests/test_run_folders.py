@@ -112,6 +112,14 @@ RESUMABLE = ("montecarlo", "tune")
 RESULTS = {"montecarlo": "results.npz", "reproduce": "summary.json"}
 
 
+def disk(folder):
+    """Every path under `folder` and the bytes of its files."""
+    return {
+        p: p.read_bytes() if p.is_file() else None
+        for p in sorted(pathlib.Path(folder).rglob("*"))
+    }
+
+
 def result_of(command, out):
     if command == "montecarlo":
         with np.load(out / "results.npz") as data:
@@ -150,12 +158,20 @@ def test_kill_at_every_write_of_a_command(command, tmp_path, monkeypatch, capsys
         except Killed:
             monkeypatch.undo()
             assert_complete(out, old)  # the old complete run, untouched
-            # A plain rerun is refused with the reason; --resume (or --overwrite) goes on.
-            assert main(args) == 1
+            # A plain rerun is refused with the reason, and so is a resume by another
+            # command, both leaving the disk as it was; --resume (or --overwrite) goes on.
+            before = disk(tmp_path)
+            assert main(args) == 2
             err = capsys.readouterr().err
             assert "unfinished run" in err or "holds run" in err
+            other = "tune" if command == "montecarlo" else "montecarlo"
+            assert main([other, "--resume", str(out), *COMMANDS[other]]) == 2
+            assert f"not of `phadapt {other}`" in capsys.readouterr().err
+            assert disk(tmp_path) == before
             if command in RESUMABLE:
                 assert main([command, "--resume", str(out), *COMMANDS[command]]) == 0
+                if pathlib.Path(f"{out}.partial", MANIFEST) in before:  # a recorded attempt
+                    assert "earlier_attempts" in read_manifest(out)
             else:
                 assert main([*args, "--overwrite"]) == 0
             old = assert_complete(out)["run_id"]
@@ -175,11 +191,11 @@ def test_monte_carlo_refuses_up_front(paper, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(phadapt, "monte_carlo", never)
     (tmp_path / "file").write_text("")
     for out, match in (("", "empty"), (str(tmp_path / "file"), "not a folder")):
-        assert main(["montecarlo", "--out", out, "--n", "2", "--no-progress"]) == 1
+        assert main(["montecarlo", "--out", out, "--n", "2", "--no-progress"]) == 2
         assert match in capsys.readouterr().err
     with pytest.raises(ValueError, match="GB"):
         phadapt._batch.check_memory(paper[0], 10**12, 401)
-    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--n", str(10**12)]) == 1
+    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--n", str(10**12)]) == 2
 
 
 @pytest.mark.slow
@@ -211,8 +227,9 @@ def test_tune_unusable_result_exits_non_zero(tmp_path, monkeypatch, capsys):
     # Defect 6 at the command line: a resume with fewer steps is refused.
     monkeypatch.undo()
     fewer = ["--steps", "1", *COMMANDS["tune"][2:]]
-    assert main(["tune", "--resume", str(out), *fewer]) == 1
+    assert main(["tune", "--resume", str(out), *fewer]) == 2
     assert "at step 2 and this run asks for steps=1" in capsys.readouterr().err
+    assert not (tmp_path / "t.partial").exists()  # the refusal left the disk as it was
 
 
 def test_the_manifest_names_the_version_of_a_source_checkout(monkeypatch):
