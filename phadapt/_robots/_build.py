@@ -36,6 +36,7 @@ from ._kinematics import (
 )
 from ._parameters import Friction, Payload, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain
+from ._validation import MAX_MAGNITUDE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +145,8 @@ def load_robot(
     payloads = _as_payloads(payload)
     friction = friction if isinstance(friction, Friction) else Friction(viscous=friction or 0.0)
     defaults = _default_values(chain, payloads, friction)
+    for name, value in defaults.items():  # the payloads' and friction's values
+        _check_magnitude(f"`{name}`", value)
     uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
@@ -176,7 +179,8 @@ def load_robot(
         return inertial_torque(chain, q, a, u, w, body_parameters(params))
 
     damping = jit_arrays(_damping_fn(chain.dof, friction))
-    system = MechanicalSystem(
+    system = _checked_system(
+        path,
         mass_matrix=mass,
         potential=energy,
         damping=damping,
@@ -193,6 +197,15 @@ def load_robot(
         constants=constants,
     )
     return RobotModel(system, chain, payloads, body_parameters, time.perf_counter() - start)
+
+
+def _checked_system(path, **fields) -> MechanicalSystem:
+    """The robot's `MechanicalSystem`; its eager checks' refusal names the URDF (the
+    user wrote the file, not the functions phadapt built from it)."""
+    try:
+        return MechanicalSystem(**fields)
+    except ValueError as error:
+        raise ValueError(f"The robot of {path} is refused: {error}") from None
 
 
 def _as_payloads(payload) -> tuple[Payload, ...]:
@@ -294,7 +307,20 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
                 defaults[name] if nom is None else float(nom),
                 defaults[name] if re is None else float(re),
             )
+            for label, value in zip(("nominal", "real"), pairs[name], strict=True):
+                _check_magnitude(f"The {label} value of `uncertain[{name!r}]`", value)
     return pairs
+
+
+def _check_magnitude(label: str, value: float) -> None:
+    """Refuse a value no robot has (the URDF's own values are held to the same bound):
+    past it, ``M(q)``'s rounding swamps its smallest eigenvalue and the checks would
+    blame the dynamics instead of the value."""
+    if not abs(value) <= MAX_MAGNITUDE:
+        raise ValueError(
+            f"{label} must be finite and at most {MAX_MAGNITUDE:g} in magnitude, "
+            f"got {value:g}."
+        )
 
 
 def _body_parameters_fn(chain: Chain, payloads):

@@ -94,10 +94,17 @@ def validate(system) -> None:
                 )
             smallest = float(np.linalg.eigvalsh(mass)[0])
             if not smallest > 1e-12 * scale:
+                # A positive eigenvalue this far below the largest entry is lost in the
+                # rounding of the others: say so, not "not positive definite".
+                what = (
+                    f"is numerically singular (smallest eigenvalue {smallest:.3g}, below "
+                    f"1e-12 of its largest entry {scale:.3g})"
+                    if smallest > 0
+                    else f"is not positive definite (smallest eigenvalue {smallest:.3g})"
+                )
                 raise ValueError(
-                    f"`mass_matrix` is not positive definite at q={q.round(3)} "
-                    f"with the {label} parameters (smallest eigenvalue {smallest:.3g}). "
-                    "Check the parameter values and the formula."
+                    f"`mass_matrix` {what} at q={q.round(3)} with the {label} "
+                    "parameters. Check the parameter values and the formula."
                 )
             damping = terms["damping"][i, j]
             sym = 0.5 * (damping + damping.T)
@@ -139,18 +146,39 @@ def validate(system) -> None:
 #: by O(1); the differences are good to ~1e-9).
 _DIFFERENCE_STEP = 1e-5
 _DIFFERENCE_RTOL = 1e-6
+#: The differences' rounding error, in units of ``eps |f| / h`` (``|f|``: the magnitude of
+#: the terms differenced): a derivative that is truly zero is computed as this rounding,
+#: which a tolerance relative to the derivative alone would refuse. 1e3 covers the few
+#: roundings of each term; a wrong formula is still off by O(|f|), 1e7 times more.
+_ROUNDING_FACTOR = 1e3
+
+
+def _step(q) -> float:
+    return _DIFFERENCE_STEP * (1.0 + float(jnp.max(jnp.abs(q))))
 
 
 def _central_difference(fn, q, direction):
-    h = _DIFFERENCE_STEP * (1.0 + float(jnp.max(jnp.abs(q))))
+    h = _step(q)
     return (fn(q + h * direction) - fn(q - h * direction)) / (2.0 * h)
 
 
-def _check_close(given, expected, label: str, q) -> None:
+def _rounding(q, *magnitudes) -> float:
+    """The rounding error of central differences, at `q`, of terms whose magnitudes are
+    `magnitudes` (e.g. ``|x| |M| |y|`` for a form)."""
+    return _ROUNDING_FACTOR * float(np.finfo(float).eps) * sum(magnitudes) / _step(q)
+
+
+def _size(vector) -> float:
+    return float(np.sum(np.abs(np.asarray(vector, float))))
+
+
+def _check_close(given, expected, label: str, q, rounding: float) -> None:
+    """Refuse `given` unless it equals `expected` (central differences) to their
+    truncation (relative) and their `rounding` (absolute, from `_rounding`)."""
     given, expected = np.asarray(given, float), np.asarray(expected, float)
-    scale = float(np.max(np.abs(expected))) + 1e-12
+    tolerance = _DIFFERENCE_RTOL * float(np.max(np.abs(expected))) + rounding + 1e-300
     if given.shape != expected.shape or not (
-        float(np.max(np.abs(given - expected))) <= _DIFFERENCE_RTOL * scale
+        float(np.max(np.abs(given - expected))) <= tolerance
     ):
         raise ValueError(f"{label}; it differs at q={np.asarray(q).round(3)}.")
 
@@ -161,17 +189,20 @@ def _validate_form_gradient(system, q, vectors) -> None:
     params = system.params(system.real)
     x, y = vectors[:2]
     eye = np.eye(system.dof)
+
+    def mass_at(q_):
+        return np.asarray(system.mass_matrix(q_, params), float)
+
+    slopes = [_central_difference(mass_at, q, jnp.asarray(e)) for e in eye]
+    mass = float(np.max(np.abs(mass_at(q))))
     for a, b in ((x, y), (x, x)):
-
-        def form(q_, a=a, b=b):
-            return float(quadratic(a, system.mass_matrix(q_, params), b))
-
-        expected = [_central_difference(form, q, jnp.asarray(e)) for e in eye]
+        a, b = np.asarray(a, float), np.asarray(b, float)
         _check_close(
             system.fast_paths.mass_form_gradient(q, a, b, params),
-            expected,
+            [a @ slope @ b for slope in slopes],
             "`mass_form_gradient(q, x, y, params)` must equal d/dq (x^T M(q) y)",
             q,
+            _rounding(q, _size(a) * mass * _size(b)),
         )
 
 
@@ -183,6 +214,8 @@ def _validate_covector(system, q, vectors) -> None:
     x, y, u, w, g = vectors[:5]
 
     def scalar(theta):
+        """The scalar at `theta`, and the magnitude of its terms (times the step ``h``:
+        the ``M'`` and ``rho`` terms are differences, the first term is not)."""
         params = system.params(theta)
 
         def form(q_, a, b):
@@ -191,15 +224,22 @@ def _validate_covector(system, q, vectors) -> None:
         def energy(q_):
             return float(system.potential(q_, params))
 
-        return (
+        mass = float(np.max(np.abs(np.asarray(system.mass_matrix(q, params)))))
+        magnitude = _step(q) * _size(x) * mass * _size(y) + (
+            _size(w) * mass * _size(y) + abs(energy(q)) * _size(g)
+        )
+        value = (
             form(q, x, y)
             + _central_difference(lambda r: form(r, w, y), q, u)
             + _central_difference(energy, q, g)
         )
+        return value, magnitude
 
     theta = system.real
-    base = scalar(theta)
-    expected = [scalar(theta.at[j].add(1.0)) - base for j in range(system.num_parameters)]
+    base, base_magnitude = scalar(theta)
+    stepped = [scalar(theta.at[j].add(1.0)) for j in range(system.num_parameters)]
+    expected = [value - base for value, _ in stepped]
+    magnitude = base_magnitude + max(m for _, m in stepped)
     params = system.params(theta)
     given = system.fast_paths.inertia_covector(q, ((x, y),), ((w, u, y),), g, params)
     _check_close(
@@ -208,6 +248,7 @@ def _validate_covector(system, q, vectors) -> None:
         "`inertia_covector` must equal the gradient in params of "
         "x^T M y + x^T M'[u] y + g^T rho (of `mass_matrix` and `potential`)",
         q,
+        _rounding(q, magnitude),
     )
 
 
@@ -235,10 +276,15 @@ def _validate_inertial_torque(system, q, vectors) -> None:
         - 0.5 * np.asarray(kinetic_gradient)
         + np.asarray(rho)
     )
+    mass = float(np.max(np.abs(mass_at(q))))
+    magnitude = _step(q) * mass * _size(a) + (
+        mass * _size(u) * _size(w) + mass * _size(u) ** 2 + abs(energy(q))
+    )
     _check_close(
         system.fast_paths.inertial_torque(q, a, u, w, params),
         expected,
         "`inertial_torque(q, a, u, w, params)` must equal M a + M'[u] w - 1/2 d/dq "
         "(u^T M u) + rho (of `mass_matrix` and `potential`)",
         q,
+        _rounding(q, magnitude),
     )
