@@ -24,6 +24,7 @@ the user's programs keep XLA's defaults.
 """
 
 import os
+import sys
 
 import jax
 
@@ -71,3 +72,22 @@ def configure_process() -> None:
     _enable_x64()
     _avoid_xla_cpu_stalls()
     _one_device_per_core()
+
+
+_said_float32 = []
+
+
+def command_precision() -> str:
+    """The float precision a command computes in, ``"float64"`` or ``"float32"`` (for
+    its report); float32 is said once on stderr, since its certificates are not read."""
+    if jax.config.jax_enable_x64:
+        return "float64"
+    if not _said_float32:
+        _said_float32.append(True)
+        print(
+            f"phadapt: warning: float64 is off ({X64_ENV_VAR}=0 or jax_enable_x64 "
+            "turned off): computing in float32, and the certificates (38) and (45) are "
+            "not checked at that precision.",
+            file=sys.stderr,
+        )
+    return "float32"

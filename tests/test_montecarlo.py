@@ -266,6 +266,7 @@ def test_failed_members_flagged_and_excluded(batch, adaptive):
         "MAX_STEPS_REACHED": 1,
         "SOLVER_FAILURE": 0,
         "NON_FINITE": 1,
+        "DIVERGED": 0,
     }
     listed = {m["index"]: m for m in summary["failed_members"]}
     assert sorted(listed) == [2, 5] and listed[2]["status"] == "NON_FINITE"

@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import functools
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 
 import jax
@@ -142,6 +143,7 @@ def load_robot(
         locked_joints=locked_joints,
         gravity=gravity,
     )
+    _check_dof(path, chain.dof)
     payloads = _as_payloads(payload)
     friction = friction if isinstance(friction, Friction) else Friction(viscous=friction or 0.0)
     defaults = _default_values(chain, payloads, friction)
@@ -197,6 +199,30 @@ def load_robot(
         constants=constants,
     )
     return RobotModel(system, chain, payloads, body_parameters, time.perf_counter() - start)
+
+
+#: The most moving joints a robot may have, and the count from which its build is
+#: announced: the recursions are unrolled over the chain, so compiling them takes time
+#: and memory growing faster than the joints (minutes and gigabytes past a hundred),
+#: while the arms phadapt models have a few tens at most.
+MAX_DOF = 64
+SLOW_DOF = 24
+
+
+def _check_dof(path, dof: int) -> None:
+    if dof > MAX_DOF:
+        raise ValueError(
+            f"The robot of {path} has {dof} moving joints; at most {MAX_DOF} are "
+            "supported (compiling its unrolled dynamics would take many minutes and "
+            "gigabytes): lock joints (`locked_joints`) or end the chain earlier "
+            "(`tip_link`)."
+        )
+    if dof > SLOW_DOF:
+        warnings.warn(
+            f"The robot of {path} has {dof} moving joints: compiling its dynamics takes "
+            "minutes at this size.",
+            stacklevel=3,
+        )
 
 
 def _checked_system(path, **fields) -> MechanicalSystem:
@@ -318,8 +344,7 @@ def _check_magnitude(label: str, value: float) -> None:
     blame the dynamics instead of the value."""
     if not abs(value) <= MAX_MAGNITUDE:
         raise ValueError(
-            f"{label} must be finite and at most {MAX_MAGNITUDE:g} in magnitude, "
-            f"got {value:g}."
+            f"{label} must be finite and at most {MAX_MAGNITUDE:g} in magnitude, got {value:g}."
         )
 
 

@@ -10,6 +10,7 @@ from ._batching import (
     automatic_batching as automatic_batching,
 )
 from ._closed_loop import (
+    DIVERGENCE_BOUND as DIVERGENCE_BOUND,
     NUM_INTEGRALS as NUM_INTEGRALS,
     ClosedLoopSolution as ClosedLoopSolution,
     Observation as Observation,
@@ -54,6 +55,7 @@ from ._own_steps import (
 from ._sampled import (
     NOISE_STREAM as NOISE_STREAM,
     Deployment as Deployment,
+    check_sample_memory as check_sample_memory,
     initialized as initialized,
     solve_sampled as solve_sampled,
 )

@@ -13,6 +13,13 @@ from .._controllers import AbstractController
 from .._custom_types import Array, Bool, Float, Int, Vector
 from .._systems import MechanicalSystem, smallest_eigenvalue
 
+#: A sampled loop has `Status.DIVERGED` once its q, p or estimates exceed this times
+#: ``1 + max |x(0)|``: no tracking loop moves 1e12 times its initial scale, and the bound
+#: lies far below overflow (1e308 in float64, 3e38 in float32), so a member growing
+#: without bound is caught while its numbers are still finite (the integrals, squares of
+#: those, are left out: they would cross first and say nothing more).
+DIVERGENCE_BOUND = 1e12
+
 #: Integrals accumulated inside the ODE: int ||qbar||^2, int ||ybar||^2, int ||u||^2.
 NUM_INTEGRALS = 3
 
@@ -21,13 +28,16 @@ class Status(enum.IntEnum):
     """Outcome of one closed-loop solve (one batch member), an `enum.IntEnum`:
     ``SUCCESS = 0``, ``MAX_STEPS_REACHED = 1`` (raise ``max_steps`` in `solver_options`),
     ``SOLVER_FAILURE = 2`` (step size underflow or another diffrax failure) and
-    ``NON_FINITE = 3`` (the solver finished but the state holds NaN or inf).
+    ``NON_FINITE = 3`` (the solver finished but the state holds NaN or inf) and
+    ``DIVERGED = 4`` (a sampled-data loop whose state left every sane bound: its fixed
+    steps never fail on their own).
     """
 
     SUCCESS = 0
     MAX_STEPS_REACHED = 1
     SOLVER_FAILURE = 2  # step size underflow or another diffrax failure
     NON_FINITE = 3  # NaN or inf in the state, or in the right-hand side at the start
+    DIVERGED = 4  # a sampled loop's state beyond `DIVERGENCE_BOUND` times its scale
 
     def advice(self) -> str:
         """What a failure of this kind means and what to change (for error messages)."""
@@ -43,6 +53,9 @@ _ADVICE = {
     Status.NON_FINITE: "the state or its rate is NaN or inf (an overflow, or NaN from the "
     "model, the trajectory or the initial state): check those values; raising `max_steps` "
     "will not help",
+    Status.DIVERGED: f"the sampled loop diverged (its state grew beyond "
+    f"{DIVERGENCE_BOUND:g} times its initial scale): raise the sample rate, shorten the "
+    "delay or lower the gains",
 }
 
 

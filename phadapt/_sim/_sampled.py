@@ -20,6 +20,7 @@ closed loop (`phadapt.solve`) at first order in ``h`` (tests/test_sampled.py).
 """
 
 import dataclasses
+import os
 
 import diffrax
 import equinox as eqx
@@ -27,12 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import is_concrete
+from .._checks import is_concrete, is_integer
 from .._controllers import AbstractController, BlendedTrajectory
 from .._custom_types import Array, Float
 from .._systems import MechanicalSystem, smallest_eigenvalue
 from ._closed_loop import (
+    DIVERGENCE_BOUND,
     Observation,
+    Status,
     _layout,
     _zhat_or_zeros,
     lyapunov_and_rate,
@@ -44,6 +47,12 @@ from ._lanes import lane_batched
 #: ``fold_in`` constant that separates a member's sensor/disturbance stream from the
 #: draws of its sampler (both start from ``jax.random.fold_in(key, index)``).
 NOISE_STREAM = 0x6E6F6973
+
+
+def _python_int(value):
+    """A NumPy integer as a Python int (a static field must hash and compare as one);
+    anything else as it is, for `Deployment.__check_init__` to refuse."""
+    return int(value) if is_integer(value) else value
 
 
 class Deployment(eqx.Module):
@@ -90,16 +99,18 @@ class Deployment(eqx.Module):
     **Raises:** `ValueError` for a `sample_rate` that is not a positive finite number, a
     negative or non-integer `delay_samples`, ``substeps < 1``, a `sensor` or `actuator` of
     the wrong type, a non-ideal sensor, actuator or delay without a `sample_rate`, or a
-    `blend_time` that is not positive and finite.
+    `blend_time` that is not positive and finite; where the save times are known
+    (`on_grid`, called by `simulate`, `monte_carlo`, `compare` and `tune`), a
+    `delay_samples` as long as the horizon (no torque would ever reach the plant).
     """
 
     sample_rate: float | None = eqx.field(static=True, default=None)
-    delay_samples: int = eqx.field(static=True, default=0)
+    delay_samples: int = eqx.field(static=True, default=0, converter=_python_int)
     # Built per instance: a default made at class creation would start JAX's backend at
     # `import phadapt`, before the user (or `--devices`) could choose the device count.
     sensor: Sensor = eqx.field(default_factory=Sensor)
     actuator: Actuator = eqx.field(default_factory=Actuator)
-    substeps: int = eqx.field(static=True, default=1)
+    substeps: int = eqx.field(static=True, default=1, converter=_python_int)
     blend_time: Float[Array, ""] | None = None
     samples_per_save: int | None = eqx.field(static=True, default=None)
 
@@ -113,11 +124,11 @@ class Deployment(eqx.Module):
             raise ValueError(
                 f"`sample_rate` must be a positive number [Hz], got {self.sample_rate!r}."
             )
-        if not (isinstance(self.delay_samples, int) and self.delay_samples >= 0):
+        if not (is_integer(self.delay_samples) and self.delay_samples >= 0):
             raise ValueError(
                 f"`delay_samples` must be an int >= 0, got {self.delay_samples!r}."
             )
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+        if not (is_integer(self.substeps) and self.substeps >= 1):
             raise ValueError(f"`substeps` must be an int >= 1, got {self.substeps!r}.")
         if not isinstance(self.sensor, Sensor) or not isinstance(self.actuator, Actuator):
             raise ValueError("`sensor` must be a Sensor and `actuator` an Actuator.")
@@ -167,7 +178,7 @@ class Deployment(eqx.Module):
         **Returns:** a `Deployment` with `samples_per_save` set.
 
         **Raises:** `ValueError` if the save times are not a whole number (>= 1) of
-        samples apart.
+        samples apart, or if `delay_samples` is not shorter than the horizon.
         """
         if not self.sampled:
             return self
@@ -180,7 +191,51 @@ class Deployment(eqx.Module):
                 f"{self.sample_rate} Hz (got {gaps[0]:.6g} samples): choose num_save so that "
                 "(t1 - t0) * sample_rate / (num_save - 1) is an integer."
             )
+        num_samples = per * (ts.shape[0] - 1)
+        if self.delay_samples >= num_samples:
+            # u_k acts from sample k + K on: no torque would reach the plant at all.
+            raise ValueError(
+                f"`delay_samples` ({self.delay_samples}) must be shorter than the horizon's "
+                f"{num_samples} samples at {self.sample_rate} Hz: no torque would ever be "
+                "applied."
+            )
         return dataclasses.replace(self, samples_per_save=per)
+
+
+def check_sample_memory(deployment, t1: float, num_save: int, dof: int, members: int) -> None:
+    """Refuse, before anything is computed or written, a sampled batch of `members`
+    solved at once whose save intervals hold more samples than memory.
+
+    The loop over one save interval's samples keeps about ``8 (4 dof + 4)`` bytes per
+    member and sample (the 2R arm's needs 64 without noise; the noise draws add
+    ``16 dof``), so a high `sample_rate` with few save times runs out of memory late.
+
+    **Arguments:**
+
+    - `deployment`: the `Deployment` (or `None`: nothing to check); `t1`: the horizon
+      [s] from 0; `num_save`: the save times; `dof`: the system's joints; `members`: the
+      members solved at once (a chunk).
+
+    **Returns:** `None`.
+
+    **Raises:** `ValueError` with the estimate.
+    """
+    if deployment is None or not deployment.sampled or not int(num_save) >= 2:
+        return  # nothing sampled, or a grid the solve itself refuses
+    per_interval = float(t1) * deployment.sample_rate / (int(num_save) - 1)
+    needed = int(members) * per_interval * 8 * (4 * dof + 4)
+    try:
+        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
+        return
+    if needed > available:
+        raise ValueError(
+            f"{per_interval:.3g} samples per save interval ({deployment.sample_rate:g} Hz, "
+            f"{num_save} save times over {float(t1):g} s) for {members} members at once "
+            f"need about {needed / 1e9:.3g} GB and this machine has "
+            f"{available / 1e9:.3g} GB: save more often (--num-save), or lower the "
+            "sample rate or the chunk."
+        )
 
 
 def initialized(controller: AbstractController, system: MechanicalSystem, x0, blend_time):
@@ -393,7 +448,7 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
         ts, xs, memories
     )
     num_samples = (ts.shape[0] - 1) * per
-    return solution_from_states(
+    sol = solution_from_states(
         system,
         controller,
         ts,
@@ -404,3 +459,12 @@ def solve_sampled(system, controller, x0, ts, *, deployment: Deployment, key, la
         saturation_fraction=memories.saturated[-1] / num_samples,
         balance="none",
     )
+    # Fixed steps never fail on their own: a loop that runs away stays "successful"
+    # until it overflows, so its growth is flagged here (`DIVERGENCE_BOUND`).
+    motion = slice(0, 2 * k + _layout(system, controller).num_adaptive)
+    scale = 1.0 + jnp.max(jnp.abs(x0[motion]))
+    diverged = jnp.any(jnp.abs(xs[:, motion]) > DIVERGENCE_BOUND * scale)
+    status = jnp.where(
+        (sol.status == Status.SUCCESS) & diverged, Status.DIVERGED, sol.status
+    ).astype(sol.status.dtype)
+    return eqx.tree_at(lambda s: s.status, sol, status)

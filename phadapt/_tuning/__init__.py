@@ -15,6 +15,7 @@ from ._cost import TuningCost as TuningCost
 from ._envelope import error_envelope as error_envelope
 from ._members import (
     TuningMembers as TuningMembers,
+    check_member_memory as check_member_memory,
     sample_initial_states as sample_initial_states,
     sample_members as sample_members,
 )

@@ -1,6 +1,8 @@
 """Who the members of a tuning batch are: initial states, real parameters and noise
 streams drawn from a key, or given as flat initial states."""
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -10,7 +12,7 @@ from .._batch import member_inputs, member_noise_key
 from .._checks import is_integer
 from .._controllers import AbstractController
 from .._custom_types import Array, Float
-from .._sim import StateLayout, check_closed_loop, check_key, initial_state
+from .._sim import NUM_INTEGRALS, StateLayout, check_closed_loop, check_key, initial_state
 from .._systems import MechanicalSystem
 from ._cost import TuningCost
 
@@ -139,4 +141,40 @@ def check_states(system, controller, x0s) -> None:
         raise ValueError(
             f"`x0s` must be a batch of flat initial states, shape (n, {size}) with n >= 1 "
             f"(`sample_initial_states`), got {shape}."
+        )
+
+
+def check_member_memory(
+    system: MechanicalSystem, train_batch: int, heldout_batch: int, *, num_save: int = 2
+) -> None:
+    """Refuse, before anything is drawn or written, batches whose members cannot fit in
+    this machine's memory.
+
+    Each member holds at least its initial state, real parameters and noise key, and its
+    solve its state at `num_save` save times: a lower bound on what a step needs (the
+    gradients take more), so what it refuses could never run.
+
+    **Arguments:**
+
+    - `system`: the tuned system.
+    - `train_batch`, `heldout_batch`: the members of a training step and of the
+      held-out evaluation.
+    - `num_save`: the save times of each solve (`TuningCost.save_times`).
+
+    **Returns:** `None`.
+
+    **Raises:** `ValueError` with the estimate, naming the batches.
+    """
+    state = 2 * system.dof + system.num_parameters + NUM_INTEGRALS
+    per_member = 8 * (state * (1 + int(num_save)) + system.num_parameters + 2)
+    needed = (int(train_batch) + int(heldout_batch)) * per_member
+    try:
+        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
+        return
+    if needed > available:
+        raise ValueError(
+            f"A training batch of {train_batch} and a held-out batch of {heldout_batch} "
+            f"members need at least {needed / 1e9:.3g} GB ({per_member} bytes each) and "
+            f"this machine has {available / 1e9:.3g} GB: use a smaller --batch or --heldout."
         )

@@ -173,8 +173,11 @@ def recorded_arguments(args) -> dict:
 # -- deployment: sampled-data control, sensors, actuators, robust adaptation ------------
 
 
-def _kind_and_numbers(text: str, kinds: dict[str, int]) -> tuple[str, list[float]]:
-    """``KIND[:X[:Y]]`` with the number of values each kind takes."""
+def _kind_and_numbers(
+    text: str, kinds: dict[str, int], signed: tuple[str, ...] = ()
+) -> tuple[str, list[float]]:
+    """``KIND[:X[:Y]]`` with the number of values each kind takes, all >= 0 except the
+    first of the `signed` kinds."""
     kind, *rest = text.split(":")
     if kind not in kinds or len(rest) != kinds[kind]:
         forms = ", ".join(k + ":X" * n for k, n in kinds.items())
@@ -183,8 +186,11 @@ def _kind_and_numbers(text: str, kinds: dict[str, int]) -> tuple[str, list[float
         numbers = [float(x) for x in rest]
     except ValueError:
         raise argparse.ArgumentTypeError(f"values must be numbers, got {text}") from None
-    if any(not (x >= 0 and x != float("inf")) for x in numbers):
-        raise argparse.ArgumentTypeError(f"values must be finite and >= 0, got {text}")
+    if any(not abs(x) < float("inf") for x in numbers):
+        raise argparse.ArgumentTypeError(f"values must be finite, got {text}")
+    if any(x < 0 for x in numbers[1 if kind in signed else 0 :]):
+        which = "values after the first" if kind in signed else "values"
+        raise argparse.ArgumentTypeError(f"{which} must be >= 0, got {text}")
     return kind, numbers
 
 
@@ -197,8 +203,10 @@ def velocity_spec(text: str):
 
 
 def disturbance_spec(text: str):
-    """``constant:A``, ``sine:A:HZ`` or ``noise:STD:HZ`` (HZ > 0 for noise)."""
-    kind, numbers = _kind_and_numbers(text, {"constant": 1, "sine": 2, "noise": 2})
+    """``constant:A``, ``sine:A:HZ`` or ``noise:STD:HZ`` (HZ > 0 for noise; A of either
+    sign, as `Disturbance` takes it)."""
+    kinds = {"constant": 1, "sine": 2, "noise": 2}
+    kind, numbers = _kind_and_numbers(text, kinds, signed=("constant", "sine"))
     if kind == "noise" and not numbers[1] > 0:
         raise argparse.ArgumentTypeError(f"noise:STD:HZ needs HZ > 0, got {text}")
     return kind, numbers
@@ -312,6 +320,29 @@ def deployment_from(args, system):
     hardware = not (sensor.ideal and actuator.ideal and args.delay_samples == 0)
     if args.sample_rate is None and hardware:
         refuse("sensors, actuators and delays need --sample-rate HZ")
+    ignored = _solver_options_given(args)
+    if args.sample_rate is not None and ignored:
+        refuse(
+            f"--sample-rate takes no {' or '.join(ignored)}: a sampled loop integrates the "
+            "plant by fixed RK4 substeps per sample, not by the solver"
+        )
+    horizon = getattr(args, "t1", None)
+    if args.sample_rate is not None and horizon is not None:
+        if args.delay_samples >= horizon * args.sample_rate:
+            refuse(
+                f"--delay-samples {args.delay_samples} is not shorter than the horizon "
+                f"(--t1 {horizon:g} s = {horizon * args.sample_rate:g} samples at "
+                f"{args.sample_rate:g} Hz): no torque would ever be applied"
+            )
+    if (
+        getattr(args, "nominal", False)
+        and kind != "plain"
+        and not getattr(args, "compare_n", 0)
+    ):
+        refuse(
+            f"--adaptation {kind} changes the adaptive law only: with --nominal it applies "
+            "to the comparison alone, and --compare-n 0 runs none"
+        )
     if args.sample_rate is None and args.init_trajectory is None:
         return None, adaptation
     deployment = Deployment(
@@ -322,6 +353,18 @@ def deployment_from(args, system):
         blend_time=args.init_trajectory,
     )
     return deployment, adaptation
+
+
+def _solver_options_given(args) -> list[str]:
+    """The solver options (``--fixed-step``, ``--rtol``, ``--atol``) given other than
+    their defaults (a command without `add_solver_arguments`'s job defaults them to None)."""
+    job = getattr(args, "solver_job", None)
+    given = [] if getattr(args, "fixed_step", None) is None else ["--fixed-step"]
+    for name in ("rtol", "atol"):
+        value = getattr(args, name, None)
+        if value is not None and value != (getattr(JOB_DEFAULTS[job], name) if job else None):
+            given.append(f"--{name}")
+    return given
 
 
 def jnp_array(values):

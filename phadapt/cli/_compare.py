@@ -37,10 +37,12 @@ def run(args) -> int:
 
     from .. import UniformSampler, compare, default_controllers, format_table
     from .._batch import check_memory, write_comparison
-    from .._sim import automatic_batching
+    from .._config import command_precision
+    from .._sim import automatic_batching, check_sample_memory
     from ..plot import plot_comparison, save
 
     start = time.perf_counter()
+    precision = command_precision()
     if args.num_save < 2:
         raise ValueError(f"--num-save must be at least 2, got {args.num_save}.")
     args.system = args.model or args.system
@@ -49,6 +51,7 @@ def run(args) -> int:
     deployment, adaptation = deployment_from(args, system)
     options = solver_options_from(args)
     check_memory(system, args.n, args.num_save)
+    check_sample_memory(deployment, args.t1, args.num_save, system.dof, min(args.chunk, args.n))
     folder = run_folder(args, "compare")
     grid = {name: getattr(args, name) for name in ("n", "t1", "num_save", "settle_tol")}
     sampler = UniformSampler(q0_spread=args.q0_spread, param_spread=args.param_spread)
@@ -75,7 +78,12 @@ def run(args) -> int:
         batching=batching,
         **grid,
     )
-    write_comparison(comparison, folder.dir, run_id=folder.run_id, extra={"seed": args.seed})
+    write_comparison(
+        comparison,
+        folder.dir,
+        run_id=folder.run_id,
+        extra={"seed": args.seed, "precision": precision},
+    )
     save(plot_comparison(comparison), folder.path("compare.png"))
     final = folder.commit()
     print(format_table(comparison))

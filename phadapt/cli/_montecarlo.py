@@ -107,11 +107,14 @@ def run(args) -> int:
     import jax
 
     from .. import monte_carlo, summarize
+    from .._config import command_precision
     from .._io import write_json
+    from .._sim import check_sample_memory
     from ..plot import plot_envelope, plot_final_estimates, plot_settling_histogram, save
 
     if args.compare_n < 0 or args.trajectories < 0:
         raise ValueError("--compare-n and --trajectories must be >= 0.")
+    precision = command_precision()
     system, laws, sampler, options, deployment = _setup(args)
     main_law = "nominal" if args.nominal else "adaptive"
     other_law = "adaptive" if args.nominal else "nominal"
@@ -129,6 +132,7 @@ def run(args) -> int:
     )
     n_other = min(args.compare_n, args.n)
     check_size(system, args.n, args.num_save)
+    check_sample_memory(deployment, args.t1, args.num_save, system.dof, min(args.chunk, args.n))
     folder = run_folder(args, "montecarlo")
     if folder.resumed_complete:
         raise ValueError(
@@ -177,6 +181,7 @@ def run(args) -> int:
         }
         summary["comparison"]["controller_law"] = other_law
     summary["controller_law"] = main_law
+    summary["precision"] = precision
     summary["run_id"] = folder.run_id
     write_json(out / "summary.json", summary)
     save(plot_envelope(envelopes), out / "envelope.png")
@@ -299,8 +304,10 @@ def _report(summary: dict, out) -> None:
         f"not settled={summary['n_not_settled']} "
         + (
             f"L2-bound violations={summary['l2_bound_violations']}\n"
-            if summary["certificate_holds"]
+            if summary["certificate_holds"] and summary.get("precision") != "float32"
             else "no certificate (balance (38) and bound (45) do not apply here)\n"
+            if not summary["certificate_holds"]
+            else "no certificate (float32: the bound (45) is not checked at that precision)\n"
         )
         + f"  max saturation fraction (median)={med('saturation_fraction_max')} "
         f"estimate-error bound (median)={med('estimate_error_max')}\n"

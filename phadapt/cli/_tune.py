@@ -107,7 +107,7 @@ def run_tuning(args) -> dict:
     from .. import cma_es_tune, error_envelope, nelder_mead_tune, tune
     from .._batch import CONTROLLERS
     from .._io import write_json
-    from .._tuning import CHECKPOINT_NAME, sample_members
+    from .._tuning import CHECKPOINT_NAME, check_member_memory, sample_members
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
     chosen = case_from(args)
@@ -116,6 +116,7 @@ def run_tuning(args) -> dict:
     values = _resolved(args, chosen)
     steps, batch, heldout, horizon = (values[n] for n in ("steps", "batch", "heldout", "t1"))
     cost = _cost(args, chosen, horizon)
+    check_member_memory(system, batch, heldout, num_save=len(cost.save_times(deployment)))
     options = _options(args, values)
     law = CONTROLLERS[LAWS[args.law]]
     controller = (
