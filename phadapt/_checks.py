@@ -1,4 +1,7 @@
-"""Input checks shared by every layer: integers, numbers, concrete values, float64."""
+"""Input checks shared by every layer: integers, numbers, concrete values, float64,
+memory."""
+
+import os
 
 import jax
 import numpy as np
@@ -38,4 +41,19 @@ def warn_if_float32(where: str) -> None:
             'jax.config.update("jax_enable_x64", True) before the first solve.',
             UserWarning,
             stacklevel=3,
+        )
+
+
+def refuse_beyond_memory(needed: float, what: str, advice: str) -> None:
+    """Refuse, with `ValueError`, `needed` bytes beyond this machine's physical memory:
+    "`what` need about ... GB and this machine has ... GB: `advice`" (no check off
+    POSIX)."""
+    try:
+        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if needed > available:
+        raise ValueError(
+            f"{what} need about {needed / 1e9:.3g} GB and this machine has "
+            f"{available / 1e9:.3g} GB: {advice}."
         )

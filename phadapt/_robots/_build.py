@@ -133,7 +133,10 @@ def load_robot(
 
     **Raises:** `ValueError` for unknown link, joint or parameter names, non-serial chains
     and unsupported joints, locked positions or a `gravity` that are not finite numbers
-    (see `parse_chain`), or a `payload` that is not a `Payload`.
+    (see `parse_chain`), a `payload` that is not a `Payload`, more than `MAX_DOF` moving
+    joints (it warns past `SLOW_DOF`: the build compiles for minutes), a parameter value
+    beyond 1e12 in magnitude, or a robot whose mass matrix fails the system's checks (the
+    message names the file).
     """
     start = time.perf_counter()
     chain = parse_chain(

@@ -20,7 +20,6 @@ closed loop (`phadapt.solve`) at first order in ``h`` (tests/test_sampled.py).
 """
 
 import dataclasses
-import os
 
 import diffrax
 import equinox as eqx
@@ -28,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import is_concrete, is_integer
+from .._checks import is_concrete, is_integer, refuse_beyond_memory
 from .._controllers import AbstractController, BlendedTrajectory
 from .._custom_types import Array, Float
 from .._systems import MechanicalSystem, smallest_eigenvalue
@@ -223,19 +222,12 @@ def check_sample_memory(deployment, t1: float, num_save: int, dof: int, members:
     if deployment is None or not deployment.sampled or not int(num_save) >= 2:
         return  # nothing sampled, or a grid the solve itself refuses
     per_interval = float(t1) * deployment.sample_rate / (int(num_save) - 1)
-    needed = int(members) * per_interval * 8 * (4 * dof + 4)
-    try:
-        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
-        return
-    if needed > available:
-        raise ValueError(
-            f"{per_interval:.3g} samples per save interval ({deployment.sample_rate:g} Hz, "
-            f"{num_save} save times over {float(t1):g} s) for {members} members at once "
-            f"need about {needed / 1e9:.3g} GB and this machine has "
-            f"{available / 1e9:.3g} GB: save more often (--num-save), or lower the "
-            "sample rate or the chunk."
-        )
+    refuse_beyond_memory(
+        int(members) * per_interval * 8 * (4 * dof + 4),
+        f"{per_interval:.3g} samples per save interval ({deployment.sample_rate:g} Hz, "
+        f"{num_save} save times over {float(t1):g} s) for {members} members at once",
+        "save more often (--num-save), or lower the sample rate or the chunk",
+    )
 
 
 def initialized(controller: AbstractController, system: MechanicalSystem, x0, blend_time):

@@ -1,15 +1,13 @@
 """Who the members of a tuning batch are: initial states, real parameters and noise
 streams drawn from a key, or given as flat initial states."""
 
-import os
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._batch import member_inputs, member_noise_key
-from .._checks import is_integer
+from .._checks import is_integer, refuse_beyond_memory
 from .._controllers import AbstractController
 from .._custom_types import Array, Float
 from .._sim import NUM_INTEGRALS, StateLayout, check_closed_loop, check_key, initial_state
@@ -167,14 +165,9 @@ def check_member_memory(
     """
     state = 2 * system.dof + system.num_parameters + NUM_INTEGRALS
     per_member = 8 * (state * (1 + int(num_save)) + system.num_parameters + 2)
-    needed = (int(train_batch) + int(heldout_batch)) * per_member
-    try:
-        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
-        return
-    if needed > available:
-        raise ValueError(
-            f"A training batch of {train_batch} and a held-out batch of {heldout_batch} "
-            f"members need at least {needed / 1e9:.3g} GB ({per_member} bytes each) and "
-            f"this machine has {available / 1e9:.3g} GB: use a smaller --batch or --heldout."
-        )
+    refuse_beyond_memory(
+        (int(train_batch) + int(heldout_batch)) * per_member,
+        f"A training batch of {train_batch} and a held-out batch of {heldout_batch} "
+        f"members ({per_member} bytes each at least)",
+        "use a smaller --batch or --heldout",
+    )
