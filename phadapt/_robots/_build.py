@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import functools
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 
 import jax
@@ -36,6 +37,7 @@ from ._kinematics import (
 )
 from ._parameters import Friction, Payload, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain
+from ._validation import MAX_MAGNITUDE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +133,10 @@ def load_robot(
 
     **Raises:** `ValueError` for unknown link, joint or parameter names, non-serial chains
     and unsupported joints, locked positions or a `gravity` that are not finite numbers
-    (see `parse_chain`), or a `payload` that is not a `Payload`.
+    (see `parse_chain`), a `payload` that is not a `Payload`, more than `MAX_DOF` moving
+    joints (it warns past `SLOW_DOF`: the build compiles for minutes), a parameter value
+    beyond 1e12 in magnitude, or a robot whose mass matrix fails the system's checks (the
+    message names the file).
     """
     start = time.perf_counter()
     chain = parse_chain(
@@ -141,9 +146,12 @@ def load_robot(
         locked_joints=locked_joints,
         gravity=gravity,
     )
+    _check_dof(path, chain.dof)
     payloads = _as_payloads(payload)
     friction = friction if isinstance(friction, Friction) else Friction(viscous=friction or 0.0)
     defaults = _default_values(chain, payloads, friction)
+    for name, value in defaults.items():  # the payloads' and friction's values
+        _check_magnitude(f"`{name}`", value)
     uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
@@ -176,7 +184,8 @@ def load_robot(
         return inertial_torque(chain, q, a, u, w, body_parameters(params))
 
     damping = jit_arrays(_damping_fn(chain.dof, friction))
-    system = MechanicalSystem(
+    system = _checked_system(
+        path,
         mass_matrix=mass,
         potential=energy,
         damping=damping,
@@ -193,6 +202,39 @@ def load_robot(
         constants=constants,
     )
     return RobotModel(system, chain, payloads, body_parameters, time.perf_counter() - start)
+
+
+#: The most moving joints a robot may have, and the count from which its build is
+#: announced: the recursions are unrolled over the chain, so compiling them takes time
+#: and memory growing faster than the joints (minutes and gigabytes past a hundred),
+#: while the arms phadapt models have a few tens at most.
+MAX_DOF = 64
+SLOW_DOF = 24
+
+
+def _check_dof(path, dof: int) -> None:
+    if dof > MAX_DOF:
+        raise ValueError(
+            f"The robot of {path} has {dof} moving joints; at most {MAX_DOF} are "
+            "supported (compiling its unrolled dynamics would take many minutes and "
+            "gigabytes): lock joints (`locked_joints`) or end the chain earlier "
+            "(`tip_link`)."
+        )
+    if dof > SLOW_DOF:
+        warnings.warn(
+            f"The robot of {path} has {dof} moving joints: compiling its dynamics takes "
+            "minutes at this size.",
+            stacklevel=3,
+        )
+
+
+def _checked_system(path, **fields) -> MechanicalSystem:
+    """The robot's `MechanicalSystem`; its eager checks' refusal names the URDF (the
+    user wrote the file, not the functions phadapt built from it)."""
+    try:
+        return MechanicalSystem(**fields)
+    except ValueError as error:
+        raise ValueError(f"The robot of {path} is refused: {error}") from None
 
 
 def _as_payloads(payload) -> tuple[Payload, ...]:
@@ -294,7 +336,19 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
                 defaults[name] if nom is None else float(nom),
                 defaults[name] if re is None else float(re),
             )
+            for label, value in zip(("nominal", "real"), pairs[name], strict=True):
+                _check_magnitude(f"The {label} value of `uncertain[{name!r}]`", value)
     return pairs
+
+
+def _check_magnitude(label: str, value: float) -> None:
+    """Refuse a value no robot has (the URDF's own values are held to the same bound):
+    past it, ``M(q)``'s rounding swamps its smallest eigenvalue and the checks would
+    blame the dynamics instead of the value."""
+    if not abs(value) <= MAX_MAGNITUDE:
+        raise ValueError(
+            f"{label} must be finite and at most {MAX_MAGNITUDE:g} in magnitude, got {value:g}."
+        )
 
 
 def _body_parameters_fn(chain: Chain, payloads):

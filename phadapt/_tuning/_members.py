@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._batch import member_inputs, member_noise_key
-from .._checks import is_integer
+from .._checks import is_integer, refuse_beyond_memory
 from .._controllers import AbstractController
 from .._custom_types import Array, Float
-from .._sim import StateLayout, check_closed_loop, check_key, initial_state
+from .._sim import NUM_INTEGRALS, StateLayout, check_closed_loop, check_key, initial_state
 from .._systems import MechanicalSystem
 from ._cost import TuningCost
 
@@ -140,3 +140,34 @@ def check_states(system, controller, x0s) -> None:
             f"`x0s` must be a batch of flat initial states, shape (n, {size}) with n >= 1 "
             f"(`sample_initial_states`), got {shape}."
         )
+
+
+def check_member_memory(
+    system: MechanicalSystem, train_batch: int, heldout_batch: int, *, num_save: int = 2
+) -> None:
+    """Refuse, before anything is drawn or written, batches whose members cannot fit in
+    this machine's memory.
+
+    Each member holds at least its initial state, real parameters and noise key, and its
+    solve its state at `num_save` save times: a lower bound on what a step needs (the
+    gradients take more), so what it refuses could never run.
+
+    **Arguments:**
+
+    - `system`: the tuned system.
+    - `train_batch`, `heldout_batch`: the members of a training step and of the
+      held-out evaluation.
+    - `num_save`: the save times of each solve (`TuningCost.save_times`).
+
+    **Returns:** `None`.
+
+    **Raises:** `ValueError` with the estimate, naming the batches.
+    """
+    state = 2 * system.dof + system.num_parameters + NUM_INTEGRALS
+    per_member = 8 * (state * (1 + int(num_save)) + system.num_parameters + 2)
+    refuse_beyond_memory(
+        (int(train_batch) + int(heldout_batch)) * per_member,
+        f"A training batch of {train_batch} and a held-out batch of {heldout_batch} "
+        f"members ({per_member} bytes each at least)",
+        "use a smaller --batch or --heldout",
+    )
