@@ -304,6 +304,43 @@ def test_tuning_resume_refuses_another_law_and_a_forged_history(paper, tmp_path)
             tune(system, law, **resume)
 
 
+def test_the_tuning_checkpoint_knows_the_whole_deployment_and_options(paper_loop):
+    """Two deployments that differ in a sensor's noise print alike (equinox shows arrays
+    by shape), so a checkpoint keyed on their repr resumed under another sensor; the
+    checkpoint's identity tells them apart, and options that differ where
+    `options_identity` does not look (the PID's coefficients)."""
+    import diffrax
+
+    from phadapt._tuning._run import prepare_run
+    from phadapt._tuning._tune import checkpoint_identity
+
+    system, law = paper_loop
+    cost = phadapt.TuningCost(horizon=0.5)
+
+    def meta(**changes):
+        problem = phadapt.TuningProblem(train_batch=1, heldout_batch=1, cost=cost, **changes)
+        return checkpoint_identity(prepare_run(system, law, problem), system, law)
+
+    quiet, noisy = (
+        phadapt.Deployment(100.0, sensor=phadapt.Sensor(q_noise=noise))
+        for noise in (1e-4, 1e-3)
+    )
+    assert repr(quiet) == repr(noisy)
+    assert meta(deployment=quiet) == meta(deployment=quiet)
+    assert meta(deployment=quiet)["deployment"] != meta(deployment=noisy)["deployment"]
+    tuning = phadapt.solver_options("tuning")
+    other = dataclasses.replace(
+        tuning,
+        stepsize_controller=diffrax.PIDController(
+            rtol=tuning.stepsize_controller.rtol,
+            atol=tuning.stepsize_controller.atol,
+            pcoeff=0.3,
+            icoeff=0.4,
+        ),
+    )
+    assert meta(options=tuning) != meta(options=other)
+
+
 # -- the command line: killed at every write, resumed with other options or a foreign chunk -
 
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._batch import key_json
+from .._batch import identity, key_json
 from .._checks import is_integer
 from .._compile import jit
 from .._controllers import AbstractController
@@ -149,16 +149,9 @@ def tune(
     params, opt_state = params0, optimizer.init(eqx.filter(params0, eqx.is_array))
     best = params0  # the parameters of the lowest training cost met
     retreat = _Retreat(params0, opt_state, params0, 1.0, 0)
-    meta = {
-        "key": key_json(run.key),
-        "train_batch": run.problem.train_batch,
+    meta = checkpoint_identity(run, system, controller) | {
         "learning_rate": learning_rate,
-        "parameterization": parameterization,
         "gradient": gradient,
-        "cost": cost.identity(),
-        **options_identity(options),
-        "deployment": None if deployment is None else repr(deployment),
-        "closed_loop": closed_loop_identity(system, controller),
     }
     history, start_step = [], 0
     if resume:
@@ -246,6 +239,24 @@ def tune(
         optimizer=trained_by,
         stopped=stopped,
     )
+
+
+def checkpoint_identity(run, system, controller) -> dict:
+    """What a checkpoint must match to be resumed, from the run's problem: the key, the
+    training batch's size, what is tuned, the cost, the solver options and the deployment
+    (each whole: `identity`) and the closed loop. The held-out batch is not part of it: it
+    is evaluated after the descent."""
+    problem = run.problem
+    return {
+        "key": key_json(problem.key),
+        "train_batch": problem.train_batch,
+        "parameterization": problem.parameterization,
+        "cost": problem.cost.identity(),
+        **options_identity(problem.options),
+        "solver_options": identity(problem.options),
+        "deployment": identity(problem.deployment),
+        "closed_loop": closed_loop_identity(system, controller),
+    }
 
 
 def _check_tune_arguments(steps, learning_rate, checkpoint_every):
