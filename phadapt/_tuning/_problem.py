@@ -39,7 +39,7 @@ class TuningProblem(eqx.Module):
     ``problem=``; with one problem they train on the same members and report the same
     held-out cost, so their results compare.
 
-    **Fields** (all optional):
+    **Fields:** each optional.
 
     - `cost`: a `TuningCost` (``None``: ``TuningCost()``): what is minimized.
     - `train_batch`, `heldout_batch`: the sizes of the training and held-out batches
