@@ -91,6 +91,16 @@ def test_montecarlo_refuses_options_it_would_ignore(tmp_path, capsys, extra, mes
     assert _no_run_folder(tmp_path)
 
 
+def test_tune_refuses_an_idle_delay_before_its_folder(tmp_path, capsys):
+    argv = ["tune", "--steps", "1", "--batch", "1", "--heldout", "1", "--t1", "1"]
+    argv += ["--sample-rate", "100", "--delay-samples", "500", "--baseline", "none"]
+    argv += ["--no-progress", "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "not shorter than the horizon" in err and len(err.strip().splitlines()) == 1
+    assert _no_run_folder(tmp_path)
+
+
 def test_a_delay_as_long_as_the_horizon_is_refused_by_the_api():
     system = _mass_1dof()
     law = _pd_law(system, 20.0, 6.0)

@@ -107,6 +107,7 @@ def run_tuning(args) -> dict:
     from .. import TuningProblem, cma_es_tune, error_envelope, nelder_mead_tune, tune
     from .._batch import CONTROLLERS
     from .._io import write_json
+    from .._sim import check_deployment
     from .._tuning import CHECKPOINT_NAME, check_member_memory, sample_members
     from ..plot import plot_tuning_envelopes, plot_tuning_loss, save
 
@@ -116,7 +117,9 @@ def run_tuning(args) -> dict:
     values = _resolved(args, chosen)
     steps, batch, heldout, horizon = (values[n] for n in ("steps", "batch", "heldout", "t1"))
     cost = _cost(args, chosen, horizon)
-    check_member_memory(system, batch, heldout, num_save=len(cost.save_times(deployment)))
+    save_times = cost.save_times(deployment)
+    check_member_memory(system, batch, heldout, num_save=len(save_times))
+    check_deployment(deployment, np.asarray(save_times), system)  # before the folder
     options = _options(args, values)
     law = CONTROLLERS[LAWS[args.law]]
     controller = (
