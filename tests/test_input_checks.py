@@ -55,6 +55,7 @@ def test_a_sampled_loop_that_runs_away_is_diverged_not_successful():
     assert int(stable.status) == phadapt.Status.SUCCESS
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no overflow in a cast
 def test_montecarlo_leaves_diverged_members_out_of_the_statistics(tmp_path, capsys):
     """The issue's ``--sample-rate 1`` run: members that reach 1e45 were SUCCESS."""
     out = tmp_path / "mc"

@@ -315,7 +315,10 @@ def _host_part(out, count: int):
     """Bring one chunk's output to the host, dropping the padding; ``qbar_norm`` as float32."""
     out = jax.tree_util.tree_map(lambda x: x[:count], _to_host(out))
     if isinstance(out, Metrics):
-        out = eqx.tree_at(lambda m: m.qbar_norm, out, out.qbar_norm.astype(np.float32))
+        # A diverged member's norm beyond float32's range is inf (the member is flagged).
+        with np.errstate(over="ignore"):
+            norm = out.qbar_norm.astype(np.float32)
+        out = eqx.tree_at(lambda m: m.qbar_norm, out, norm)
     return out
 
 
