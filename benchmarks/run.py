@@ -3,6 +3,7 @@
 
     python benchmarks/run.py --quick          # ~3 minutes on 2 cores
     python benchmarks/run.py                  # the full set (N = 16384, k = 16, 100k memory)
+    python benchmarks/run.py --gpu-check      # the headline rows on a GPU, beside its host
 
 Writes ``results.json``, ``results.md`` (the tables of benchmarks/README.md) and
 ``scaling.png`` to ``--out`` (default ``benchmarks/results``). Every timing is the minimum
@@ -63,6 +64,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--paper-ka", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--only", choices=("panda",), help="run one section alone")
     parser.add_argument(
+        "--gpu-check",
+        action="store_true",
+        help="the headline rows on the accelerator beside the host's CPU (gpu_check.json)",
+    )
+    parser.add_argument(
+        "--allow-cpu", action="store_true", help="--gpu-check without an accelerator"
+    )
+    parser.add_argument(
+        "--gpu-sizes",
+        type=int,
+        nargs="+",
+        default=(100_000, 1_000_000),
+        help="--gpu-check: the 2R sizes",
+    )
+    parser.add_argument("--gpu-panda", type=int, default=4096, help="--gpu-check: Panda N")
+    parser.add_argument("--gpu-t1", type=float, default=T1, help=argparse.SUPPRESS)
+    parser.add_argument("--gpu-chunk", type=int, default=65_536, help=argparse.SUPPRESS)
+    parser.add_argument("--cpu-max", type=int, default=100_000, help=argparse.SUPPRESS)
+    parser.add_argument(
         "--panda",
         type=float,
         nargs=3,
@@ -84,6 +104,26 @@ def main(argv=None):
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "panda.json", row)
         print(json.dumps(row, indent=1))
+        return
+    if args.gpu_check:
+        from gpu_check import gpu_check, markdown
+
+        try:
+            check = gpu_check(
+                args.gpu_sizes,
+                args.gpu_panda,
+                args.gpu_t1,
+                args.gpu_chunk,
+                args.cpu_max,
+                allow_cpu=args.allow_cpu,
+            )
+        except RuntimeError as err:  # no accelerator: one line, not a traceback
+            raise SystemExit(f"run.py --gpu-check: {err}") from None
+        check["environment"] = environment()
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "gpu_check.json", check)
+        write_text(out / "gpu_check.md", markdown(check))
+        print(markdown(check))
         return
     if args.chain_row:  # one row of bench_chain, in its own process
         from _methods import chain_row

@@ -153,3 +153,37 @@ def test_tuning_copies_are_the_commands(scripts_on_path):
         assert type(mine) is type(theirs)
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow  # two small Monte Carlos of each case, compiled twice (two device sets)
+def test_gpu_check_runs_on_the_cpu_at_tiny_sizes(tmp_path):
+    """The GPU command, until a GPU is lent: refused in one line without an accelerator,
+    and with ``--allow-cpu`` its rows (2R at two sizes, the Panda), each beside the
+    host's CPU up to ``--cpu-max`` members, the table and the environment."""
+    command = [
+        sys.executable,
+        str(BENCHMARKS / "run.py"),
+        "--gpu-check",
+        "--out",
+        str(tmp_path),
+    ]
+    if not any(d.platform != "cpu" for d in jax.devices()):
+        refused = subprocess.run(command, capture_output=True, text=True)
+        assert refused.returncode != 0
+        last = refused.stderr.strip().splitlines()[-1]
+        assert last.startswith("run.py --gpu-check: No accelerator") and "--allow-cpu" in last
+        assert "Traceback" not in refused.stderr
+        assert not (tmp_path / "gpu_check.json").exists()
+    tiny = ["--allow-cpu", "--gpu-sizes", "4", "8", "--gpu-panda", "2", "--gpu-t1", "0.5"]
+    tiny += ["--cpu-max", "4", "--gpu-chunk", "4"]
+    subprocess.run([*command, *tiny], capture_output=True, text=True, check=True)
+    check = json.loads((tmp_path / "gpu_check.json").read_text())
+    rows = {(row["case"], row["n"]): row for row in check["rows"]}
+    assert set(rows) == {("planar_2r", 4), ("planar_2r", 8), ("panda", 2)}
+    for (_, n), row in rows.items():
+        assert row["accelerator"]["failed"] == 0 and row["accelerator"]["seconds"] > 0
+        assert ("cpu" in row) == (n <= 4) and ("speedup" in row) == (n <= 4)
+    assert check["goal_met"] is None  # not the goal's horizon
+    assert check["environment"]["jax"] == jax.__version__
+    table = (tmp_path / "gpu_check.md").read_text()
+    assert table.count("| planar_2r |") == 2 and "| panda | 2 |" in table
