@@ -385,13 +385,13 @@ def test_kill_at_every_write_then_resume_refuses_other_options_and_foreign_chunk
             monkeypatch.undo()
             before = chunk_files(out)
             if before:  # the configuration is written: another one is refused
-                assert main(["montecarlo", "--resume", str(out), *ARGS, "--rtol", "1e-3"]) == 1
+                assert main(["montecarlo", "--resume", str(out), *ARGS, "--rtol", "1e-3"]) == 2
                 err = capsys.readouterr().err
                 assert "another solver_options (stepsize_controller.rtol" in err
                 assert chunk_files(out) == before  # nothing lost
                 name = next(iter(before))
                 shutil.copy(stash / name.name, out.with_name("out.partial") / name)
-                assert main(["montecarlo", "--resume", str(out), *ARGS]) == 1
+                assert main(["montecarlo", "--resume", str(out), *ARGS]) == 2
                 assert "belongs to another run" in capsys.readouterr().err
                 (out.with_name("out.partial") / name).write_bytes(before[name])
                 refused += 1
