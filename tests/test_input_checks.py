@@ -5,6 +5,7 @@ valid robot, messages that contradicted themselves, sizes found too late, and fl
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -173,7 +174,28 @@ def test_a_refused_robot_is_named_by_its_urdf(tmp_path):
 
     path = _urdf(tmp_path, _PENDULUM_Y, "pendulum.urdf")
     with pytest.raises(ValueError, match=f"The robot of {path} is refused: `mass_matrix`"):
-        from_urdf(path, uncertain={"l1.m": (-5.0, -5.0), "l1.iyy": (-5.0, -5.0)})
+        from_urdf(path, uncertain={"l1": ([0.0] * 10, [0.0] * 10)})  # no body: M = 0
+
+
+def test_uncertain_values_that_no_robot_has_are_refused(tmp_path):
+    """``--uncertain l1.m=-1:1`` ran: M stayed positive definite with a negative nominal
+    mass. Either end of an uncertain value must be a rigid body (and friction >= 0)."""
+    from phadapt.robots import from_urdf
+
+    path = _urdf(tmp_path, _PENDULUM_Y)
+    for uncertain, message in (
+        (
+            {"l1.m": (-1.0, 1.0)},
+            re.escape(f"The robot of {path} is refused: the nominal values of body 'l1'")
+            + " are not a rigid body's: its mass must be >= 0, got -1",
+        ),
+        ({"l1.m": (1.3, -2.0)}, "real values of body 'l1' are not a rigid body's: its mass"),
+        ({"l1.ixx": (None, 50.0)}, "real values of body 'l1'.*triangle inequality"),
+        ({"d1": (0.1, -0.5)}, r"real value of `uncertain\['d1'\]` is a friction coefficient"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            from_urdf(path, uncertain=uncertain)
+    from_urdf(path, uncertain={"l1.m": (1.0, 1.6), "d1": (0.0, 0.2)})  # a heavier link
 
 
 # -- messages that contradicted themselves (cause 15) ------------------------------------

@@ -35,7 +35,7 @@ from ._kinematics import (
     mass_matrix,
     potential,
 )
-from ._parameters import Friction, Payload, parameter_names, transform_matrix
+from ._parameters import Friction, Payload, body_problem, parameter_names, transform_matrix
 from ._urdf import Chain, load_urdf, parse_chain
 from ._validation import MAX_MAGNITUDE
 
@@ -153,6 +153,7 @@ def load_robot(
     for name, value in defaults.items():  # the payloads' and friction's values
         _check_magnitude(f"`{name}`", value)
     uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
+    _check_physical(path, uncertain_pairs, defaults, chain, payloads)
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
     jit_arrays = functools.partial(jit, arrays_only=True)
@@ -339,6 +340,35 @@ def _resolve_uncertain(uncertain, defaults, chain: Chain, payloads) -> dict[str,
             for label, value in zip(("nominal", "real"), pairs[name], strict=True):
                 _check_magnitude(f"The {label} value of `uncertain[{name!r}]`", value)
     return pairs
+
+
+def _check_physical(path, pairs, defaults, chain: Chain, payloads) -> None:
+    """Refuse uncertain values no robot has, at the nominal and at the real end, naming
+    the URDF: a body that is not a rigid body (`body_problem`: a negative mass, say) or
+    negative friction; a mass matrix may stay positive definite with them, and the run
+    would go on."""
+    groups = {link: parameter_names(link) for link in chain.link_names}
+    groups |= {p.name: parameter_names(p.name) for p in payloads}
+    for end, label in enumerate(("nominal", "real")):
+        for body, names in groups.items():
+            if not any(n in pairs for n in names):
+                continue
+            problem = body_problem(
+                [pairs[n][end] if n in pairs else defaults[n] for n in names]
+            )
+            if problem:
+                given = {n: pairs[n][end] for n in names if n in pairs}
+                raise ValueError(
+                    f"The robot of {path} is refused: the {label} values of body {body!r} "
+                    f"are not a rigid body's: {problem} (uncertain {label} values {given})."
+                )
+        for name, pair in pairs.items():
+            if name[0] in "df" and "." not in name and pair[end] < 0:
+                raise ValueError(
+                    f"The robot of {path} is refused: the {label} value of "
+                    f"`uncertain[{name!r}]` is a friction coefficient: it must be >= 0 "
+                    f"(D >= 0), got {pair[end]:g}."
+                )
 
 
 def _check_magnitude(label: str, value: float) -> None:

@@ -145,6 +145,19 @@ def rigid_body_problem(inertia) -> str | None:
     return None
 
 
+def body_problem(pi) -> str | None:
+    """Why the 10 inertial parameters `pi` (about the body frame) cannot be a rigid
+    body's, or ``None`` if they may: a negative mass, or a rotational inertia about the
+    frame's origin that `rigid_body_problem` refuses (a rigid body's is one about any
+    point). Conditions that hold for every body, so a value that moves the centre of mass
+    (``<link>.m`` alone, say) is not refused."""
+    pi = np.asarray(pi, float)
+    if pi[0] < 0:
+        return f"its mass must be >= 0, got {pi[0]:g}"
+    problem = rigid_body_problem(rotational_inertia(pi))
+    return None if problem is None else f"its inertia about the frame's origin {problem}"
+
+
 def from_com(mass: float, com: Sequence[float], inertia_com=None, rotation=None) -> np.ndarray:
     """The 10 inertial parameters ``pi`` of a body (Pinocchio's ``toDynamicParameters``
     order, about the body frame origin).
