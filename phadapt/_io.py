@@ -329,8 +329,12 @@ class RunFolder:
         # -- checked: from here on the disk is touched ---------------------------------
         self.resumed_complete = resume and not self.dir.exists()
         self.created = False  # whether this attempt made OUT.partial (`discard_refused`)
+        self._before: dict[str, bytes | None] = {}  # what a refused resume puts back
         if self.dir.exists() and resume:  # continue the unfinished run
             self._manifest = self._new_manifest(staged, same_run=True)
+            for name in (MANIFEST, LOCK):
+                path = self.dir / name
+                self._before[name] = path.read_bytes() if path.is_file() else None
             _take_lock(self.dir, self.run_id, command)
             for stale in _phadapt_temp_files(self.dir):  # a write killed before its rename
                 stale.unlink(missing_ok=True)
@@ -369,10 +373,19 @@ class RunFolder:
     def discard_refused(self) -> None:
         """Remove ``OUT.partial`` where this attempt made it and its input was then
         refused (a refusal leaves the disk as it was); an unfinished run it continued
-        stays, to resume."""
+        stays, to resume, with the manifest and lock it had."""
         if self.created and self.dir.is_dir():
             shutil.rmtree(self.dir, ignore_errors=True)  # the refusal is what is reported
             self.created = False
+        # A continued run gets back the manifest and the lock it had (the stale lock of
+        # the killed attempt: the folder is as it was, and this process holds nothing).
+        for name, data in self._before.items():
+            path = self.dir / name
+            if data is None:
+                path.unlink(missing_ok=True)
+            else:
+                write_atomic(path, lambda f, data=data: f.write(data))
+        self._before = {}
 
     @property
     def run_id(self) -> str:

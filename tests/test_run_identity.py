@@ -385,10 +385,14 @@ def test_kill_at_every_write_then_resume_refuses_other_options_and_foreign_chunk
             monkeypatch.undo()
             before = chunk_files(out)
             if before:  # the configuration is written: another one is refused
+                partial = out.with_name("out.partial")
+                disk = {q: q.read_bytes() for q in partial.rglob("*") if q.is_file()}
                 assert main(["montecarlo", "--resume", str(out), *ARGS, "--rtol", "1e-3"]) == 2
                 err = capsys.readouterr().err
                 assert "another solver_options (stepsize_controller.rtol" in err
                 assert chunk_files(out) == before  # nothing lost
+                # nothing touched: the manifest and the lock are those of the killed run
+                assert {q: q.read_bytes() for q in partial.rglob("*") if q.is_file()} == disk
                 name = next(iter(before))
                 shutil.copy(stash / name.name, out.with_name("out.partial") / name)
                 assert main(["montecarlo", "--resume", str(out), *ARGS]) == 2
