@@ -63,7 +63,7 @@ class Reordered(eqx.Module):
         return self.base(jax.random.fold_in(self.key, j), j, system, controller)
 
 
-def chain_case(k, scale_ka=True):
+def chain_case(k, scale_ka=True, recursive=None):
     """The k-link chain with the paper's per-joint gains (kp 20, kd 10, ka 3 per mass,
     10 per damper) and ``q_d,i = sin t`` on every joint.
 
@@ -72,9 +72,11 @@ def chain_case(k, scale_ka=True):
     so the unscaled ka makes the estimates swing wildly (k = 16: a mass estimate of -40
     within 0.5 s) and the closed loop needs ~74x the steps of k = 2 (44,000 at k = 16,
     past ``max_steps``). Exponent 3 was the best of 2, 3, 4 at k = 8 in steps and final
-    error (benchmarks/NOTES.md).
+    error (benchmarks/NOTES.md). `recursive`: `planar_chain`'s (``None``: its default;
+    ``True`` / ``False``: the recursions / the generic autodiff path, for the
+    old-vs-new rows).
     """
-    system = phadapt.planar_chain(k)
+    system = phadapt.planar_chain(k, recursive=recursive)
     scale = (2.0 / k) ** 3 if scale_ka else 1.0
     gains = phadapt.Gains.diagonal(
         [20.0] * k, [10.0] * k, [3.0 * scale] * k + [10.0 * scale] * k

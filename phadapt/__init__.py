@@ -77,6 +77,7 @@ from ._controllers import (
     tracking_input as tracking_input,
 )
 from ._io import package_version as _package_version
+from ._robots import planar_chain as planar_chain
 from ._sim import (
     AbstractBatching as AbstractBatching,
     Actuator as Actuator,
@@ -105,7 +106,6 @@ from ._systems import (
     coriolis as coriolis,
     pendulum as pendulum,
     planar_2r as planar_2r,
-    planar_chain as planar_chain,
     vertical_2r as vertical_2r,
 )
 from ._tuning import (

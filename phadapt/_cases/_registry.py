@@ -18,10 +18,18 @@ from collections.abc import Mapping
 import numpy as np
 
 from .._controllers import Gains, Sinusoid, paper_gains, paper_trajectory
-from .._robots import ROBOTS, Payload, RobotModel, load_robot, parameter_names, robot_spec
+from .._robots import (
+    ROBOTS,
+    Payload,
+    RobotModel,
+    load_robot,
+    parameter_names,
+    planar_chain,
+    robot_spec,
+)
 from .._robots._catalog import robot_path
 from .._robots._urdf import load_urdf, parse_chain
-from .._systems import MechanicalSystem, pendulum, planar_2r, planar_chain, vertical_2r
+from .._systems import MechanicalSystem, pendulum, planar_2r, vertical_2r
 
 #: ``name: description`` of every built-in name (`case`); ``chain:K`` stands for any K.
 SYSTEMS = {

@@ -11,6 +11,7 @@ from ._catalog import (
     robot_path as robot_path,
     robot_spec as robot_spec,
 )
+from ._chains import planar_chain as planar_chain
 from ._identifiability import (
     Identifiability as Identifiability,
     identifiability as identifiability,

@@ -155,53 +155,65 @@ def load_robot(
     uncertain_pairs = _resolve_uncertain(uncertain or {}, defaults, chain, payloads)
     constants = {n: v for n, v in defaults.items() if n not in uncertain_pairs}
     body_parameters = _body_parameters_fn(chain, payloads)
-    jit_arrays = functools.partial(jit, arrays_only=True)
-
-    @jit_arrays
-    def mass(q, params):
-        return mass_matrix(chain, q, body_parameters(params))
-
-    @jit_arrays
-    def energy(q, params):
-        return potential(chain, q, body_parameters(params))
-
-    @jit_arrays
-    def action(q, v, params):
-        return mass_action(chain, q, v, body_parameters(params))
-
-    @jit_arrays
-    def form_gradient(q, x, y, params):
-        return mass_form_gradient(chain, q, x, y, body_parameters(params))
-
-    @jit_arrays
-    def covector(q, products, rates, gravity, params):
-        # body parameters are linear in params: pull the bodies' gradient back through them
-        _, pullback = jax.vjp(body_parameters, params)
-        return pullback(inertia_covector(chain, q, products, rates, gravity))[0]
-
-    @jit_arrays
-    def model_torque(q, a, u, w, params):
-        return inertial_torque(chain, q, a, u, w, body_parameters(params))
-
-    damping = jit_arrays(_damping_fn(chain.dof, friction))
+    mass, energy, fast_paths = recursive_functions(lambda params: chain, body_parameters)
+    damping = jit(_damping_fn(chain.dof, friction), arrays_only=True)
     system = _checked_system(
         path,
         mass_matrix=mass,
         potential=energy,
         damping=damping,
-        fast_paths=RobotDynamics(
-            mass_action=action,
-            mass_form_gradient=form_gradient,
-            inertia_covector=covector,
-            inertial_torque=model_torque,
-        )
-        if recursive
-        else None,
+        fast_paths=fast_paths if recursive else None,
         dof=chain.dof,
         uncertain=uncertain_pairs,
         constants=constants,
     )
     return RobotModel(system, chain, payloads, body_parameters, time.perf_counter() - start)
+
+
+def recursive_functions(chain_of, body_parameters):
+    """``(M, V, RobotDynamics)`` of a serial chain as compiled functions of
+    ``(q, ..., params)``: ``M`` by the composite-rigid-body algorithm, ``V`` with its
+    written-out gradient and the ``O(k)`` recursions of `_kinematics`.
+
+    `chain_of(params)` gives the `Chain` (a URDF's is constant; a built-in chain reads its
+    link lengths and gravity from ``params``, which no derivative is taken in) and
+    `body_parameters(params)` the ``(k, 10)`` body parameters, linear (or affine) in the
+    uncertain ones: the parameter covector is the bodies' gradient pulled back through it."""
+    jit_arrays = functools.partial(jit, arrays_only=True)
+
+    @jit_arrays
+    def mass(q, params):
+        return mass_matrix(chain_of(params), q, body_parameters(params))
+
+    @jit_arrays
+    def energy(q, params):
+        return potential(chain_of(params), q, body_parameters(params))
+
+    @jit_arrays
+    def action(q, v, params):
+        return mass_action(chain_of(params), q, v, body_parameters(params))
+
+    @jit_arrays
+    def form_gradient(q, x, y, params):
+        return mass_form_gradient(chain_of(params), q, x, y, body_parameters(params))
+
+    @jit_arrays
+    def covector(q, products, rates, gravity, params):
+        # body parameters are linear in params: pull the bodies' gradient back through them
+        _, pullback = jax.vjp(body_parameters, params)
+        return pullback(inertia_covector(chain_of(params), q, products, rates, gravity))[0]
+
+    @jit_arrays
+    def model_torque(q, a, u, w, params):
+        return inertial_torque(chain_of(params), q, a, u, w, body_parameters(params))
+
+    fast_paths = RobotDynamics(
+        mass_action=action,
+        mass_form_gradient=form_gradient,
+        inertia_covector=covector,
+        inertial_torque=model_torque,
+    )
+    return mass, energy, fast_paths
 
 
 #: The most moving joints a robot may have, and the count from which its build is

@@ -54,6 +54,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._parameters import rotational_inertia
+from ._traced_chain import (
+    constant_part as _constant_part,
+    gravity_vector as _gravity,
+    lifted_gravity as _lifted_gravity,
+    traced_part as _traced_part,
+    with_traced as _with_traced,
+)
 from ._urdf import Chain, skew_matrix
 
 # Small products as multiplies and sums, not ``dot``: under ``vmap`` a batched 3 x 3 ``dot``
@@ -123,6 +130,8 @@ def body_poses(chain: Chain, q):
     for j in range(chain.dof):
         placement = np.asarray(chain.placements[j], float)
         fixed, offset = placement[:3, :3], placement[:3, 3]
+        if chain.offsets is not None:  # link lengths that are parameters
+            offset = chain.offsets[j]
         position = position + (offset if rotation is None else _mv(rotation, offset))
         if chain.joint_types[j] == "revolute":
             s = skew_matrix(np.asarray(chain.axes[j], float))
@@ -248,24 +257,25 @@ def mass_action(chain: Chain, q, v, bodies):
         d V_b = sum_{j<=b} (U_j x s_j) v_j,   d f_b = U_b x* f_b + I_b (d V_b - U_b x V_b),
         d (M v)_i = (U_i x s_i)^T F_i + s_i^T sum_{b>=i} d f_b.
     """
-    return _mass_action_fn(chain)(q, v, bodies)
+    return _mass_action_fn(_constant_part(chain))(q, v, bodies, _traced_part(chain))
 
 
 def _zero(tangent) -> bool:
     return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
 
 
-def _mass_action_fn(chain: Chain):
+def _mass_action_fn(constant: Chain):
     @jax.custom_jvp
-    def action(q, v, bodies):
-        axes, base = base_frame(chain, q, bodies)
+    def action(q, v, bodies, traced):
+        axes, base = base_frame(_with_traced(constant, traced), q, bodies)
         return _action(axes, base, v)[2]
 
     def action_jvp(primals, tangents):
         # Symbolic zeros: a tangent nobody asked for (``dv``, ``dbodies`` in the laws'
         # ``M'[u] w``, ``dq`` in ``M dv``) costs nothing.
-        q, v, bodies = primals
-        dq, dv, dbodies = tangents
+        q, v, bodies, traced = primals
+        dq, dv, dbodies, _ = tangents
+        chain = _with_traced(constant, traced)
         rotations, positions = body_poses(chain, q)
         axes = motion_axes(chain, rotations, positions)
         base = to_base(bodies, rotations, positions)
@@ -330,7 +340,7 @@ def inertial_torque(chain: Chain, q, a, u, w, bodies):
     moving = _cumsum(axes * u[:, None])  # U_b
     axis_rates = _motion_cross(moving, axes)  # r_i
     velocities = _cumsum(axes * w[:, None])  # W_b
-    lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+    lifted = _lifted_gravity(chain)
     accelerations = (
         _cumsum(axes * a[:, None])
         + lifted
@@ -400,7 +410,7 @@ def inertia_covector(chain: Chain, q, products=(), rates=(), gravity=None):
             + bilinear_covector(swept(u, y), velocities(x))
         )
     if gravity is not None:
-        lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+        lifted = _lifted_gravity(chain)
         covector = covector + bilinear_covector(velocities(gravity), lifted)
     return from_base_covector(covector, rotations, positions)
 
@@ -453,27 +463,29 @@ def potential(chain: Chain, q, bodies):
     ``b >= i`` rigidly, so ``rho_i = s_i^T C_i a_g`` with the composite inertia ``C_i``
     and the base acceleration ``a_g = [0; -g]`` (the gravity term of the recursive
     Newton-Euler algorithm, Featherstone Sec. 5.3)."""
-    return _potential_fn(chain)(q, bodies)
+    return _potential_fn(_constant_part(chain))(q, bodies, _traced_part(chain))
 
 
 def _potential_value(chain: Chain, rotations, positions, bodies):
     first_moments = bodies[:, 0:1] * positions + _mv(rotations, bodies[:, 1:4])
-    return -jnp.sum(first_moments * np.asarray(chain.gravity, float))
+    return -jnp.sum(first_moments * _gravity(chain))
 
 
-def _potential_fn(chain: Chain):
+def _potential_fn(constant: Chain):
     @jax.custom_jvp
-    def energy(q, bodies):
+    def energy(q, bodies, traced):
+        chain = _with_traced(constant, traced)
         return _potential_value(chain, *body_poses(chain, q), bodies)
 
     @energy.defjvp
     def energy_jvp(primals, tangents):
-        q, bodies = primals
-        dq, dbodies = tangents
+        q, bodies, traced = primals
+        dq, dbodies, _ = tangents
+        chain = _with_traced(constant, traced)
         rotations, positions = body_poses(chain, q)
         axes = motion_axes(chain, rotations, positions)
         base = to_base(bodies, rotations, positions)
-        lifted = np.concatenate([np.zeros(3), -np.asarray(chain.gravity, float)])
+        lifted = _lifted_gravity(chain)
         rho = _sum_last(axes * inertia_apply(_reverse_cumsum(base), lifted))
         value = _potential_value(chain, rotations, positions, bodies)
         return value, rho @ dq + _potential_value(chain, rotations, positions, dbodies)

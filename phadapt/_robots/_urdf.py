@@ -54,6 +54,9 @@ class Chain:
     - `link_parameters`: ``(L, 10)`` the URDF values, each in its link frame.
     - `frames`: ``{link: (body, pose in body frame)}`` for every link of the base subtree.
     - `gravity`: ``(3,)`` in the base frame.
+    - `offsets`: ``(k, 3)`` joint origins in the parent body frame that replace those of
+      `placements` when given (traced values: a built-in chain whose link lengths are
+      parameters); ``None`` for a URDF. `gravity` may then be traced too.
     """
 
     base_link: str
@@ -69,6 +72,7 @@ class Chain:
     link_parameters: np.ndarray
     frames: dict
     gravity: np.ndarray
+    offsets: object = None
 
     @property
     def dof(self) -> int:

@@ -24,7 +24,7 @@ from ._models import (
     planar_2r as planar_2r,
     planar_2r_damping as planar_2r_damping,
     planar_2r_mass_matrix as planar_2r_mass_matrix,
-    planar_chain as planar_chain,
+    planar_chain_autodiff as planar_chain_autodiff,
     vertical_2r as vertical_2r,
 )
 from ._system import MechanicalSystem as MechanicalSystem

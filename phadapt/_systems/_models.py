@@ -160,26 +160,9 @@ _PLANAR_CHAIN = {
 }
 
 
-def planar_chain(
-    k: int, uncertain=None, constants=None, gravity: float = 0.0
-) -> MechanicalSystem:
-    """A k-link planar chain (any ``k >= 1``) with ``M(q)`` built from the link Jacobians by
-    autodiff.
-
-    With the defaults, ``planar_chain(2)`` is `planar_2r` and
-    ``planar_chain(2, gravity=9.81)`` is `vertical_2r`.
-
-    **Arguments:**
-
-    - `k`: the number of links.
-    - `uncertain`: ``{name: (nominal, real)}``; default Table I repeated per link: ``m_i``
-      (nominal 1.2, real 1) and ``d_i`` (nominal 0, real 1). Any constant (say ``I3``) may
-      instead be declared uncertain.
-    - `constants`: ``l_1..l_{k-1}``, ``r_1..r_k``, ``I_1..I_k`` default to one and ``g`` to
-      `gravity`.
-    - `gravity`: ``g`` along ``-y`` (0: the horizontal plane).
-
-    **Returns:** a `MechanicalSystem` with ``dof = k``.
+def chain_parameters(k: int, uncertain=None, constants=None, gravity: float = 0.0):
+    """``(uncertain, constants)`` of a k-link planar chain (`phadapt.planar_chain`): the
+    defaults filled in and every link's values checked to be there.
 
     **Raises:** `ValueError` if `k` is not a positive int or a link constant is missing.
     """
@@ -201,6 +184,14 @@ def planar_chain(
         raise ValueError(
             f"planar_chain({k}) needs values for {missing} (constant or uncertain)."
         )
+    return uncertain, constants
+
+
+def planar_chain_autodiff(k: int, uncertain=None, constants=None, gravity: float = 0.0):
+    """`phadapt.planar_chain` on the generic path: ``M(q)`` from the link Jacobians by
+    autodiff and every derivative of it by autodiff (no `RobotDynamics`), the reference
+    the recursive chain is checked against; the same arguments."""
+    uncertain, constants = chain_parameters(k, uncertain, constants, gravity)
     return MechanicalSystem(dof=k, uncertain=uncertain, constants=constants, **_PLANAR_CHAIN)
 
 
