@@ -126,3 +126,48 @@ def test_recursive_chain_matches_pinocchio(k):
     reference = _pin_reference(model, qs, vs, accs)
     for quantity, value in ours.items():
         _assert_close(value, reference[quantity], f"k={k} {quantity}")
+
+
+def _chain_urdf(k, params) -> str:
+    """The same chain written as a URDF: continuous z joints, link i's inertial at
+    ``r_i`` along x, joint i + 1 at ``l_i`` along x (``ixx = iyy = 0.5``: a rigid body's
+    inertia, which turns about z alone never feel)."""
+    links = ['<link name="base"/>']
+    joints = []
+    for i in range(1, k + 1):
+        links.append(
+            f'<link name="link{i}"><inertial><origin xyz="{params[f"r{i}"]!r} 0 0"/>'
+            f'<mass value="{params[f"m{i}"]!r}"/><inertia ixx="0.5" ixy="0" ixz="0" '
+            f'iyy="0.5" iyz="0" izz="{params[f"I{i}"]!r}"/></inertial></link>'
+        )
+        offset = params[f"l{i - 1}"] if i > 1 else 0.0
+        parent = "base" if i == 1 else f"link{i - 1}"
+        joints.append(
+            f'<joint name="joint{i}" type="continuous"><parent link="{parent}"/>'
+            f'<child link="link{i}"/><origin xyz="{offset!r} 0 0"/><axis xyz="0 0 1"/></joint>'
+        )
+    return f'<robot name="chain{k}">{"".join(links + joints)}</robot>'
+
+
+def test_recursive_chain_matches_its_urdf_in_phadapt_and_pinocchio(tmp_path):
+    """The chain's parameter map against the URDF builder and Pinocchio's parser of the
+    same chain written as a file."""
+    pin = pytest.importorskip("pinocchio", reason="compared against Pinocchio")
+    from test_robots import _batched_dynamics, _pin_reference
+
+    k = 4
+    system = _random_chain(k, 40, True)
+    params = {n: float(v) for n, v in system.params(system.real).items()}
+    path = tmp_path / "chain.urdf"
+    path.write_text(_chain_urdf(k, params))
+    loaded = phadapt.robots.load_robot(path, gravity=(0.0, -params["g"], 0.0)).system
+    model = pin.buildModelFromUrdf(str(path))
+    model.gravity.linear = np.array([0.0, -params["g"], 0.0])
+    rng = np.random.default_rng(41)
+    qs, vs, accs = (jnp.asarray(a) for a in rng.normal(size=(3, 5, k)))
+    ours = _batched_dynamics(system)(system.real, qs, vs, accs)
+    urdf = _batched_dynamics(loaded)(loaded.real, qs, vs, accs)
+    reference = _pin_reference(model, *(np.asarray(a) for a in (qs, vs, accs)))
+    for quantity, value in ours.items():
+        _assert_close(value, urdf[quantity], f"URDF {quantity}")
+        _assert_close(value, reference[quantity], f"Pinocchio {quantity}")
