@@ -29,27 +29,32 @@ def best_of(fn, repeats):
 
 
 def environment():
-    """The versions, devices and load that a row's numbers came from."""
+    """The versions, devices and load that a row's numbers came from (numba's where it is
+    installed: the GPU check runs without the [bench] extra)."""
     import diffrax
     import equinox
     import jax
-    import numba
     import numpy as np
     import scipy
+
+    try:
+        import numba
+    except ModuleNotFoundError:
+        numba = None
 
     return {
         "jax": jax.__version__,
         "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else None,
         "diffrax": diffrax.__version__,
         "equinox": equinox.__version__,
-        "numba": numba.__version__,
+        "numba": None if numba is None else numba.__version__,
         "scipy": scipy.__version__,
         "numpy": np.__version__,
         "python": platform.python_version(),
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
         "cpu_count": os.cpu_count(),
-        "numba_threads": numba.get_num_threads(),
+        "numba_threads": None if numba is None else numba.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
         "loadavg_at_start": os.getloadavg(),
     }
