@@ -356,3 +356,31 @@ def test_sigint_exits_130_without_a_traceback(tmp_path):
     with np.load(out / "results.npz") as data:
         assert data["ise"].shape == (64,)
     assert strict_json(out / "run.json")["complete"]
+
+
+def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost():
+    """JAX runs a callback at every collection; a KeyboardInterrupt raised inside it is
+    "ignored" by Python, and an interrupted run went on to exit 0. The command's handler
+    delivers the signal again once the callback has returned. (In a process of its own:
+    the signal must reach a main thread with its default handling.)"""
+    script = """
+import gc, signal, time
+from phadapt.cli._main import interrupts_outside_finalizers
+fired = []
+def interrupted_while_collecting(phase, info):
+    if phase == "start" and not fired:
+        fired.append(phase)
+        signal.raise_signal(signal.SIGINT)  # handled at the next bytecode: in here
+gc.callbacks.append(interrupted_while_collecting)
+try:
+    with interrupts_outside_finalizers():
+        gc.collect()
+        time.sleep(5.0)  # the redelivered signal ends this
+    print("lost")
+except KeyboardInterrupt:
+    print("interrupted" if fired else "not fired")
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert done.stdout.strip() == "interrupted", (done.stdout, done.stderr)

@@ -3,9 +3,13 @@
 """
 
 import argparse
+import contextlib
+import gc
 import os
 import re
+import signal
 import sys
+import threading
 
 from . import _compare, _montecarlo, _reproduce, _systems, _tune
 
@@ -92,7 +96,8 @@ def main(argv=None) -> int:
             from .._devices import use_cpu_devices
 
             use_cpu_devices(args.devices)
-        return args.handler(args)
+        with interrupts_outside_finalizers():
+            return args.handler(args)
     except ValueError as err:  # the input is refused (a URDFError too), as by argparse
         folder = getattr(args, "_run_folder", None)
         if folder is not None:
@@ -105,6 +110,40 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"phadapt: {_interrupted(args)}", file=sys.stderr)
         return 130
+
+
+def _in_a_finalizer(frame) -> bool:
+    """Whether `frame` runs inside a garbage-collection callback or a ``__del__``, where
+    Python reports an exception as "ignored" and carries on."""
+    callbacks = {getattr(callback, "__code__", None) for callback in gc.callbacks}
+    while frame is not None:
+        if frame.f_code.co_name == "__del__" or frame.f_code in callbacks:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_interrupt(signum, frame):
+    if _in_a_finalizer(frame):
+        # JAX runs a callback at every collection: a KeyboardInterrupt raised in it is
+        # lost and the run would go on. Deliver the signal again once it has returned.
+        threading.Timer(0.01, os.kill, (os.getpid(), signum)).start()
+        return
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interrupts_outside_finalizers():
+    """Ctrl-C as a `KeyboardInterrupt` that is never raised inside a finalizer (in the
+    main thread; elsewhere signals are not this thread's to handle)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, _on_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _interrupted(args) -> str:
