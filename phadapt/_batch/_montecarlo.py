@@ -8,7 +8,6 @@ per-member metrics inside the compiled function; full trajectories are kept only
 requested indices.
 """
 
-import os
 import threading
 import time
 from collections.abc import Sequence
@@ -17,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_numbers, is_integer
+from .._checks import as_numbers, is_integer, refuse_beyond_memory
 from .._controllers import AbstractController
 from .._sim import (
     Deployment,
@@ -92,16 +91,11 @@ def check_memory(system: MechanicalSystem, n: int, num_save: int) -> None:
     """Refuse, before computing, a batch whose per-member results cannot fit in memory."""
     k, m = system.dof, system.num_parameters
     per_member = 8 * (4 * k + 3 * m + 16) + 4 * int(num_save)
-    try:
-        available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):  # not on POSIX: no check
-        return
-    if int(n) * per_member > available:
-        raise ValueError(
-            f"n={n} members need about {int(n) * per_member / 1e9:.3g} GB for their "
-            f"results ({per_member} bytes each) and this machine has "
-            f"{available / 1e9:.3g} GB: run fewer members (several runs with other seeds)."
-        )
+    refuse_beyond_memory(
+        int(n) * per_member,
+        f"n={n} members, for their results ({per_member} bytes each),",
+        "run fewer members (several runs with other seeds)",
+    )
 
 
 def monte_carlo(
